@@ -1,0 +1,44 @@
+"""Shared CLI plumbing: one-line errors unless ``--debug``, and scene selection flags."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from typing import Callable, Sequence
+
+from jaxloc.errors import JaxlocError
+
+
+def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synthetic") -> None:
+    """``--dataset``, ``--data-dir D``, ``--scene S`` and ``--debug``, the same in every CLI."""
+    from jaxloc.data import DATASETS
+
+    parser.add_argument("--dataset", choices=sorted(DATASETS), default=default_dataset,
+                        help="dataset layout of --data-dir (default: %(default)s)")
+    parser.add_argument("--data-dir", default=None,
+                        help="dataset root, or a scene folder itself (then --scene may be omitted)")
+    parser.add_argument("--scene", default=None, help="scene folder inside --data-dir")
+    parser.add_argument("--depth-dir", default=None,
+                        help="Cambridge only: folder of per-image depth maps (see README)")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+
+
+def main_guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
+    """Wrap a CLI ``main(argv)`` so a :class:`JaxlocError` prints one line and exits 2."""
+
+    def wrapped(argv: Sequence[str] | None = None) -> int:
+        args = list(sys.argv[1:] if argv is None else argv)
+        try:
+            return main(args)
+        except JaxlocError as e:
+            if "--debug" in args:
+                traceback.print_exc()
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted: partial results are kept; rerun the same command to resume",
+                  file=sys.stderr)
+            return 130
+
+    return wrapped
