@@ -21,7 +21,21 @@ def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synt
     parser.add_argument("--scene", default=None, help="scene folder inside --data-dir")
     parser.add_argument("--depth-dir", default=None,
                         help="Cambridge only: folder of per-image depth maps (see README)")
+    parser.add_argument("--ref-step", type=int, default=None,
+                        help="use every n-th reference frame (dataset default if omitted)")
+    parser.add_argument("--query-step", type=int, default=None,
+                        help="use every n-th query frame (dataset default if omitted)")
+    parser.add_argument("--seed", type=int, default=0, help="synthetic only: scene seed")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+
+
+def scene_from_args(args: argparse.Namespace):
+    """Load the :class:`~jaxloc.data.types.Scene` selected by :func:`add_scene_args` flags."""
+    from jaxloc.data import load_scene
+
+    return load_scene(args.dataset, data_dir=args.data_dir, scene=args.scene,
+                      ref_step=args.ref_step, query_step=args.query_step,
+                      depth_dir=args.depth_dir, seed=args.seed)
 
 
 def main_guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
