@@ -92,12 +92,12 @@ def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     """
     q = rotation_to_quaternion(R)  # wxyz, w >= 0
     w, xyz = q[..., 0], q[..., 1:]
-    n = jnp.linalg.norm(xyz, axis=-1)
-    small = n < 1e-7
-    n_safe = jnp.where(small, 1.0, n)
-    angle = 2.0 * jnp.arctan2(n, w)
-    scale = jnp.where(small, 2.0 / jnp.where(small, w, 1.0) * (1.0 - n**2 / (3 * w**2 + 1e-30)),
-                      angle / n_safe)
+    n2 = jnp.sum(xyz * xyz, -1)
+    small = n2 < 1e-14  # |sin(theta / 2)| < 1e-7: Taylor branch, keeps gradients finite at 0
+    n = jnp.sqrt(jnp.where(small, 1.0, n2))
+    w_safe = jnp.where(small, w, 1.0)
+    scale = jnp.where(small, 2.0 / w_safe * (1.0 - n2 / (3.0 * w_safe**2)),
+                      2.0 * jnp.arctan2(n, w) / n)
     return xyz * scale[..., None]
 
 
