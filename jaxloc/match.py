@@ -1,0 +1,243 @@
+"""Score-filtered 2D-3D descriptor matching (paper Sec. 3.3, Eq. 7 and the filter P_s).
+
+For every query keypoint i the match is the map point of highest cosine similarity among the
+points whose learned score passes the threshold (Eq. 7, with P_s = {j | S_j >= S_t}):
+
+    M(i) = argmax_{j in P_s}  F_q^i . F_r^j / (|F_q^i| |F_r^j|)
+
+Descriptors are L2-normalised by the extractors, so cosine similarity is the dot product; this
+module normalises its inputs once more so that un-normalised rows are also handled exactly.
+
+The map is never multiplied against the queries in one piece: :func:`match_descriptors` runs
+a JAX loop over map chunks of ``chunk`` rows, keeping for each query a running best similarity,
+its index and the second-best similarity (for the ratio test), and, when ``mutual=True``, the
+best query of every map point (for the mutual-nearest test). Memory is O(M * chunk), not
+O(M * P).
+
+Static shapes, so that nothing recompiles per query or per map:
+
+* the (score-filtered) map is padded to ``n_chunks_padded * chunk`` rows, with
+  ``n_chunks_padded`` taken from a coarse bucket sequence (1, 2, 3, 4, 6, 8, 12, 16, ...); the
+  loop only runs over the chunks that hold real points (the trip count is a traced value), so
+  padding costs memory, not time;
+* the queries are padded to a multiple of :data:`QUERY_BUCKET` rows.
+
+Prepare the map once with :func:`prepare_map` (host-side score filter, normalisation, padding,
+one transfer to the device) and pass the :class:`MatchMap` to :func:`match_descriptors` for
+every query; passing a raw array works too but redoes that preparation on each call.
+
+Ratio test (Lowe), in descriptor distance as hloc does: with unit vectors the distance is
+``d = sqrt(2 - 2 s)``, and a match is kept when ``d_best <= ratio * d_second``.
+Mutual test: query i and map point j = M(i) are kept only when i is also the best query of j.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxloc.errors import JaxlocError
+
+DEFAULT_CHUNK = 8192
+"""Map rows per loop step. 1024 queries x 8192 x float32 is a 32 MB similarity block."""
+
+QUERY_BUCKET = 256
+"""Queries are padded to a multiple of this many rows (one compile per bucket)."""
+
+_NEG = -3.0  # below any cosine similarity: marks padded rows/columns
+
+
+def filter_by_score(scores: np.ndarray, threshold: float = 0.7) -> np.ndarray:
+    """Indices of the map points kept by the score filter, ``{j | S_j >= S_t}`` (Sec. 3.3).
+
+    Args:
+        scores: (P,) per-point scores S (NaN counts as failing the filter).
+        threshold: S_t; the paper uses 0.7.
+    Returns:
+        (P_s,) int64 indices into the map, ascending.
+    """
+    scores = np.asarray(scores)
+    if scores.ndim != 1:
+        raise JaxlocError(f"match.filter_by_score: scores must be 1-D, got shape {scores.shape}; "
+                          "pass one score per map point")
+    with np.errstate(invalid="ignore"):
+        return np.flatnonzero(scores >= threshold)
+
+
+def _chunk_bucket(n_chunks: int) -> int:
+    """Smallest value >= n_chunks in 1, 2, 3, 4, 6, 8, 12, 16, 24, ... (2^k and 1.5 * 2^k)."""
+    b = 1
+    while True:
+        for c in (b, b + b // 2):
+            if c >= n_chunks:
+                return max(c, 1)
+        b *= 2
+
+
+@struct.dataclass
+class MatchMap:
+    """A map prepared for matching: score-filtered, normalised, padded, on the device.
+
+    Attributes:
+        desc: (n_chunks_padded, chunk, D) float32 unit rows; rows past ``num_points`` are zero.
+        index: (n_chunks_padded * chunk,) int32, original map index of each row (-1 = padding).
+        num_points: number of real rows (a traced scalar so map size never recompiles).
+        chunk: rows per chunk (static).
+    """
+
+    desc: Float[Array, "c k d"]
+    index: Int[Array, "n"]
+    num_points: Int[Array, ""]
+    chunk: int = struct.field(pytree_node=False)
+
+    @property
+    def num_chunks_padded(self) -> int:
+        return int(self.desc.shape[0])
+
+
+def _normalise(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return (x / np.where(n > 0, n, 1.0)).astype(np.float32)
+
+
+def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
+                map_mask: np.ndarray | None = None) -> MatchMap:
+    """Score-filter (host-side select), normalise, pad and upload the map descriptors.
+
+    Args:
+        map_desc: (P, D) map descriptors (any float dtype; rows are L2-normalised here).
+        chunk: rows per loop step of :func:`match_descriptors`.
+        map_mask: optional (P,) bool, True = candidate (e.g. ``scores >= S_t``); points with
+            False are removed before matching, so they cost no compute.
+    """
+    map_desc = np.asarray(map_desc)
+    if map_desc.ndim != 2:
+        raise JaxlocError(f"match.prepare_map: map descriptors must be (P, D), got shape "
+                          f"{map_desc.shape}; stack one descriptor per map point")
+    if chunk < 1:
+        raise JaxlocError(f"match.prepare_map: chunk must be >= 1, got {chunk}; use e.g. 8192")
+    index = np.arange(map_desc.shape[0])
+    if map_mask is not None:
+        map_mask = np.asarray(map_mask, dtype=bool)
+        if map_mask.shape != (map_desc.shape[0],):
+            raise JaxlocError(f"match.prepare_map: map_mask shape {map_mask.shape} does not match "
+                              f"{map_desc.shape[0]} map points; pass one bool per point")
+        index = np.flatnonzero(map_mask)
+    p, d = len(index), map_desc.shape[1]
+    n_pad = _chunk_bucket(-(-p // chunk)) * chunk
+    desc = np.zeros((n_pad, d), np.float32)
+    desc[:p] = _normalise(map_desc[index] if map_mask is not None else map_desc)
+    desc[:p][~np.isfinite(desc[:p]).all(1)] = 0.0
+    index_pad = np.full(n_pad, -1, np.int32)
+    index_pad[:p] = index
+    return MatchMap(jnp.asarray(desc.reshape(-1, chunk, d)), jnp.asarray(index_pad),
+                    jnp.asarray(p, jnp.int32), chunk)
+
+
+@functools.partial(jax.jit, static_argnames=("mutual",))
+def _match_kernel(query: Float[Array, "m d"], query_valid: Bool[Array, "m"], mmap: MatchMap,
+                  mutual: bool):
+    """Running best / argmax / second-best over map chunks (see module docstring).
+
+    Returns (best_sim (m,), best_row (m,) int32 row of the padded map, second_sim (m,),
+    best_query_of_row (n_chunks_padded, chunk) int32 or None).
+    """
+    m = query.shape[0]
+    n_chunks_pad, chunk, _ = mmap.desc.shape
+    n_real_chunks = (mmap.num_points + chunk - 1) // chunk
+    col = jnp.arange(chunk, dtype=jnp.int32)
+
+    def body(c, carry):
+        best, arg, second, colbest = carry
+        block = jax.lax.dynamic_index_in_dim(mmap.desc, c, 0, keepdims=False)  # (chunk, d)
+        sim = query @ block.T  # (m, chunk)
+        row_valid = c * chunk + col < mmap.num_points
+        sim = jnp.where(row_valid[None, :], sim, _NEG)
+        cbest = jnp.max(sim, axis=1)
+        carg = jnp.argmax(sim, axis=1).astype(jnp.int32)
+        csecond = jnp.max(jnp.where(col[None, :] == carg[:, None], _NEG, sim), axis=1)
+        better = cbest > best  # strict: an earlier chunk wins ties, as np.argmax does
+        new_second = jnp.maximum(jnp.maximum(second, csecond), jnp.minimum(best, cbest))
+        new_best = jnp.where(better, cbest, best)
+        new_arg = jnp.where(better, c * chunk + carg, arg)
+        if mutual:
+            qbest = jnp.argmax(jnp.where(query_valid[:, None], sim, _NEG), axis=0)
+            colbest = jax.lax.dynamic_update_index_in_dim(colbest, qbest.astype(jnp.int32), c, 0)
+        return new_best, new_arg, new_second, colbest
+
+    init = (jnp.full((m,), _NEG, jnp.float32), jnp.zeros((m,), jnp.int32),
+            jnp.full((m,), _NEG, jnp.float32),
+            jnp.zeros((n_chunks_pad, chunk) if mutual else (1, 1), jnp.int32))
+    best, arg, second, colbest = jax.lax.fori_loop(0, n_real_chunks, body, init)
+    return best, arg, second, colbest
+
+
+def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *,
+                      chunk: int = DEFAULT_CHUNK, mutual: bool = False,
+                      ratio: float | None = None, map_mask: np.ndarray | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest map point by cosine similarity for each query descriptor (Eq. 7).
+
+    Args:
+        query_desc: (M, D) query descriptors.
+        map_desc: (P, D) map descriptors, or a :class:`MatchMap` from :func:`prepare_map`
+            (then ``chunk`` and ``map_mask`` are taken from it and must not be given).
+        chunk: map rows per loop step.
+        mutual: keep only mutual nearest neighbours.
+        ratio: Lowe ratio on descriptor distance (e.g. 0.8); None = no ratio test.
+        map_mask: (P,) bool candidates, e.g. ``scores >= S_t`` (removed host-side).
+    Returns:
+        idx: (M,) int32 index into the original (unfiltered) map; -1 where there is no
+            candidate at all.
+        similarity: (M,) float32 cosine similarity of that match.
+        valid: (M,) bool, False where a test rejected the match, the map had no candidate,
+            or the query descriptor was not finite / zero.
+    """
+    if isinstance(map_desc, MatchMap):
+        if map_mask is not None:
+            raise JaxlocError("match.match_descriptors: map_mask given with a prepared MatchMap; "
+                              "pass map_mask to prepare_map instead")
+        mmap = map_desc
+    else:
+        mmap = prepare_map(map_desc, chunk=chunk, map_mask=map_mask)
+    query_desc = np.asarray(query_desc)
+    d = mmap.desc.shape[2]
+    if query_desc.ndim != 2 or query_desc.shape[1] != d:
+        raise JaxlocError(f"match.match_descriptors: query descriptors have shape "
+                          f"{query_desc.shape} but the map has dimension {d}; use the same extractor")
+    m = query_desc.shape[0]
+    if m == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
+    q = _normalise(query_desc)
+    q_ok = np.isfinite(q).all(1) & (np.abs(q).sum(1) > 0)
+    q[~q_ok] = 0.0
+    m_pad = -(-m // QUERY_BUCKET) * QUERY_BUCKET
+    q_pad = np.zeros((m_pad, d), np.float32)
+    q_pad[:m] = q
+    qv_pad = np.zeros(m_pad, bool)
+    qv_pad[:m] = q_ok
+    best, row, second, colbest = jax.device_get(
+        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual))
+    best, row, second = best[:m], row[:m], second[:m]
+    has_candidate = int(mmap.num_points) > 0
+    index = np.asarray(mmap.index)
+    idx = np.where(has_candidate, index[row], -1).astype(np.int32)
+    valid = q_ok & has_candidate
+    if ratio is not None:
+        d1 = np.sqrt(np.maximum(2.0 - 2.0 * best.astype(np.float64), 0.0))
+        d2 = np.sqrt(np.maximum(2.0 - 2.0 * second.astype(np.float64), 0.0))
+        # a map with a single candidate has no second best (second = _NEG): the test passes
+        valid &= d1 <= ratio * d2
+    if mutual and has_candidate:
+        valid &= colbest.reshape(-1)[row] == np.arange(m)
+    return idx, best.astype(np.float32), valid
+
+
+__all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "MatchMap", "filter_by_score", "prepare_map",
+           "match_descriptors"]

@@ -1,0 +1,127 @@
+"""Chunked matching vs brute-force numpy (argmax, mutual and ratio tests, score filter)."""
+
+import numpy as np
+import pytest
+
+from jaxloc.errors import JaxlocError
+from jaxloc.match import _chunk_bucket, filter_by_score, match_descriptors, prepare_map
+
+_SIM_TOL = 1e-5  # float32 dot products of unit 32-d vectors, different summation orders
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _brute(q, m, mutual=False, ratio=None):
+    """Reference: full similarity matrix in float64."""
+    s = _unit(q.astype(np.float64)) @ _unit(m.astype(np.float64)).T
+    idx = s.argmax(1)
+    best = s.max(1)
+    valid = np.ones(len(q), bool)
+    if ratio is not None:
+        s2 = s.copy()
+        s2[np.arange(len(q)), idx] = -np.inf
+        second = s2.max(1)
+        valid &= np.sqrt(2 - 2 * best) <= ratio * np.sqrt(np.maximum(2 - 2 * second, 0))
+    if mutual:
+        valid &= s.argmax(0)[idx] == np.arange(len(q))
+    return idx, best, valid, s
+
+
+def _clear_margin(s, tol=_SIM_TOL):
+    """Queries whose best and second-best similarities differ by more than ``tol``."""
+    top2 = np.sort(s, axis=1)[:, -2:]
+    return top2[:, 1] - top2[:, 0] > tol
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(0)
+    m = rng.standard_normal((2345, 32)).astype(np.float32)
+    q = rng.standard_normal((300, 32)).astype(np.float32)
+    q[:150] = m[rng.choice(2345, 150, replace=False)] + 0.3 * q[:150]  # true-ish matches
+    return q, m
+
+
+@pytest.mark.parametrize("chunk", [7, 256, 1000, 2345, 5000])
+def test_argmax_matches_brute_force(data, chunk):
+    q, m = data
+    idx_ref, best_ref, _, s = _brute(q, m)
+    idx, sim, valid = match_descriptors(q, m, chunk=chunk)
+    ok = _clear_margin(s)
+    assert ok.mean() > 0.9
+    np.testing.assert_array_equal(idx[ok], idx_ref[ok])
+    np.testing.assert_allclose(sim, best_ref, atol=_SIM_TOL)
+    assert valid.all() and idx.dtype == np.int32 and sim.dtype == np.float32
+
+
+def test_exact_ties_pick_first_index():
+    m = np.eye(4, dtype=np.float32)[[0, 1, 1, 2, 1]]  # rows 1, 2, 4 identical
+    q = np.eye(4, dtype=np.float32)[[1, 2]]
+    for chunk in (1, 2, 3, 8):
+        idx, _, _ = match_descriptors(q, m, chunk=chunk)
+        np.testing.assert_array_equal(idx, [1, 3])
+
+
+@pytest.mark.parametrize("chunk", [64, 4096])
+def test_mutual_and_ratio_match_brute_force(data, chunk):
+    q, m = data
+    for mutual, ratio in [(True, None), (False, 0.9), (True, 0.8)]:
+        idx_ref, _, valid_ref, s = _brute(q, m, mutual, ratio)
+        idx, _, valid = match_descriptors(q, m, chunk=chunk, mutual=mutual, ratio=ratio)
+        ok = _clear_margin(s) & _clear_margin(s.T)[idx_ref]
+        if ratio is not None:  # away from the ratio boundary
+            top2 = np.sort(s, axis=1)[:, -2:]
+            r = np.sqrt(2 - 2 * top2[:, 1]) / np.sqrt(2 - 2 * top2[:, 0])
+            ok &= np.abs(r - ratio) > 1e-4
+        np.testing.assert_array_equal(valid[ok], valid_ref[ok])
+        assert 0 < valid_ref.sum() < len(q)
+
+
+def test_score_filter_and_mask(data):
+    q, m = data
+    rng = np.random.default_rng(1)
+    scores = rng.uniform(size=len(m)).astype(np.float32)
+    scores[3] = np.nan
+    keep = filter_by_score(scores, 0.7)
+    np.testing.assert_array_equal(keep, np.flatnonzero(np.nan_to_num(scores, nan=0) >= 0.7))
+    assert 3 not in keep
+    idx_ref, best_ref, _, s = _brute(q, m[keep])
+    idx, sim, _ = match_descriptors(q, m, chunk=100, map_mask=scores >= 0.7)
+    ok = _clear_margin(s)
+    np.testing.assert_array_equal(idx[ok], keep[idx_ref[ok]])  # indices into the full map
+    assert np.all(scores[idx] >= 0.7)
+    # a prepared map gives the same answer
+    mm = prepare_map(m, chunk=100, map_mask=scores >= 0.7)
+    idx2, sim2, _ = match_descriptors(q, mm)
+    np.testing.assert_array_equal(idx2, idx)
+    np.testing.assert_allclose(sim2, sim)
+
+
+def test_edge_cases():
+    rng = np.random.default_rng(2)
+    m = rng.standard_normal((10, 8)).astype(np.float32)
+    q = rng.standard_normal((5, 8)).astype(np.float32)
+    q[1] = np.nan
+    q[2] = 0.0
+    idx, sim, valid = match_descriptors(q, m, chunk=4)
+    assert valid.tolist() == [True, False, False, True, True]
+    # empty map after filtering: no candidate
+    idx, sim, valid = match_descriptors(q, m, map_mask=np.zeros(10, bool))
+    assert (idx == -1).all() and not valid.any()
+    # no queries
+    idx, sim, valid = match_descriptors(q[:0], m)
+    assert idx.shape == (0,)
+    # single candidate: ratio test has no second best and passes
+    idx, _, valid = match_descriptors(q[[0]], m[:1], ratio=0.8)
+    assert idx[0] == 0 and valid[0]
+    with pytest.raises(JaxlocError):
+        match_descriptors(q[:, :4], m)
+
+
+def test_chunk_buckets_are_coarse():
+    seq = [_chunk_bucket(n) for n in range(0, 50)]
+    assert seq[:9] == [1, 1, 2, 3, 4, 6, 6, 8, 8]
+    assert all(b >= n for n, b in enumerate(seq)) and all(b <= 1.5 * n for n, b in
+                                                            enumerate(seq) if n > 1)
