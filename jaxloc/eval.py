@@ -1,0 +1,313 @@
+"""``python -m jaxloc.eval``: localise every query of a scene and report how well it went.
+
+Pipeline per query (paper Sec. 3.3): keypoints + descriptors -> score-filtered 2D-3D matching
+against the map -> PnP-RANSAC (initial pose) -> rendering-based refinement (render once, warp,
+Levenberg-Marquardt). Outputs in ``--out DIR``:
+
+* ``results.json``: aggregate metrics, per-stage timings, and per-query records;
+* ``poses.txt``: hloc/ACE convention (``name qw qx qy qz tx ty tz``, world-to-camera);
+* ``summary.md`` (also printed), ``error_cdf.png``, ``strips.png``, ``viewer.html``;
+* ``queries/NNNNN.json``: one record per query, written as soon as it is done, so an
+  interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from jaxloc.cli import add_scene_args, main_guard, scene_from_args
+from jaxloc.errors import JaxlocError
+
+STAGES = ("features", "matching", "pnp", "render", "refine")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Settings of the localisation run (defaults follow the paper where it gives them)."""
+
+    score_threshold: float = 0.7
+    """S_t: only map points with learned score >= S_t are matched (paper: 0.7)."""
+    max_keypoints: int = 1024
+    """Query keypoints kept by the extractor."""
+    ransac_iterations: int = 20000
+    """PnP-RANSAC iterations (paper: 20k)."""
+    ransac_threshold_px: float = 12.0
+    """PnP-RANSAC inlier threshold in pixels (paper: 12)."""
+    refine: bool = True
+    """Run the rendering-based refinement after PnP."""
+    num_strips: int = 3
+    """Queries shown in strips.png (query | render at PnP | render at refined)."""
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("JAXLOC_CACHE", Path.home() / ".cache" / "jaxloc"))
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    tmp.replace(path)
+
+
+class Localiser:
+    """Holds the map, the extractor and the compiled stages; ``localise(frame)`` does one query."""
+
+    def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None):
+        import jax
+
+        from jaxloc import match, neural_map, pnp, refine
+
+        self.nmap, self.extractor, self.config = nmap, extractor, config
+        self._match, self._pnp, self._refine = match, pnp, refine
+        scores = np.asarray(nmap.scores)
+        keep = match.filter_by_score(scores, config.score_threshold)
+        if len(keep) < 4:
+            raise JaxlocError(f"only {len(keep)} map points have score >= {config.score_threshold}; "
+                              "lower --score-threshold")
+        self.keep = np.asarray(keep)
+        self.map_desc = np.asarray(nmap.descriptors)[self.keep].astype(np.float32)
+        self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
+        self.refine_config = refine_config or refine.RefineConfig()
+        self.render_fn = jax.tree_util.Partial(neural_map.render_pixels, nmap)
+        self.key = jax.random.PRNGKey(0)
+
+    def localise(self, frame) -> tuple[dict, np.ndarray | None, np.ndarray | None, dict]:
+        """-> (record, T_world_cam_pnp or None, T_world_cam_refined or None, stage seconds)."""
+        import jax
+
+        cfg, times = self.config, {}
+        t0 = time.perf_counter()
+        rgb = frame.rgb()
+        kps = self.extractor.detect(rgb, cfg.max_keypoints)
+        times["features"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        idx, _, valid = self._match.match_descriptors(kps.descriptors, self.map_desc)
+        idx, valid = np.asarray(idx), np.asarray(valid)
+        times["matching"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        res = self._pnp.solve_pnp(kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]],
+                                  frame.camera, iterations=cfg.ransac_iterations,
+                                  threshold_px=cfg.ransac_threshold_px)
+        times["pnp"] = time.perf_counter() - t0
+        record = {"name": frame.name, "num_keypoints": int(len(kps.uv)),
+                  "num_matches": int(valid.sum()), "inliers": int(res.num_inliers)}
+        if not res.status.startswith("ok"):
+            record["status"] = f"pnp {res.status}"
+            times.update(render=0.0, refine=0.0)
+            return record, None, None, times
+        T_pnp = np.asarray(res.T_world_cam, dtype=np.float64)
+        T_ref = T_pnp
+        record["status"] = "pnp only"
+        if cfg.refine:
+            t0 = time.perf_counter()
+            out = self._refine.refine_pose(self.render_fn, rgb, frame.camera, T_pnp,
+                                           self.refine_config, self.key)
+            T_ref = np.asarray(jax.block_until_ready(out.T_world_cam), dtype=np.float64)
+            dt = time.perf_counter() - t0
+            times.update(self._refine.stage_seconds(out, dt) if hasattr(self._refine, "stage_seconds")
+                         else {"render": 0.0, "refine": dt})
+            record["status"] = self._refine.status_name(out)
+            record["num_valid_pixels"] = int(out.num_valid)
+            record["cost_initial"] = float(out.cost_initial)
+            record["cost_final"] = float(out.cost_final)
+            cov = np.asarray(out.covariance, dtype=np.float64)
+            record["pose_std_t_m"] = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+            record["pose_std_r_deg"] = float(np.degrees(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))))
+        else:
+            times.update(render=0.0, refine=0.0)
+        return record, T_pnp, T_ref, times
+
+
+def _errors(T_gt, T_est):
+    from jaxloc.geometry import pose_error
+
+    if T_est is None:
+        return None, None
+    t, r = pose_error(np.asarray(T_gt, np.float64), np.asarray(T_est, np.float64))
+    return float(t), float(r)
+
+
+def obtain_map(args, scene, extractor):
+    """Load ``--map RUN``; else reuse (or train) the cached map for this scene."""
+    from jaxloc import neural_map, train
+
+    if args.map:
+        return neural_map.load_map(Path(args.map))
+    run = cache_root() / "maps" / f"{args.dataset}-{scene.name}-seed{args.seed}-{args.features}-{args.preset}"
+    if (run / "train.json").is_file():
+        print(f"reusing the cached map {run}")
+        return neural_map.load_map(run)
+    print(f"no --map given: training one into {run} (reused next time)")
+    return train.train_map(scene, train.preset_config(args.preset), run, extractor)
+
+
+def render_image(nmap, camera, T_world_cam, scale: float = 0.5, chunk: int = 16384) -> np.ndarray:
+    """Full image rendered at a reduced resolution (for the strips figure)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxloc import neural_map
+
+    cam = camera.scaled(max(int(camera.width * scale), 1), max(int(camera.height * scale), 1))
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    uv = np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
+    n = len(uv)
+    pad = (-n) % chunk
+    uv = np.concatenate([uv, np.zeros((pad, 2), np.float32)])
+    fn = jax.jit(neural_map.render_pixels)
+    T = jnp.asarray(T_world_cam, jnp.float32)
+    out = [np.asarray(fn(nmap, cam, T, jnp.asarray(uv[i:i + chunk]))[0]) for i in range(0, len(uv), chunk)]
+    return np.concatenate(out)[:n].reshape(cam.height, cam.width, 3)
+
+
+def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
+             max_queries: int | None = None, progress: bool = True) -> dict:
+    """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs."""
+    from tqdm import tqdm
+
+    from jaxloc import report, viewer
+
+    out_dir = Path(out_dir)
+    qdir = out_dir / "queries"
+    qdir.mkdir(parents=True, exist_ok=True)
+    queries = list(scene.queries)[:max_queries]
+    if not queries:
+        raise JaxlocError(f"{scene.root}: the scene has no query frames")
+    loc = Localiser(nmap, extractor, config, refine_config)
+    records, poses = {}, {}
+    for i, frame in enumerate(queries):
+        p = qdir / f"{i:05d}.json"
+        if p.is_file():
+            try:
+                rec = json.loads(p.read_text())
+                if rec.get("name") == frame.name:
+                    records[i] = rec
+            except json.JSONDecodeError:
+                pass  # a half-written record: recompute it
+    todo = [i for i in range(len(queries)) if i not in records]
+    if records:
+        print(f"resuming: {len(records)} of {len(queries)} queries already localised")
+    if todo:  # warm-up: compile every stage once, so timings exclude compilation
+        try:
+            loc.localise(queries[todo[0]])
+        except Exception:  # noqa: BLE001 - the timed pass records the failure
+            pass
+    bar = tqdm(todo, desc="localising", unit="query", disable=not progress)
+    for i in bar:
+        frame = queries[i]
+        t0 = time.perf_counter()
+        try:
+            rec, T_pnp, T_ref, times = loc.localise(frame)
+        except Exception as e:  # noqa: BLE001 - one bad query never ends the run
+            rec, T_pnp, T_ref = {"name": frame.name, "inliers": 0, "status": f"error: {e}"}, None, None
+            times = {k: 0.0 for k in STAGES}
+        rec["seconds"] = time.perf_counter() - t0
+        rec["stage_seconds"] = times
+        rec["pnp_t_err_m"], rec["pnp_r_err_deg"] = _errors(frame.T_world_cam, T_pnp)
+        rec["t_err_m"], rec["r_err_deg"] = _errors(frame.T_world_cam, T_ref)
+        rec["T_world_cam_pnp"] = None if T_pnp is None else np.asarray(T_pnp).tolist()
+        rec["T_world_cam"] = None if T_ref is None else np.asarray(T_ref).tolist()
+        _write_json(qdir / f"{i:05d}.json", rec)
+        records[i] = rec
+        if rec["t_err_m"] is not None:
+            bar.set_postfix(t_cm=f"{rec['t_err_m'] * 100:.2f}", r_deg=f"{rec['r_err_deg']:.2f}")
+    ordered = [records[i] for i in range(len(queries))]
+    results = report.summarise(ordered)
+    timed = [r for r in ordered if "stage_seconds" in r]
+    results["s_per_query"] = float(np.mean([r["seconds"] for r in timed])) if timed else None
+    results["s_per_query_stages"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in timed]))
+                                     for k in STAGES} if timed else {}
+    results["score_threshold"] = config.score_threshold
+    results["num_map_points"] = int(len(np.asarray(nmap.scores)))
+    results["num_matched_points"] = int(len(loc.keep))
+    results["queries"] = [{k: r.get(k) for k in ("name", "t_err_m", "r_err_deg", "pnp_t_err_m",
+                                                   "pnp_r_err_deg", "inliers", "status",
+                                                   "pose_std_t_m", "pose_std_r_deg")}
+                          for r in ordered]
+    results["scene"] = {"name": scene.name, "root": str(scene.root), **scene.metadata}
+    _write_json(out_dir / "results.json", results)
+    report.write_poses(out_dir / "poses.txt", [(r["name"], np.array(r["T_world_cam"]))
+                                               for r in ordered if r.get("T_world_cam")])
+    md = report.markdown_table(results, f"{scene.name}: {len(ordered)} queries")
+    (out_dir / "summary.md").write_text(md)
+    report.plot_error_cdf(ordered, out_dir / "error_cdf.png")
+    strips = []
+    for i, r in enumerate(ordered):
+        if len(strips) >= config.num_strips:
+            break
+        if r.get("T_world_cam") and r.get("T_world_cam_pnp"):
+            f = queries[i]
+            img = f.rgb()[::2, ::2]
+            strips.append((Path(f.name).stem, img, render_image(nmap, f.camera, r["T_world_cam_pnp"]),
+                           render_image(nmap, f.camera, r["T_world_cam"])))
+    report.plot_strips(strips, out_dir / "strips.png")
+    rgb_points = np.asarray(getattr(nmap, "rgb", np.full((len(np.asarray(nmap.xyz_world)), 3), 0.7)))
+    viewer.write_viewer(out_dir / "viewer.html", np.asarray(nmap.xyz_world), rgb_points,
+                        [{"T_world_cam_gt": f.T_world_cam,
+                          "T_world_cam_est": None if r.get("T_world_cam") is None else np.array(r["T_world_cam"]),
+                          "t_err_m": r.get("t_err_m")} for f, r in zip(queries, ordered)],
+                        title=f"{scene.name} ({len(ordered)} queries)")
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m jaxloc.eval",
+        description="Localise every query of a scene: features -> score-filtered matching -> "
+                    "PnP-RANSAC -> rendering-based LM refinement; writes results.json, poses.txt, "
+                    "summary.md, plots and an HTML 3D view to --out.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_scene_args(p)
+    p.add_argument("--map", default=None, help="trained map folder (from python -m jaxloc.train); "
+                   "without it a map is trained (or a cached one reused)")
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--features", default="sift", help="feature extractor (sift, r2d2)")
+    p.add_argument("--weights", default=None, help="R2D2 checkpoint (.pt or .npz) for --features r2d2")
+    p.add_argument("--preset", default="cpu", help="training preset when a map must be trained")
+    p.add_argument("--score-threshold", type=float, default=EvalConfig.score_threshold, help="S_t")
+    p.add_argument("--max-keypoints", type=int, default=EvalConfig.max_keypoints)
+    p.add_argument("--ransac-iterations", type=int, default=EvalConfig.ransac_iterations)
+    p.add_argument("--ransac-threshold", type=float, default=EvalConfig.ransac_threshold_px)
+    p.add_argument("--no-refine", action="store_true", help="stop after PnP (ablation)")
+    p.add_argument("--max-queries", type=int, default=None, help="only the first N queries")
+    return p
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    from jaxloc.features import get_extractor
+
+    scene = scene_from_args(args)
+    extractor = get_extractor(args.features, args.weights)
+    nmap = obtain_map(args, scene, extractor)
+    cfg = EvalConfig(score_threshold=args.score_threshold, max_keypoints=args.max_keypoints,
+                     ransac_iterations=args.ransac_iterations,
+                     ransac_threshold_px=args.ransac_threshold, refine=not args.no_refine)
+    results = evaluate(scene, nmap, extractor, Path(args.out), cfg, max_queries=args.max_queries)
+    print((Path(args.out) / "summary.md").read_text())
+    print(f"wrote {args.out}/results.json, poses.txt, error_cdf.png, strips.png, viewer.html")
+    return 0 if results["num_failed"] < results["num_queries"] else 1
+
+
+main = main_guard(_main)
+
+if __name__ == "__main__":
+    raise SystemExit(main())
