@@ -1,0 +1,303 @@
+"""K nearest neural points within a radius, by grid hashing, and occupancy-aware ray sampling.
+
+The point-based radiance field (paper Sec. 3.1, after PointNeRF) needs, at every ray sample
+``x``, the ``K`` nearest points ``p_i`` with ``|p_i - x| <= radius``. This module answers that
+query exactly, with fixed shapes, so that it jit-compiles and vmaps.
+
+Data structure (built once on the host with numpy, :func:`build_grid`):
+
+* Space is cut into cubic cells of side ``s`` (default ``s = radius``); cell coordinates are
+  ``c = floor((x - origin) / s)`` (int32).
+* For every cell ``c`` whose box lies within ``radius`` of at least one point, the grid stores
+  the *candidate list* of that cell: the sorted indices of all points within ``radius`` of the
+  box, padded with a sentinel to a static length ``L`` (the longest list, so nothing is ever
+  cut off). Any query ``x`` inside the box can only have neighbours in that list, hence the
+  lookup is exact for any input cloud (duplicates, dense clusters, ...), and a query costs
+  one row gather of ``L`` indices instead of 27 padded cells.
+* Cells are found through an open-addressing hash table (power-of-two size ``T >= 2 C``,
+  multiplicative xor hash of the three int32 cell coordinates). Every stored key sits at most
+  ``max_probe`` slots after its home slot (static, measured at build), so probing
+  ``max_probe + 1`` slots and comparing the full key is exact; it works for scenes hundreds
+  of metres wide because no dense array over the bounding box is ever allocated.
+* The sentinel is one extra point far away (``1e18`` m), so padded slots fail the radius test
+  without extra masking; cells that are not in the table map to an all-sentinel row.
+
+Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
+distances -> the ``K`` smallest by ``lax.top_k`` (ties: lower point index first, because the
+candidate lists are sorted by index and ``top_k`` is stable). Returned sorted by distance.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxloc.errors import JaxlocError
+
+_SENTINEL_XYZ = 1e18  # metres; position of the padding point (its squared distance stays finite)
+_EMPTY_KEY = np.iinfo(np.int32).min  # cell coordinate stored in empty hash slots
+_COORD_CLIP = 2.0**30  # query cell coordinates are clipped to +-2^30 (far from any stored cell)
+_MAX_CELLS_PER_AXIS = 2**28  # cloud extent / cell size must stay below this (int32 headroom)
+_HASH_PRIMES = (73856093, 19349663, 83492791)  # Teschner et al. 2003 spatial hash
+
+
+@struct.dataclass
+class HashGrid:
+    """Hashed grid over a point cloud (see the module docstring). Arrays are leaves.
+
+    Attributes:
+        xyz: (P + 1, 3) float32 points, the last row is the far-away sentinel.
+        origin: (3,) float32 world position of cell (0, 0, 0)'s minimum corner.
+        table_keys: (T, 3) int32 cell coordinates per hash slot (``INT32_MIN`` = empty).
+        table_rows: (T,) int32 row of ``candidates`` per slot (``C`` = the empty row).
+        candidates: (C + 1, L) int32 sorted point indices within ``radius`` of each cell's
+            box, padded with ``P`` (the sentinel); row ``C`` is all sentinel.
+        occupied: (C + 1,) bool, True where the cell itself contains at least one point.
+        radius: neighbour radius (m), static.
+        cell_size: cell side ``s`` (m), static.
+        k: number of neighbours returned, static.
+        max_probe: longest probe distance of any stored key, static.
+    """
+
+    xyz: Float[Array, "p1 3"]
+    origin: Float[Array, "3"]
+    table_keys: Int[Array, "t 3"]
+    table_rows: Int[Array, "t"]
+    candidates: Int[Array, "c1 l"]
+    occupied: Bool[Array, "c1"]
+    radius: float = struct.field(pytree_node=False)
+    cell_size: float = struct.field(pytree_node=False)
+    k: int = struct.field(pytree_node=False)
+    max_probe: int = struct.field(pytree_node=False)
+
+    @property
+    def num_points(self) -> int:
+        return self.xyz.shape[0] - 1
+
+    @property
+    def num_cells(self) -> int:
+        return self.candidates.shape[0] - 1
+
+
+def _hash_np(cells: np.ndarray, mask: int) -> np.ndarray:
+    """Slot of int32 cell coordinates (n, 3); uint32 wrap-around arithmetic, like :func:`_hash`."""
+    c = cells.astype(np.int32).view(np.uint32)
+    h = (c[:, 0] * np.uint32(_HASH_PRIMES[0])) ^ (c[:, 1] * np.uint32(_HASH_PRIMES[1])) \
+        ^ (c[:, 2] * np.uint32(_HASH_PRIMES[2]))
+    return (h & np.uint32(mask)).astype(np.int64)
+
+
+def _hash(cells: Int[Array, "n 3"], mask: int) -> Int[Array, "n"]:
+    c = jax.lax.bitcast_convert_type(cells, jnp.uint32)
+    h = (c[:, 0] * np.uint32(_HASH_PRIMES[0])) ^ (c[:, 1] * np.uint32(_HASH_PRIMES[1])) \
+        ^ (c[:, 2] * np.uint32(_HASH_PRIMES[2]))
+    return (h & np.uint32(mask)).astype(jnp.int32)
+
+
+def _insert(keys: np.ndarray, table_size: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Open addressing with linear probing, vectorised by rounds.
+
+    In round ``d`` every key not yet placed tries slot ``(home + d) mod T``; when several want
+    the same free slot the first wins. A key placed in round ``d`` is found by probing
+    ``home .. home + d``, so ``max_probe = max d`` makes the lookup exact.
+
+    Returns (table_keys (T, 3), table_rows (T,) with -1 = empty, max_probe).
+    """
+    mask = table_size - 1
+    home = _hash_np(keys, mask)
+    table_rows = np.full(table_size, -1, np.int64)
+    todo = np.arange(len(keys))
+    d = 0
+    while todo.size:
+        slot = (home[todo] + d) & mask
+        free = table_rows[slot] < 0
+        slot_f, todo_f = slot[free], todo[free]
+        _, first = np.unique(slot_f, return_index=True)
+        table_rows[slot_f[first]] = todo_f[first]
+        placed = np.zeros(len(todo), bool)
+        placed[np.flatnonzero(free)[first]] = True
+        todo = todo[~placed]
+        if todo.size:
+            d += 1
+    table_keys = np.full((table_size, 3), _EMPTY_KEY, np.int32)
+    used = table_rows >= 0
+    table_keys[used] = keys[table_rows[used]]
+    return table_keys, table_rows, d
+
+
+def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
+               cell_size: float | None = None) -> HashGrid:
+    """Build the hashed grid over ``xyz_world`` on the host (numpy), once per point cloud.
+
+    Args:
+        xyz_world: (P, 3) point positions (world frame, metres), P >= 1, finite.
+        radius: neighbour radius ``r`` > 0.
+        k: neighbours per query ``K`` >= 1.
+        cell_size: cell side ``s``; default ``radius``. Any ``s > 0`` gives exact answers;
+            smaller cells give shorter candidate lists (faster queries, finer ray-sampling
+            occupancy) and a bigger table.
+
+    Returns:
+        the :class:`HashGrid` (device arrays).
+    """
+    xyz = np.asarray(xyz_world, np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.shape[0] < 1:
+        raise JaxlocError(f"neighbours.py: points have shape {xyz.shape}, expected (P, 3) with "
+                          "P >= 1; pass an (N, 3) array of positions")
+    if not np.all(np.isfinite(xyz)):
+        raise JaxlocError("neighbours.py: point positions contain NaN/inf; drop those points "
+                          "before building the grid")
+    if not (radius > 0 and np.isfinite(radius)) or int(k) < 1:
+        raise JaxlocError(f"neighbours.py: radius={radius}, k={k}; need radius > 0 and k >= 1")
+    s = float(radius if cell_size is None else cell_size)
+    if not (s > 0 and np.isfinite(s)):
+        raise JaxlocError(f"neighbours.py: cell_size={cell_size}; need a positive cell size")
+    origin = xyz.min(0) - np.float32(radius)
+    extent = (xyz.max(0) - origin + radius) / s
+    if np.any(extent >= _MAX_CELLS_PER_AXIS):
+        raise JaxlocError(f"neighbours.py: the cloud spans {extent.max():.3g} cells of "
+                          f"{s:g} m; use a larger radius/cell_size or split the cloud")
+
+    # (point, cell) pairs with dist(point, cell box) <= r, cell box = [c s, (c + 1) s).
+    rel = (xyz.astype(np.float64) - origin) / s
+    # Margin against float32 rounding of the query's cell coordinate (the query computes
+    # (x - origin) / s in float32); extra candidates are harmless, missing ones are not.
+    margin = 1e-5 * (s + float(np.abs(xyz - origin).max()))
+    reach2 = (float(radius) + margin) ** 2
+    lo = np.floor(rel - (radius + margin) / s).astype(np.int64)
+    hi = np.floor(rel + (radius + margin) / s).astype(np.int64)
+    span = int((hi - lo).max()) + 1
+    offs = np.stack(np.meshgrid(*[np.arange(span)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pt_list, cell_list = [], []
+    for chunk in np.array_split(np.arange(len(xyz)), max(1, len(xyz) * len(offs) // 4_000_000)):
+        cells = lo[chunk, None, :] + offs[None]                      # (n, span^3, 3)
+        box_lo = cells * s
+        gap = np.maximum(np.maximum(box_lo - rel[chunk, None] * s,
+                                    rel[chunk, None] * s - (box_lo + s)), 0.0)
+        ok = (np.sum(gap * gap, -1) <= reach2) & np.all(cells <= hi[chunk, None], -1)
+        ii, jj = np.nonzero(ok)
+        pt_list.append(chunk[ii])
+        cell_list.append(cells[ii, jj])
+    pts = np.concatenate(pt_list)
+    cells = np.concatenate(cell_list)
+    # The own cell of every point always passes (gap 0); make sure float rounding agrees.
+    own = np.floor(rel).astype(np.int64)
+
+    dims = cells.max(0) + 2
+    def pack(c):
+        return (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    key = pack(cells)
+    order = np.lexsort((pts, key))
+    key, pts, cells = key[order], pts[order], cells[order]
+    ukey, start, count = np.unique(key, return_index=True, return_counts=True)
+    n_cells = len(ukey)
+    length = max(int(count.max()), int(k))
+    cand = np.full((n_cells + 1, length), len(xyz), np.int32)
+    row_of_pair = np.repeat(np.arange(n_cells), count)
+    col_of_pair = np.arange(len(key)) - np.repeat(start, count)
+    cand[row_of_pair, col_of_pair] = pts
+    occupied = np.zeros(n_cells + 1, bool)
+    occupied[np.searchsorted(ukey, pack(own))] = True
+    ucells = cells[start].astype(np.int32)
+
+    table_size = 1 << int(np.ceil(np.log2(max(2 * n_cells, 2))))
+    table_keys, table_rows, max_probe = _insert(ucells, table_size)
+    table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
+    xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
+    return HashGrid(xyz=jnp.asarray(xyz_pad), origin=jnp.asarray(origin, jnp.float32),
+                    table_keys=jnp.asarray(table_keys), table_rows=jnp.asarray(table_rows),
+                    candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
+                    radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe))
+
+
+def _cell_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
+    """Row of ``grid.candidates`` for the cell containing each position (``C`` if none)."""
+    rel = (x - grid.origin) * np.float32(1.0 / grid.cell_size)
+    finite = jnp.all(jnp.isfinite(rel), -1)
+    rel = jnp.where(finite[:, None], rel, np.float32(-_COORD_CLIP))
+    cell = jnp.floor(jnp.clip(rel, -_COORD_CLIP, _COORD_CLIP)).astype(jnp.int32)
+    mask = grid.table_rows.shape[0] - 1
+    home = _hash(cell, mask)
+    slots = (home[:, None] + jnp.arange(grid.max_probe + 1, dtype=jnp.int32)) & mask  # (n, D+1)
+    hit = jnp.all(grid.table_keys[slots] == cell[:, None, :], -1) & finite[:, None]
+    rows = jnp.where(hit, grid.table_rows[slots], grid.num_cells)
+    return jnp.min(rows, -1)  # at most one slot matches; C otherwise
+
+
+@jax.jit
+def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"]
+                     ) -> tuple[Int[Array, "... k"], Float[Array, "... k"], Bool[Array, "... k"]]:
+    """The ``K = grid.k`` nearest points within ``grid.radius`` of each query, exactly.
+
+    Args:
+        grid: from :func:`build_grid`.
+        xyz: (..., 3) query positions (world frame). NaN/inf queries get no neighbours.
+
+    Returns:
+        idx: (..., K) int32 point indices sorted by increasing distance (ties: lower index
+            first); 0 in invalid slots.
+        dist: (..., K) float32 Euclidean distances ``|p_idx - x|``; ``radius`` in invalid slots.
+        valid: (..., K) bool, True where a neighbour with ``dist <= radius`` was found.
+    """
+    batch = xyz.shape[:-1]
+    x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
+    cand = grid.candidates[_cell_rows(grid, x)]                      # (n, L)
+    diff = grid.xyz[cand] - x[:, None, :]                             # (n, L, 3)
+    d2 = jnp.sum(diff * diff, -1)
+    neg, col = jax.lax.top_k(-d2, grid.k)                              # stable: ties by column
+    d2k = -neg
+    valid = d2k <= np.float32(grid.radius) ** 2
+    idx = jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0)
+    safe = jnp.where(valid & (d2k > 0), d2k, 1.0)
+    dist = jnp.where(valid, jnp.where(d2k > 0, jnp.sqrt(safe), 0.0), np.float32(grid.radius))
+    shape = batch + (grid.k,)
+    return idx.reshape(shape), dist.reshape(shape), valid.reshape(shape)
+
+
+@partial(jax.jit, static_argnames=("n_samples", "n_candidates"))
+def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
+                near: float, far: float, n_samples: int, n_candidates: int,
+                key: jax.Array | None = None
+                ) -> tuple[Float[Array, "r s"], Bool[Array, "r s"]]:
+    """Ray samples placed only inside occupied grid cells (PNeRFLoc / PointNeRF policy).
+
+    Policy: ``n_candidates`` candidate distances ``t_j = near + (j + u_j) (far - near) /
+    n_candidates``, ``j = 0 .. n_candidates - 1``, with ``u_j = 1/2`` (deterministic) or
+    ``u_j ~ U[0, 1)`` per ray and candidate when ``key`` is given (stratified jitter). A
+    candidate is kept when its position ``o + t_j d`` falls in a grid cell that contains at
+    least one point (cells of side ``grid.cell_size``); the first ``n_samples`` kept
+    candidates in order along the ray are returned, so ``t`` increases along each row.
+
+    Args:
+        grid: from :func:`build_grid`.
+        origins: (R, 3) ray origins (world). dirs: (R, 3) unit directions (world).
+        near, far: distance range along the ray (``t`` is the distance for unit ``dirs``).
+        n_samples: ``S`` samples per ray returned (static).
+        n_candidates: candidate positions per ray (static), e.g. 128-400.
+        key: optional PRNG key for the stratified jitter.
+
+    Returns:
+        t: (R, S) float32 sample distances; ``far`` in invalid slots.
+        valid: (R, S) bool; valid samples come first in each row.
+    """
+    n_rays = origins.shape[0]
+    step = (far - near) / n_candidates
+    if key is None:
+        u = jnp.full((n_rays, n_candidates), 0.5, jnp.float32)
+    else:
+        u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
+    t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
+    x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
+    occ = grid.occupied[_cell_rows(grid, x.reshape(-1, 3))].reshape(n_rays, n_candidates)
+    rank = jnp.cumsum(occ, -1) - 1
+    slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
+    t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)
+    t = t.at[jnp.arange(n_rays)[:, None], slot].set(t_cand)[:, :n_samples]
+    count = jnp.minimum(jnp.sum(occ, -1), n_samples)
+    valid = jnp.arange(n_samples)[None, :] < count[:, None]
+    return t, valid
