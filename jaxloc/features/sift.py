@@ -1,0 +1,194 @@
+"""OpenCV SIFT with RootSIFT normalisation: the default extractor (it needs no weights).
+
+* ``detect``: difference-of-Gaussian keypoints (OpenCV ``SIFT.detect``), the strongest
+  ``max_keypoints`` by response; their descriptors are ``describe`` at the keypoint pixels, so query
+  descriptors (detect) and map descriptors (describe) are computed the same way.
+* ``describe(rgb, uv)``: a SIFT descriptor at each given pixel with a fixed support
+  (``cv2.KeyPoint`` size :attr:`SiftConfig.size` = 12 px, i.e. a 4x4-cell window of about 72 px),
+  rotated to the dominant gradient orientation at that pixel (OpenCV's 36-bin orientation
+  histogram at sigma = size / 2, computed here because OpenCV only orients its own detections),
+  then RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root; the rows then have unit
+  L2 norm.
+
+Why oriented, size 12 (measured: mutual-NN matches within 2 px / mutual matches, between an
+astronaut texture and its homography warp (scale 1.1, mild perspective, the given roll) at
+600x340, ~450 keypoints each; the views of ``tests/test_features_sift.py``, whose
+``test_oriented_beats_upright_under_roll`` re-checks the 30 deg row):
+
+=========  ================  ================  =================
+roll       upright, size 8   upright, size 12  oriented, size 12
+=========  ================  ================  =================
+0 deg      286 / 317         285 / 315         259 / 292
+10 deg     259 / 301         224 / 287         271 / 297
+30 deg      32 / 143          23 / 117         222 / 248
+90 deg       0 / 116           0 / 74          137 / 182
+=========  ================  ================  =================
+
+Upright loses almost everything past ~15 deg of camera roll for ~10 % more matches at zero roll;
+the oriented descriptor is defined at any pixel (OpenCV's own detect-time descriptors give
+302/326 at 0 deg and 271/308 at 30 deg on similar views). Time at 600x340: ~30 ms detection +
+~25 ms description of ~760 keypoints on the shared 2-core machine. Set
+``SiftConfig(upright=True)`` for strictly upright cameras.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxloc.features.base import Keypoints, check_rgb, check_uv
+
+
+@dataclasses.dataclass(frozen=True)
+class SiftConfig:
+    """SIFT settings."""
+
+    size: float = 12.0
+    """cv2.KeyPoint size (diameter, pixels) used by ``describe``; the descriptor window is ~6x this."""
+    upright: bool = False
+    """True: angle 0 for every descriptor; False: dominant gradient orientation at each pixel."""
+    contrast_threshold: float = 0.04
+    """OpenCV SIFT contrastThreshold for ``detect``."""
+    edge_threshold: float = 10.0
+    """OpenCV SIFT edgeThreshold for ``detect``."""
+    n_octave_layers: int = 3
+    """OpenCV SIFT nOctaveLayers for ``detect``."""
+
+
+def to_gray_uint8(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float RGB in [0, 1] -> (H, W) uint8 luminance (OpenCV RGB2GRAY weights)."""
+    import cv2
+
+    u8 = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(np.ascontiguousarray(u8), cv2.COLOR_RGB2GRAY)
+
+
+def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float) -> np.ndarray:
+    """Dominant gradient orientation at each pixel, as OpenCV's SIFT computes it for a keypoint.
+
+    A 36-bin histogram of gradient orientations in a (2r+1)^2 window, r = round(4.5 sigma), on the
+    image blurred by ``sigma``, weighted by magnitude * exp(-|d|^2 / (2 (1.5 sigma)^2)), smoothed
+    with [1 4 6 4 1] / 16, peak refined by a parabola.
+
+    Args:
+        gray: (H, W) image (any numeric dtype).
+        uv_pixels: (M, 2) pixels (u = column, v = row).
+        sigma: the scale (pixels); OpenCV uses KeyPoint.size / 2.
+    Returns:
+        (M,) float32 angles in degrees in [0, 360), in cv2.KeyPoint.angle convention.
+    """
+    import cv2
+
+    img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma)
+    h, w = img.shape
+    dx = np.zeros_like(img)
+    dy = np.zeros_like(img)
+    dx[:, 1:-1] = img[:, 2:] - img[:, :-2]
+    dy[1:-1, :] = img[:-2, :] - img[2:, :]  # up is positive, as in OpenCV's calcOrientationHist
+    n_bins = 36
+    # interior mask folded into the magnitude: OpenCV skips the one-pixel border
+    mag = np.hypot(dx, dy)
+    mag[0, :] = mag[-1, :] = mag[:, 0] = mag[:, -1] = 0.0
+    bins = (np.rint(np.arctan2(dy, dx) * (n_bins / (2 * np.pi))).astype(np.int32) % n_bins)
+
+    r = int(round(4.5 * sigma))
+    off = np.arange(-r, r + 1)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
+    m = uv_pixels.shape[0]
+    xs = np.rint(uv_pixels[:, 0]).astype(np.int32)[:, None] + ox.ravel().astype(np.int32)[None]
+    ys = np.rint(uv_pixels[:, 1]).astype(np.int32)[:, None] + oy.ravel().astype(np.int32)[None]
+    outside = (xs < 0) | (xs >= w) | (ys < 0) | (ys >= h)
+    lin = np.clip(ys, 0, h - 1) * w + np.clip(xs, 0, w - 1)
+    vals = np.take(mag.ravel(), lin) * weight[None]
+    vals[outside] = 0.0
+    flat = np.take(bins.ravel(), lin) + (np.arange(m, dtype=np.int32) * n_bins)[:, None]
+    hist = np.bincount(flat.ravel(), weights=vals.ravel(), minlength=m * n_bins).reshape(m, n_bins)
+    hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
+            + (np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) * (4.0 / 16.0) + hist * (6.0 / 16.0))
+    k = hist.argmax(1)
+    rows = np.arange(m)
+    left, centre, right = hist[rows, (k - 1) % n_bins], hist[rows, k], hist[rows, (k + 1) % n_bins]
+    den = left - 2.0 * centre + right
+    ok = np.abs(den) > 1e-12
+    offset = np.where(ok, 0.5 * (left - right) / np.where(ok, den, 1.0), 0.0)
+    peak = np.mod(k + offset, n_bins)
+    return np.mod(360.0 - peak * (360.0 / n_bins), 360.0).astype(np.float32)
+
+
+def root_sift(desc: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """RootSIFT: L1-normalise, element-wise sqrt, then L2-normalise (already ~unit)."""
+    d = np.maximum(desc.astype(np.float32), 0.0)
+    d = np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), eps))
+    return (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), eps)).astype(np.float32)
+
+
+class SiftExtractor:
+    """SIFT keypoints + fixed-size oriented RootSIFT descriptors (see the module docstring)."""
+
+    name = "sift"
+    dim = 128
+
+    def __init__(self, config: SiftConfig = SiftConfig()):
+        import cv2
+
+        self.config = config
+        self._sift = cv2.SIFT_create(0, config.n_octave_layers, config.contrast_threshold,
+                                     config.edge_threshold)
+
+    def detect(self, rgb: np.ndarray, max_keypoints: int) -> Keypoints:
+        """(H, W, 3) RGB in [0, 1] -> the ``max_keypoints`` strongest DoG keypoints (by response).
+
+        Keypoints OpenCV duplicates for secondary orientations are merged (one per position).
+        """
+        rgb = check_rgb(rgb, "sift.detect")
+        gray = to_gray_uint8(rgb)
+        kps = self._sift.detect(gray, None)
+        if not kps or max_keypoints <= 0:
+            return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, self.dim), np.float32),
+                             np.zeros((0,), np.float32))
+        uv = np.array([k.pt for k in kps], np.float32)
+        resp = np.array([k.response for k in kps], np.float32)
+        order = np.argsort(-resp, kind="stable")
+        uv, resp = uv[order], resp[order]
+        _, first = np.unique(np.round(uv * 16).astype(np.int64), axis=0, return_index=True)
+        keep = np.sort(first)[:max_keypoints]
+        uv, resp = uv[keep], resp[keep]
+        return Keypoints(uv, self._describe_gray(gray, uv), resp)
+
+    def describe(self, rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """(H, W, 3) RGB, (M, 2) pixels -> (M, 128) RootSIFT at those pixels.
+
+        Pixels outside the image are clamped to its border before description.
+        """
+        rgb = check_rgb(rgb, "sift.describe")
+        uv = check_uv(uv, "sift.describe")
+        return self._describe_gray(to_gray_uint8(rgb), uv)
+
+    def _describe_gray(self, gray: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if uv.shape[0] == 0:
+            return np.zeros((0, self.dim), np.float32)
+        h, w = gray.shape
+        uv = np.stack([np.clip(uv[:, 0], 0, w - 1), np.clip(uv[:, 1], 0, h - 1)], 1)
+        size = float(self.config.size)
+        # Describe on OpenCV's pyramid octave o (image / 2^o) where the scale sigma = size / 2 is
+        # still >= 2 pixels: the same descriptor as at octave 0, 4^o times fewer samples.
+        octave = max(0, int(np.floor(np.log2(size / 4.0))))
+        if self.config.upright:
+            angles = np.zeros(uv.shape[0], np.float32)
+        else:
+            small = gray
+            for _ in range(octave):
+                small = cv2.pyrDown(small)  # output pixel i is centred on input pixel 2 i
+            sigma = size / 2.0 / 2 ** octave
+            angles = dominant_orientations(small, uv / 2 ** octave, sigma)
+        kps = [cv2.KeyPoint(float(u), float(v), size, float(a), 0.0, octave)
+               for (u, v), a in zip(uv.tolist(), angles.tolist())]
+        out_kps, desc = self._sift.compute(gray, kps)
+        if desc is None or len(out_kps) != len(kps):
+            raise RuntimeError(f"OpenCV SIFT returned {0 if desc is None else len(out_kps)} "
+                               f"descriptors for {len(kps)} keypoints")
+        return root_sift(desc)

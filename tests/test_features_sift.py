@@ -1,0 +1,159 @@
+"""SIFT extractor: keypoints and descriptors agree with a known homography between two views."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxloc.errors import JaxlocError
+from jaxloc.features import EXTRACTORS, Extractor, Keypoints, get_extractor
+from jaxloc.features.sift import SiftConfig, SiftExtractor, dominant_orientations, root_sift
+
+H, W = 340, 600
+MATCH_TOL_PX = 2.0
+
+
+def _views(rot_deg: float):
+    """Two views of a textured plane (skimage astronaut): view B = H_b_a(view A)."""
+    import skimage.data
+
+    src = cv2.resize(skimage.data.astronaut(), (W + 200, W + 200), interpolation=cv2.INTER_AREA)
+    T_src_a = np.array([[1.0, 0, 100], [0, 1, 100], [0, 0, 1]])  # view A = crop of src
+    th = np.deg2rad(rot_deg)
+    R = 1.1 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    c = np.array([W / 2, H / 2])
+    H_b_a = np.eye(3)
+    H_b_a[:2, :2] = R
+    H_b_a[:2, 2] = c - R @ c + [15.0, -8.0]
+    H_b_a[2, :2] = [2e-4, -1e-4]
+    a = cv2.warpPerspective(src, np.linalg.inv(T_src_a), (W, H), flags=cv2.INTER_LINEAR)
+    b = cv2.warpPerspective(src, H_b_a @ np.linalg.inv(T_src_a), (W, H), flags=cv2.INTER_LINEAR)
+    return a.astype(np.float32) / 255, b.astype(np.float32) / 255, H_b_a
+
+
+def _mutual_matches(da, db):
+    s = da @ db.T
+    ab, ba = s.argmax(1), s.argmax(0)
+    ia = np.flatnonzero(ba[ab] == np.arange(len(ab)))
+    return ia, ab[ia]
+
+
+def _reproj_err(uv_a, uv_b, H_b_a):
+    p = np.c_[uv_a, np.ones(len(uv_a))] @ H_b_a.T
+    return np.linalg.norm(p[:, :2] / p[:, 2:] - uv_b, axis=1)
+
+
+def _correct_matches(ext, a, b, H_b_a, n=1000, use_describe=False):
+    ka, kb = ext.detect(a, n), ext.detect(b, n)
+    da, db = ka.descriptors, kb.descriptors
+    if use_describe:
+        da, db = ext.describe(a, ka.uv), ext.describe(b, kb.uv)
+    ia, ib = _mutual_matches(da, db)
+    err = _reproj_err(ka.uv[ia], kb.uv[ib], H_b_a)
+    return len(ia), int((err < MATCH_TOL_PX).sum())
+
+
+def test_registry_and_protocol():
+    ext = get_extractor("sift")
+    assert isinstance(ext, Extractor) and ext.name == "sift" and ext.dim == 128
+    assert set(EXTRACTORS) == {"sift", "r2d2"}
+    with pytest.raises(JaxlocError, match="unknown feature extractor"):
+        get_extractor("orb")
+    with pytest.raises(JaxlocError, match="--weights PATH"):
+        get_extractor("r2d2", weights=None)
+
+
+def test_detect_shapes_order_and_rootsift_norm():
+    a, _, _ = _views(0)
+    kp = get_extractor("sift").detect(a, 300)
+    assert isinstance(kp, Keypoints) and len(kp) == 300
+    assert kp.uv.dtype == np.float32 and kp.descriptors.shape == (300, 128)
+    assert np.all(np.diff(kp.scores) <= 0), "scores sorted strongest first"
+    np.testing.assert_allclose(np.linalg.norm(kp.descriptors, axis=1), 1.0, atol=1e-5)
+    assert np.all(kp.descriptors >= 0)
+    # RootSIFT: squares of the descriptor are the L1-normalised SIFT histogram
+    np.testing.assert_allclose((kp.descriptors ** 2).sum(1), 1.0, atol=1e-5)
+    assert len(np.unique(np.round(kp.uv * 16), axis=0)) == len(kp), "no duplicate positions"
+    assert np.all((kp.uv >= 0) & (kp.uv <= [W - 1, H - 1]))
+
+
+def test_root_sift_closed_form():
+    d = np.array([[1.0, 3.0, 0.0, 4.0]], np.float32)
+    np.testing.assert_allclose(root_sift(d), np.sqrt(d / 8.0), rtol=1e-6)
+
+
+def test_keypoints_reproject_under_homography():
+    a, b, H_b_a = _views(10)
+    ext = get_extractor("sift")
+    n_mutual, n_ok = _correct_matches(ext, a, b, H_b_a)
+    assert n_mutual >= 200 and n_ok / n_mutual >= 0.8, (n_mutual, n_ok)
+
+
+def test_describe_at_detected_pixels_matches_detect():
+    a, b, H_b_a = _views(10)
+    ext = get_extractor("sift")
+    ka = ext.detect(a, 300)
+    np.testing.assert_allclose(ext.describe(a, ka.uv), ka.descriptors, atol=1e-6)
+    n_mutual, n_ok = _correct_matches(ext, a, b, H_b_a, use_describe=True)
+    assert n_mutual >= 200 and n_ok / n_mutual >= 0.8, (n_mutual, n_ok)
+
+
+def test_describe_at_projected_pixels_matches():
+    """Map-point use: describe B at H(uv_a) (no detection in B) -> each descriptor's NN is itself."""
+    a, b, H_b_a = _views(20)
+    ext = get_extractor("sift")
+    ka = ext.detect(a, 400)
+    p = np.c_[ka.uv, np.ones(len(ka))] @ H_b_a.T
+    uv_b = (p[:, :2] / p[:, 2:]).astype(np.float32)
+    inside = np.all((uv_b > 40) & (uv_b < [W - 40, H - 40]), axis=1)
+    db = ext.describe(b, uv_b[inside])
+    nn = (ka.descriptors[inside] @ db.T).argmax(1)
+    assert (nn == np.arange(inside.sum())).mean() >= 0.8
+
+
+def test_oriented_beats_upright_under_roll():
+    a, b, H_b_a = _views(30)
+    _, ok_oriented = _correct_matches(SiftExtractor(SiftConfig()), a, b, H_b_a)
+    _, ok_upright = _correct_matches(SiftExtractor(SiftConfig(upright=True)), a, b, H_b_a)
+    assert ok_oriented >= 150 and ok_oriented > 2 * ok_upright, (ok_oriented, ok_upright)
+
+
+def test_orientation_agrees_with_opencv():
+    """Our orientation at OpenCV's own keypoints (their scale) matches OpenCV's angle."""
+    a, _, _ = _views(0)
+    gray = cv2.cvtColor((a * 255).round().astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    kps = [k for k in cv2.SIFT_create().detect(gray, None) if (k.octave & 255) == 0][:100]
+    ours = np.array([dominant_orientations(cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0),
+                                           np.array([k.pt], np.float32), k.size / 2)[0]
+                     for k in kps])
+    diff = np.abs((ours - np.array([k.angle for k in kps]) + 180) % 360 - 180)
+    assert np.median(diff) < 3.0 and (diff < 10).mean() > 0.8
+
+
+def test_bad_inputs_are_one_line_errors():
+    ext = get_extractor("sift")
+    with pytest.raises(JaxlocError, match="expected \\(H, W, 3\\)"):
+        ext.detect(np.zeros((10, 10), np.float32), 10)
+    with pytest.raises(JaxlocError, match="uint8"):
+        ext.detect(np.zeros((20, 20, 3), np.uint8), 10)
+    with pytest.raises(JaxlocError, match="\\(M, 2\\)"):
+        ext.describe(np.zeros((20, 20, 3), np.float32), np.zeros((4, 3)))
+    blank = ext.detect(np.zeros((40, 40, 3), np.float32), 10)
+    assert len(blank) == 0 and blank.descriptors.shape == (0, 128)
+    assert ext.describe(np.zeros((40, 40, 3), np.float32), np.zeros((0, 2))).shape == (0, 128)
+
+
+def test_speed_600x340():
+    a, _, _ = _views(0)
+    ext = get_extractor("sift")
+    ext.detect(a, 1000)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        ext.detect(a, 1000)
+        times.append(time.perf_counter() - t0)
+    # target is well under 0.1 s; the bound is loose because the test machine is shared
+    assert min(times) < 0.3, times
