@@ -1,0 +1,66 @@
+"""The ``synthetic`` dataset: a generated Replica-layout scene, cached once per seed.
+
+``load_synthetic()`` reads ``(<$JAXLOC_CACHE> or ~/.cache/jaxloc)/synthetic-seed{seed}``; when it
+is absent it is generated with :func:`jaxloc.data.synthetic.generate` into a temporary folder
+beside it and renamed into place, so a killed generation never leaves a half-written cache (a
+stale ``.synthetic-seed*-tmp*`` folder may remain; it is never read and can be deleted). With
+``data_dir`` given, that folder is read with the Replica reader instead (e.g. the output of
+``python -m jaxloc.data.synthetic OUT``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+from jaxloc.data.replica import load_replica
+from jaxloc.data.types import Scene
+from jaxloc.errors import JaxlocError
+
+
+def cache_root() -> Path:
+    """``$JAXLOC_CACHE`` when set, else ``~/.cache/jaxloc``."""
+    env = os.environ.get("JAXLOC_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "jaxloc"
+
+
+def synthetic_scene_dir(seed: int = 0) -> Path:
+    """The cached synthetic scene of ``seed``, generated (atomically) on first use."""
+    final = cache_root() / f"synthetic-seed{int(seed)}"
+    if final.is_dir():
+        return final
+    from jaxloc.data import synthetic  # lazy: generation pulls in heavier dependencies
+
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".synthetic-seed{int(seed)}-tmp", dir=final.parent))
+    try:
+        out = Path(synthetic.generate(tmp / "scene", seed=int(seed)))
+        try:
+            os.rename(out, final)
+        except OSError:
+            if not final.is_dir():  # not a concurrent generation that won the race
+                raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def load_synthetic(data_dir=None, scene: Optional[str] = None, seed: int = 0,
+                   ref_step: Optional[int] = None, query_step: Optional[int] = None) -> Scene:
+    """The synthetic scene (Replica NICE-SLAM layout), from ``data_dir`` or the seed's cache."""
+    cached = data_dir is None
+    if cached:
+        if scene is not None:
+            raise JaxlocError(f"--scene {scene!r} needs --data-dir for dataset 'synthetic' (the "
+                              "cached scene is selected by --seed)")
+        data_dir = synthetic_scene_dir(seed)
+    s = load_replica(data_dir, scene=scene, ref_step=ref_step, query_step=query_step,
+                     dataset="synthetic")
+    s.metadata["seed"] = int(seed) if cached else None
+    s.metadata["cached"] = cached
+    return s
