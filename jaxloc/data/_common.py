@@ -149,3 +149,14 @@ def require_file(path: Path, what: str) -> Path:
     if not Path(path).is_file():
         raise JaxlocError(f"{path}: {what} not found")
     return Path(path)
+
+
+def read_depth_png_sized(path: Path, scale: float, height: int, width: int) -> np.ndarray:
+    """:func:`read_depth_png` that also checks the size, naming the depth file when it is off."""
+    from jaxloc.data.types import read_depth_png
+
+    d = read_depth_png(path, scale)
+    if d.shape != (height, width):
+        raise JaxlocError(f"{path}: depth map is {d.shape[1]}x{d.shape[0]}, expected "
+                          f"{width}x{height} (the colour image's size)")
+    return d

@@ -36,8 +36,9 @@ from typing import Optional
 
 import numpy as np
 
-from jaxloc.data._common import check_step, image_size, resolve_scene_dir, validate_pose
-from jaxloc.data.types import Frame, Scene, read_depth_png, read_image_rgb
+from jaxloc.data._common import (check_step, image_size, read_depth_png_sized, resolve_scene_dir,
+                                 validate_pose)
+from jaxloc.data.types import Frame, Scene, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
 
@@ -123,28 +124,29 @@ def read_nvm_focals(path: Path) -> dict[str, float]:
     return focals
 
 
-def _depth_loader(depth_dir: Optional[Path], rel: str, required: bool):
+def _depth_loader(depth_dir: Optional[Path], rel: str, required: bool, width: int, height: int):
     if depth_dir is None:
         return None
     npy = (depth_dir / rel).with_suffix(".npy")
     png = (depth_dir / rel).with_suffix(".png")
     if npy.is_file():
-        return functools.partial(_read_npy_depth, npy)
+        return functools.partial(_read_npy_depth, npy, height, width)
     if png.is_file():
-        return functools.partial(read_depth_png, png, DEPTH_SCALE_MM)
+        return functools.partial(read_depth_png_sized, png, DEPTH_SCALE_MM, height, width)
     if required:
         raise JaxlocError(f"{png}: depth for reference {rel} not found (expected {npy.name} in "
                           f"metres or {png.name} uint16 millimetres under --depth-dir)")
     return None
 
 
-def _read_npy_depth(path: Path) -> np.ndarray:
+def _read_npy_depth(path: Path, height: int, width: int) -> np.ndarray:
     try:
         d = np.load(path, allow_pickle=False)
     except Exception:  # numpy raises several types for corrupt files
         raise JaxlocError(f"{path}: cannot read depth .npy") from None
-    if d.ndim != 2:
-        raise JaxlocError(f"{path}: depth array has shape {d.shape}, expected (H, W) metres")
+    if d.shape != (height, width):
+        raise JaxlocError(f"{path}: depth array has shape {d.shape}, expected "
+                          f"{(height, width)} (the colour image's size), metres")
     d = d.astype(np.float32)
     return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
@@ -170,7 +172,7 @@ def load_cambridge(data_dir=None, scene: Optional[str] = None, ref_step: Optiona
     used = {"nvm": 0, "nvm-median": 0, "default": 0}
     size_cache: dict = {}
 
-    def make(rel: str, T: np.ndarray, step_list_is_ref: bool) -> Frame:
+    def make(rel: str, T: np.ndarray, is_reference: bool) -> Frame:
         img = root / rel
         if not img.is_file():
             raise JaxlocError(f"{img}: image listed in the split file not found")
@@ -188,7 +190,7 @@ def load_cambridge(data_dir=None, scene: Optional[str] = None, ref_step: Optiona
         cam = Camera.create(f, f, (w - 1) / 2.0, (h - 1) / 2.0, w, h)
         return Frame(name=rel, camera=cam, T_world_cam=T,
                      load_rgb=functools.partial(read_image_rgb, img),
-                     load_depth=_depth_loader(depth_dir, rel, required=step_list_is_ref))
+                     load_depth=_depth_loader(depth_dir, rel, is_reference, w, h))
 
     refs = [make(rel, T, True) for rel, T in train[::ref_step]]
     queries = [make(rel, T, False) for rel, T in test[::query_step]]

@@ -40,9 +40,9 @@ from typing import Optional
 
 import numpy as np
 
-from jaxloc.data._common import (check_step, image_size, read_pose_file, read_traj_file,
-                                 require_file, resolve_scene_dir)
-from jaxloc.data.types import Frame, Scene, read_depth_png, read_image_rgb
+from jaxloc.data._common import (check_step, image_size, read_depth_png_sized, read_pose_file,
+                                 read_traj_file, require_file, resolve_scene_dir)
+from jaxloc.data.types import Frame, Scene, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
 
@@ -144,7 +144,8 @@ def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, depth_scale
         load_depth = None
         if with_depth:
             dpath = require_file(results / f"depth{i:06d}.png", "depth image")
-            load_depth = functools.partial(read_depth_png, dpath, depth_scale)
+            load_depth = functools.partial(read_depth_png_sized, dpath, depth_scale,
+                                           camera.height, camera.width)
         frames.append(Frame(name=img.relative_to(root).as_posix(), camera=camera,
                             T_world_cam=poses[i], load_rgb=functools.partial(read_image_rgb, img),
                             load_depth=load_depth))
@@ -193,7 +194,8 @@ def _export_frames(exp: Path, root: Path, cam_params: Optional[dict], depth_scal
         load_depth = None
         if with_depth:
             dpath = require_file(exp / "depth" / f"{i}.png", "depth image")
-            load_depth = functools.partial(read_depth_png, dpath, depth_scale)
+            load_depth = functools.partial(read_depth_png_sized, dpath, depth_scale,
+                                           camera.height, camera.width)
         return Frame(name=by_id[i].relative_to(root).as_posix(), camera=camera, T_world_cam=pose,
                      load_rgb=functools.partial(read_image_rgb, by_id[i]), load_depth=load_depth)
 
