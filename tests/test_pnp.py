@@ -1,0 +1,144 @@
+"""PnP-RANSAC: known-pose recovery, failure statuses, determinism, frame convention."""
+
+import numpy as np
+import pytest
+
+from jaxloc.errors import JaxlocError
+from jaxloc.geometry import Camera
+from jaxloc.pnp import DEFAULT_MIN_INLIERS, SOLVERS, reprojection_errors, solve_pnp
+
+CAMERA = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
+_EXACT_M = 1e-6       # noise-free inliers: translation error (m)
+_EXACT_DEG = 1e-5     # and rotation error (deg)
+_NOISY_M = 0.02       # 1 px noise, 1-6 m depths, >= 200 inliers
+_NOISY_DEG = 0.2
+
+
+def pose_error(T_gt, T_est):
+    """(camera-centre distance m, rotation angle deg) in float64 numpy."""
+    from scipy.spatial.transform import Rotation
+    t = np.linalg.norm(T_gt[:3, 3] - T_est[:3, 3])
+    return t, np.degrees(Rotation.from_matrix(T_gt[:3, :3].T @ T_est[:3, :3]).magnitude())
+
+
+def _pose(rng):
+    from scipy.spatial.transform import Rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.3, size=3)).as_matrix()
+    T[:3, 3] = rng.uniform(-1, 1, 3)
+    return T
+
+
+def _matches(seed, m=400, outlier_ratio=0.5, noise_px=0.0):
+    """Known-pose 2D-3D set: inliers project to uv (+ noise); outliers get random pixels."""
+    rng = np.random.default_rng(seed)
+    T_world_cam = _pose(rng)
+    uv = rng.uniform([0, 0], [599, 339], (m, 2))
+    z = rng.uniform(1.0, 6.0, m)
+    xyz_cam = np.stack([(uv[:, 0] - 299.5) / 300 * z, (uv[:, 1] - 169.5) / 300 * z, z], 1)
+    xyz_world = xyz_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    uv = uv + rng.normal(scale=noise_px, size=uv.shape) if noise_px else uv
+    out = rng.permutation(m)[:int(outlier_ratio * m)]
+    uv[out] = rng.uniform([0, 0], [599, 339], (len(out), 2))
+    inlier = np.ones(m, bool)
+    inlier[out] = False
+    return uv, xyz_world, T_world_cam, inlier
+
+
+def test_noise_free_half_outliers_exact():
+    uv, xyz, T_gt, inlier = _matches(0)
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.status == "ok"
+    t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
+    assert t_err < _EXACT_M and r_err < _EXACT_DEG
+    assert res.T_world_cam.dtype == np.float64 and res.T_world_cam.shape == (4, 4)
+    assert np.all(res.inliers[inlier])  # every true inlier found
+    # outliers are kept only where they land within 12 px by chance: check that directly
+    err, _ = reprojection_errors(np.linalg.inv(T_gt), uv, xyz, CAMERA.K())
+    np.testing.assert_array_equal(res.inliers, err < 12.0)
+    assert res.num_inliers == res.inliers.sum()
+
+
+@pytest.mark.parametrize("outlier_ratio", [0.5, 0.8])
+def test_noisy_recovery(outlier_ratio):
+    uv, xyz, T_gt, inlier = _matches(1, m=1000, outlier_ratio=outlier_ratio, noise_px=1.0)
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.ok
+    t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
+    assert t_err < _NOISY_M and r_err < _NOISY_DEG
+    assert res.inliers[inlier].mean() > 0.99
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_every_solver_recovers_pose(solver):
+    if solver in ("poselib", "pycolmap"):
+        pytest.importorskip(solver)
+    uv, xyz, T_gt, _ = _matches(2, m=300, outlier_ratio=0.5, noise_px=0.5)
+    res = solve_pnp(uv, xyz, CAMERA, solver=solver)
+    assert res.ok, res.status
+    t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
+    assert t_err < _NOISY_M and r_err < _NOISY_DEG
+
+
+def test_world_cam_convention():
+    """T_world_cam maps camera to world: projecting xyz with its inverse gives the uv."""
+    uv, xyz, T_gt, inlier = _matches(3, outlier_ratio=0.0)
+    res = solve_pnp(uv, xyz, CAMERA)
+    xyz_cam = (xyz - res.T_world_cam[:3, 3]) @ res.T_world_cam[:3, :3]
+    uv_proj = xyz_cam[:, :2] / xyz_cam[:, 2:] * 300.0 + [299.5, 169.5]
+    np.testing.assert_allclose(uv_proj, uv, atol=1e-6)
+
+
+def test_too_few_matches_fail():
+    uv, xyz, _, _ = _matches(4, m=3, outlier_ratio=0.0)
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.status.startswith("failed:") and res.num_inliers == 0 and res.inliers.shape == (3,)
+    res = solve_pnp(uv[:0], xyz[:0], CAMERA)
+    assert res.status.startswith("failed:")
+
+
+def test_all_outliers_fail():
+    rng = np.random.default_rng(5)
+    m = 1000
+    uv = rng.uniform([0, 0], [599, 339], (m, 2))
+    xyz = rng.uniform([-3, -3, 1], [3, 3, 6], (m, 3))
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.status.startswith("failed:"), (res.status, res.num_inliers)
+    assert res.num_inliers < DEFAULT_MIN_INLIERS
+
+
+def test_non_finite_inputs():
+    uv, xyz, T_gt, _ = _matches(6)
+    res = solve_pnp(np.full_like(uv, np.nan), xyz, CAMERA)
+    assert res.status.startswith("failed:")
+    uv2, xyz2 = uv.copy(), xyz.copy()
+    uv2[:5] = np.nan
+    xyz2[5:10, 1] = np.inf
+    res = solve_pnp(uv2, xyz2, CAMERA)  # a few bad rows: they are dropped, never inliers
+    assert res.ok and not res.inliers[:10].any()
+    assert float(pose_error(T_gt, res.T_world_cam)[0]) < _EXACT_M
+    bad_cam = Camera.create(np.nan, 300.0, 299.5, 169.5, 600, 340)
+    assert solve_pnp(uv, xyz, bad_cam).status.startswith("failed:")
+
+
+def test_degenerate_collinear_points_fail():
+    rng = np.random.default_rng(7)
+    s = rng.uniform(0, 1, 50)
+    xyz = np.stack([s, 0.5 * s, 2 + s], 1)
+    uv = xyz[:, :2] / xyz[:, 2:] * 300 + [299.5, 169.5]
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.status.startswith("failed:")
+
+
+def test_deterministic():
+    uv, xyz, _, _ = _matches(8, m=500, outlier_ratio=0.8, noise_px=1.0)
+    a, b = solve_pnp(uv, xyz, CAMERA, seed=3), solve_pnp(uv, xyz, CAMERA, seed=3)
+    np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(JaxlocError):
+        solve_pnp(np.zeros((5, 3)), np.zeros((5, 3)), CAMERA)
+    with pytest.raises(JaxlocError):
+        solve_pnp(np.zeros((5, 2)), np.zeros((5, 3)), CAMERA, solver="nope")
