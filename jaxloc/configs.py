@@ -1,0 +1,129 @@
+"""Frozen configuration dataclasses and the named training presets ("cpu", "paper").
+
+A preset is a complete :class:`TrainConfig`; the CLI picks one with ``--preset`` and every other
+knob stays in code (``dataclasses.replace`` to experiment). Units are metres and pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from jaxloc.errors import JaxlocError
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCloudConfig:
+    """How the neural point cloud is built from the reference RGB-D frames (Sec. 3.1)."""
+
+    voxel_size: float = 0.02
+    """Edge (m) of the voxels the dense back-projected depth points are downsampled to."""
+    max_dense_points: int = 200_000
+    """Upper bound on dense points: the voxel grows by 1.25x until the cloud fits."""
+    pixel_stride: int = 2
+    """Back-project every n-th pixel of each depth map (before voxel downsampling)."""
+    keypoints_per_frame: int = 500
+    """Detected keypoints per reference frame back-projected as extra points (0 = none)."""
+    max_depth: float = 20.0
+    """Depth (m) above which depth pixels are treated as invalid."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldConfig:
+    """Sizes of the point radiance field and the feature adaptation module (static)."""
+
+    k: int = 4
+    """Neighbours per sample (the paper's K)."""
+    radius_voxels: float = 2.0
+    """Neighbour search radius in voxel sizes."""
+    n_samples: int = 8
+    """Samples per ray, taken only inside occupied space."""
+    candidate_step_voxels: float = 1.0
+    """Spacing (in voxel sizes) of the candidate depths along a ray from which the occupied
+    samples are chosen (the code: 400 candidates between near and far)."""
+    feature_dim: int = 16
+    """Scene-specific neural feature size produced by the adaptation module."""
+    width: int = 64
+    """Width of the field MLPs."""
+    point_layers: int = 2
+    """Layers of the per-neighbour MLP (feature, relative position) -> hidden."""
+    adapt_width: int = 64
+    """Width of the 4-layer adaptation MLP (Sec. 3.2)."""
+    pos_freqs: int = 4
+    """Frequencies of the relative-position encoding."""
+    dir_freqs: int = 4
+    """Frequencies of the view-direction encoding (the code uses 4)."""
+    colour_residual: bool = True
+    """Colour head predicts a residual (logit space) on the inverse-distance-weighted point
+    colours instead of the colour itself; converges much faster on a CPU."""
+    near: float = 0.05
+    """Near plane (m) along rays."""
+    far: float = 12.0
+    """Far plane (m) along rays; capped at the scene's deepest reference depth + radius."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run: point cloud, field sizes and the optimiser schedule."""
+
+    name: str = "cpu"
+    """Preset name (recorded in train.json)."""
+    points: PointCloudConfig = PointCloudConfig()
+    field: FieldConfig = FieldConfig()
+    steps: int = 1500
+    """Optimiser steps."""
+    rays_per_step: int = 1024
+    """Random rays per step, drawn uniformly over all training pixels."""
+    lr_mlp: float = 5e-3
+    """Adam learning rate of the MLPs (field and adaptation)."""
+    lr_points: float = 2e-2
+    """Adam learning rate of the per-point attributes (colour, confidence)."""
+    lr_decay: float = 0.1
+    """Final learning rate as a fraction of the initial one (cosine)."""
+    depth_weight: float = 0.1
+    """Weight of the L1 depth term (0 = photometric loss of Eq. 6 only)."""
+    score_weight: float = 0.1
+    """Weight of the score BCE (cross-view matchability labels)."""
+    score_batch: int = 512
+    """Labelled points per step for the score loss."""
+    label_points: int = 20_000
+    """Points whose matchability labels are computed (subset of the cloud)."""
+    label_views: int = 3
+    """Other reference views each labelled point is tested in."""
+    label_px: float = 4.0
+    """A match is correct when the matched keypoint lies within this many pixels."""
+    holdout_every: int = 20
+    """Every n-th reference frame is held out: not used for rays nor for points."""
+    holdout_pixels: int = 20_000
+    """Random pixels per held-out frame rendered for ``psnr_holdout``."""
+    checkpoint_every: int = 250
+    """Steps between (atomic) checkpoints."""
+    max_bad_steps: int = 25
+    """Abort after this many consecutive non-finite steps."""
+    seed: int = 0
+    """Seed of ray sampling and initialisation."""
+
+
+def cpu_preset() -> TrainConfig:
+    """The default: meets the 5-minute / 28 dB target on a 2-core CPU (synthetic scene)."""
+    return TrainConfig()
+
+
+def paper_preset() -> TrainConfig:
+    """The paper / released code's sizes (K = 8, 24 samples, 256-wide MLPs, 3136 rays)."""
+    return TrainConfig(
+        name="paper",
+        points=PointCloudConfig(voxel_size=0.01, max_dense_points=1_000_000, pixel_stride=1,
+                                keypoints_per_frame=800),
+        field=FieldConfig(k=8, radius_voxels=4.0, n_samples=24, candidate_step_voxels=1.0,
+                          feature_dim=32, width=256, point_layers=4, adapt_width=256),
+        steps=30_000, rays_per_step=3136, lr_mlp=5e-4, lr_points=2e-3,
+        label_points=100_000, checkpoint_every=1000)
+
+
+PRESETS = {"cpu": cpu_preset, "paper": paper_preset}
+
+
+def get_preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise JaxlocError(f"configs: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()

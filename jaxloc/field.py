@@ -1,0 +1,75 @@
+"""Point radiance field (Sec. 3.1, PointNeRF aggregation) as a flax module.
+
+At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search radius r:
+
+* per neighbour  h_k = MLP_point([f_k, PE((x - p_k) / r)])
+* weights        w_k = gamma_k / ||x - p_k||,  normalised over the valid neighbours
+* feature        h = sum_k w_k h_k
+* density        sigma = softplus(Dense(h) - 1) * sigma_scale   (the code's softplus(x - 1);
+  ``sigma_scale`` = 1 / voxel size puts it in per-metre units of the cloud's resolution)
+* colour         c = sigmoid(logit(sum_k w_k c_k) + MLP_colour([h, PE(d)]))  (residual mode), or
+                 c = sigmoid(MLP_colour([h, PE(d)]))  (plain PointNeRF)
+
+A sample with no valid neighbour has sigma = 0 (and colour 0), so a ray that meets no point
+renders depth 0 in :func:`jaxloc.render.composite`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+from jaxtyping import Array, Bool, Float
+
+from jaxloc.configs import FieldConfig
+
+_EPS_DIST = 1e-4       # m, floor of the inverse-distance weights
+_DENSITY_BIAS = 1.5    # initial softplus(1.5 - 1) ~ 1 -> sigma ~ 1 / voxel
+
+
+def positional_encoding(x: Float[Array, "... c"], n_freqs: int) -> Float[Array, "... e"]:
+    """NeRF encoding [x, sin(2^l pi x), cos(2^l pi x)]_{l < n_freqs}; e = c (1 + 2 n_freqs)."""
+    if n_freqs == 0:
+        return x
+    scales = (2.0 ** jnp.arange(n_freqs)) * jnp.pi
+    xs = (x[..., None, :] * scales[:, None]).reshape(*x.shape[:-1], -1)
+    return jnp.concatenate([x, jnp.sin(xs), jnp.cos(xs)], -1)
+
+
+class PointField(nn.Module):
+    """(sigma, colour) at samples from their neighbour points; see the module docstring."""
+
+    config: FieldConfig
+    radius: float
+    sigma_scale: float
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "r s 3"], view_dir: Float[Array, "r 3"],
+                 p: Float[Array, "r s k 3"], f: Float[Array, "r s k f"],
+                 gamma: Float[Array, "r s k"], c_point: Float[Array, "r s k 3"],
+                 valid: Bool[Array, "r s k"]):
+        cfg = self.config
+        act = nn.leaky_relu
+        rel = x[..., None, :] - p
+        dist = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-12)
+        h = jnp.concatenate([f, positional_encoding(rel / self.radius, cfg.pos_freqs)], -1)
+        for _ in range(cfg.point_layers):
+            h = act(nn.Dense(cfg.width)(h))
+        w = jnp.where(valid, gamma / jnp.maximum(dist, _EPS_DIST), 0.0)
+        wsum = jnp.sum(w, -1, keepdims=True)
+        any_valid = wsum[..., 0] > 0
+        wn = w / jnp.where(wsum > 0, wsum, 1.0)
+        agg = jnp.sum(wn[..., None] * h, -2)                       # (r, s, width)
+        raw = nn.Dense(1, bias_init=nn.initializers.constant(_DENSITY_BIAS))(agg)[..., 0]
+        sigma = jnp.where(any_valid, jax.nn.softplus(raw - 1.0) * self.sigma_scale, 0.0)
+        d = jnp.broadcast_to(view_dir[:, None, :], x.shape)
+        g = jnp.concatenate([agg, positional_encoding(d, cfg.dir_freqs)], -1)
+        g = act(nn.Dense(cfg.width // 2)(g))
+        if cfg.colour_residual:
+            delta = nn.Dense(3, kernel_init=nn.initializers.zeros)(g)
+            base = jnp.clip(jnp.sum(wn[..., None] * c_point, -2), 1e-3, 1 - 1e-3)
+            rgb = jax.nn.sigmoid(jnp.log(base) - jnp.log1p(-base) + delta)
+        else:
+            rgb = jax.nn.sigmoid(nn.Dense(3)(g))
+        rgb = jnp.where(any_valid[..., None], rgb, 0.0)
+        return sigma, rgb

@@ -1,0 +1,253 @@
+"""The trained map: :class:`NeuralMap` pytree, :func:`render_pixels`, :func:`save_map` / :func:`load_map`.
+
+The map holds every point of the neural point cloud (dense depth points first, then the
+back-projected reference keypoints): positions, scene-agnostic descriptors (for matching),
+learned scores S (Sec. 3.2), and the precomputed per-point quantities the radiance field needs
+(scene-specific neural feature from the adaptation module, colour, confidence). Only the dense
+points (the first ``num_field_points``) carry the radiance field and sit in the neighbour grid;
+keypoint points exist for matching.
+
+Rendering (Eq. 1-2): a pixel's ray ``o + t d`` (unit d) is sampled only inside occupied cells
+(:func:`jaxloc.neighbours.sample_rays`), each sample gets its K neighbour points
+(:func:`jaxloc.neighbours.query_neighbours`), :class:`jaxloc.field.PointField` regresses
+(sigma, colour) and :func:`jaxloc.render.composite` integrates. The depth returned is camera z
+(= t * z_per_t), 0 for a ray that met no point.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+from jaxtyping import Array, Float
+
+from jaxloc.configs import FieldConfig
+from jaxloc.errors import JaxlocError
+from jaxloc.field import PointField
+from jaxloc.geometry import Camera, pixel_rays
+from jaxloc.neighbours import HashGrid, build_grid, query_neighbours, sample_rays
+
+MAP_FILE = "map.npz"
+_MAP_VERSION = 1
+
+
+@struct.dataclass
+class NeuralMap:
+    """A trained neural point map. Arrays are leaves; sizes and settings are static.
+
+    Attributes:
+        xyz_world: (P, 3) float32 point positions.
+        descriptors: (P, D) float32 scene-agnostic descriptors (L2-normalised rows).
+        scores: (P,) float32 learned matchability score S in [0, 1].
+        is_keypoint: (P,) bool, True for back-projected reference keypoints.
+        features: (P_f, F) float32 scene-specific neural features of the field points.
+        rgb: (P_f, 3) float32 learned point colours in [0, 1].
+        confidence: (P_f,) float32 learned confidence gamma in [0, 1].
+        grid: neighbour grid over the P_f field points.
+        field_params: flax parameters of :class:`jaxloc.field.PointField`.
+        field_config: sizes of the field (static).
+        voxel_size, near, far, n_candidates: sampling settings (static).
+        extractor: name of the feature extractor of ``descriptors`` (static).
+    """
+
+    xyz_world: Float[Array, "p 3"]
+    descriptors: Float[Array, "p d"]
+    scores: Float[Array, "p"]
+    is_keypoint: jax.Array
+    features: Float[Array, "pf f"]
+    rgb: Float[Array, "pf 3"]
+    confidence: Float[Array, "pf"]
+    grid: HashGrid
+    field_params: dict
+    field_config: FieldConfig = struct.field(pytree_node=False)
+    voxel_size: float = struct.field(pytree_node=False)
+    near: float = struct.field(pytree_node=False)
+    far: float = struct.field(pytree_node=False)
+    n_candidates: int = struct.field(pytree_node=False)
+    extractor: str = struct.field(pytree_node=False, default="sift")
+
+    @property
+    def num_points(self) -> int:
+        return int(self.xyz_world.shape[0])
+
+    @property
+    def num_field_points(self) -> int:
+        return int(self.features.shape[0])
+
+    def filtered(self, score_threshold: float) -> np.ndarray:
+        """Indices of the points with S >= ``score_threshold`` (the paper's S_t filter)."""
+        return np.nonzero(np.asarray(self.scores) >= score_threshold)[0]
+
+
+def make_field(config: FieldConfig, voxel_size: float) -> PointField:
+    """The field module for a cloud of resolution ``voxel_size``."""
+    return PointField(config=config, radius=config.radius_voxels * voxel_size,
+                      sigma_scale=1.0 / voxel_size)
+
+
+def n_candidates_for(config: FieldConfig, voxel_size: float, near: float, far: float) -> int:
+    """Candidate depths per ray: spacing of ``candidate_step_voxels`` voxels over [near, far]."""
+    return int(np.ceil((far - near) / (config.candidate_step_voxels * voxel_size)))
+
+
+def render_rays(field: PointField, field_params, grid: HashGrid,
+                point_attrs: Callable, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
+                near: float, far: float, n_samples: int, n_candidates: int, key=None,
+                step_len: float | None = None):
+    """Shared rendering core (training and :func:`render_pixels`).
+
+    ``point_attrs(idx (r, s, k)) -> (features (r, s, k, F), gamma (r, s, k), rgb (r, s, k, 3))``
+    supplies per-point attributes (precomputed in a map, from the adaptation module while
+    training). ``step_len`` (default (far - near) / n_candidates, the candidate spacing) is the
+    interval of the last sample and the cap on every interval, so that a sample before a jump
+    over empty space does not absorb the gap. Returns (rgb (r, 3), depth_t (r,) distance along
+    the unit ray, acc (r,)).
+    """
+    from jaxloc.render import composite
+
+    t, svalid = sample_rays(grid, jax.lax.stop_gradient(origins), jax.lax.stop_gradient(dirs),
+                            near, far, n_samples, n_candidates, key)
+    t = jax.lax.stop_gradient(t)
+    x = origins[:, None, :] + t[..., None] * dirs[:, None, :]
+    idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
+    nvalid = nvalid & svalid[..., None]
+    p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
+    f, gamma, c = point_attrs(idx)
+    sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid)
+    if step_len is None:
+        step_len = (far - near) / n_candidates
+    rgb_r, depth_t, _, acc = composite(sigma, rgb, t, svalid, last_delta=step_len,
+                                       max_delta=step_len)
+    return rgb_r, depth_t, acc
+
+
+def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
+                  uv_pixels: Float[Array, "n 2"]) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
+    """Render colour and camera-z depth at pixels (Eq. 1-2); pure, jit-able, differentiable
+    w.r.t. ``T_world_cam`` (sample placement is held fixed, positions move with the pose).
+
+    Returns rgb (N, 3) in [0, 1] (0 on blank rays) and depth_z (N,) camera z, 0 = blank.
+    """
+    T = jnp.asarray(T_world_cam, jnp.float32)
+    o, d, z_per_t = pixel_rays(camera, T, jnp.asarray(uv_pixels, jnp.float32))
+    field = make_field(nmap.field_config, nmap.voxel_size)
+
+    def attrs(idx):
+        return nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx]
+
+    rgb, depth_t, acc = render_rays(field, nmap.field_params, nmap.grid, attrs, o, d,
+                                    nmap.near, nmap.far, nmap.field_config.n_samples,
+                                    nmap.n_candidates)
+    return rgb, depth_t * z_per_t
+
+
+def render_pixels_chunked(nmap: NeuralMap, camera: Camera, T_world_cam, uv_pixels: np.ndarray,
+                          chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`render_pixels` over many pixels in fixed-size jitted chunks (numpy out)."""
+    fn = _jitted_render()
+    uv = np.asarray(uv_pixels, np.float32)
+    n = len(uv)
+    rgbs, depths = [], []
+    for s in range(0, n, chunk):
+        part = uv[s:s + chunk]
+        pad = chunk - len(part) if n > chunk else 0
+        if pad:
+            part = np.concatenate([part, np.repeat(part[-1:], pad, 0)])
+        rgb, dep = fn(nmap, camera, jnp.asarray(T_world_cam, jnp.float32), jnp.asarray(part))
+        m = len(part) - pad
+        rgbs.append(np.asarray(rgb)[:m])
+        depths.append(np.asarray(dep)[:m])
+    if not rgbs:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+    return np.concatenate(rgbs), np.concatenate(depths)
+
+
+_JIT_RENDER = None
+
+
+def _jitted_render():
+    global _JIT_RENDER
+    if _JIT_RENDER is None:
+        _JIT_RENDER = jax.jit(render_pixels)
+    return _JIT_RENDER
+
+
+# ----------------------------------------------------------------------------- persistence
+
+def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
+    """Write ``run_dir/map.npz`` atomically (descriptors and features as float16)."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta = {"version": _MAP_VERSION, "field_config": _config_dict(nmap.field_config),
+            "voxel_size": nmap.voxel_size, "near": nmap.near, "far": nmap.far,
+            "n_candidates": nmap.n_candidates, "extractor": nmap.extractor,
+            "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
+    params = serialization.msgpack_serialize(
+        jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
+    arrays = dict(
+        xyz_world=np.asarray(nmap.xyz_world, np.float32),
+        descriptors=np.asarray(nmap.descriptors, np.float16),
+        scores=np.asarray(nmap.scores, np.float16),
+        is_keypoint=np.asarray(nmap.is_keypoint, bool),
+        features=np.asarray(nmap.features, np.float16),
+        rgb=np.asarray(nmap.rgb, np.float16),
+        confidence=np.asarray(nmap.confidence, np.float16),
+        field_params=np.frombuffer(params, np.uint8),
+        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    path = run_dir / MAP_FILE
+    tmp = run_dir / (MAP_FILE + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def load_map(run_dir: Path) -> NeuralMap:
+    """Read ``run_dir/map.npz`` (or a path to the file); one-line error when missing/corrupt."""
+    path = Path(run_dir)
+    if path.is_dir():
+        path = path / MAP_FILE
+    if not path.is_file():
+        raise JaxlocError(f"{path}: map file not found; train one with python -m jaxloc.train "
+                          "--out RUN")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in ("xyz_world", "descriptors", "scores", "is_keypoint",
+                                   "features", "rgb", "confidence", "field_params", "meta")}
+        meta = json.loads(a["meta"].tobytes().decode())
+        params = serialization.msgpack_restore(a["field_params"].tobytes())
+    except (zipfile.BadZipFile, ValueError, KeyError, EOFError, OSError, UnicodeDecodeError,
+            json.JSONDecodeError) as e:
+        raise JaxlocError(f"{path}: map file is truncated or corrupt ({type(e).__name__}); "
+                          "retrain with python -m jaxloc.train") from None
+    except Exception as e:  # msgpack errors have their own types
+        raise JaxlocError(f"{path}: map file is truncated or corrupt ({type(e).__name__}); "
+                          "retrain with python -m jaxloc.train") from None
+    if meta.get("version") != _MAP_VERSION:
+        raise JaxlocError(f"{path}: map version {meta.get('version')} != {_MAP_VERSION}; retrain")
+    cfg = FieldConfig(**meta["field_config"])
+    xyz = a["xyz_world"].astype(np.float32)
+    n_f = a["features"].shape[0]
+    grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
+    return NeuralMap(
+        xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(a["descriptors"], jnp.float32),
+        scores=jnp.asarray(a["scores"], jnp.float32), is_keypoint=jnp.asarray(a["is_keypoint"]),
+        features=jnp.asarray(a["features"], jnp.float32), rgb=jnp.asarray(a["rgb"], jnp.float32),
+        confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
+        field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,
+        voxel_size=float(meta["voxel_size"]), near=float(meta["near"]), far=float(meta["far"]),
+        n_candidates=int(meta["n_candidates"]), extractor=str(meta["extractor"]))
+
+
+def _config_dict(cfg) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(cfg)
+

@@ -1,0 +1,217 @@
+"""The neural point cloud (Sec. 3.1): back-projected reference depth plus reference keypoints.
+
+Host-side numpy, run once per map. The cloud is the union of
+
+* **dense points**: every ``pixel_stride``-th depth pixel of every reference frame, back-projected
+  (``x_world = T_world_cam @ z K^-1 [u, v, 1]``) and voxel-downsampled (one point per occupied
+  voxel, the one closest to the voxel centre); their descriptor is
+  ``extractor.describe`` at the point's pixel in its source frame (the paper's f_i = F_k[p_i]);
+* **keypoint points**: the ``extractor.detect`` keypoints of each reference frame with valid depth,
+  back-projected, with their detected descriptors (what query keypoints match best).
+
+``is_keypoint`` flags the second kind. Every point keeps its source frame and pixel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from jaxloc.configs import PointCloudConfig
+from jaxloc.errors import JaxlocError
+from jaxloc.geometry import Camera
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCloud:
+    """P points; all arrays numpy.
+
+    Attributes:
+        xyz_world: (P, 3) float32 positions.
+        descriptors: (P, D) float32 scene-agnostic descriptors, L2-normalised rows.
+        rgb: (P, 3) float32 colour in [0, 1] at the source pixel.
+        source: (P,) int32 index of the source frame (in the frame list the cloud was built from).
+        uv_source: (P, 2) float32 pixel of the point in its source frame.
+        is_keypoint: (P,) bool, True for back-projected detected keypoints.
+        voxel_size: the voxel edge (m) actually used (may exceed the configured one).
+    """
+
+    xyz_world: np.ndarray
+    descriptors: np.ndarray
+    rgb: np.ndarray
+    source: np.ndarray
+    uv_source: np.ndarray
+    is_keypoint: np.ndarray
+    voxel_size: float
+
+    @property
+    def num_points(self) -> int:
+        return int(self.xyz_world.shape[0])
+
+    def save(self, path) -> None:
+        np.savez(path, **{f.name: np.asarray(getattr(self, f.name))
+                          for f in dataclasses.fields(self)})
+
+    @staticmethod
+    def load(path) -> "PointCloud":
+        try:
+            with np.load(path) as z:
+                kw = {f.name: z[f.name] for f in dataclasses.fields(PointCloud)}
+        except Exception as e:  # truncated / corrupt cache
+            raise JaxlocError(f"{path}: cannot read point cloud cache ({type(e).__name__}); "
+                              "delete it to rebuild") from None
+        kw["voxel_size"] = float(kw["voxel_size"])
+        return PointCloud(**kw)
+
+
+def backproject(camera: Camera, T_world_cam: np.ndarray, depth: np.ndarray, stride: int = 1,
+                max_depth: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project every ``stride``-th valid depth pixel.
+
+    Args:
+        depth: (H, W) camera z in metres, 0 (or <= 0, non-finite, > max_depth) = invalid.
+    Returns:
+        xyz_world (M, 3) float32, uv_pixels (M, 2) float32 of the valid pixels.
+    """
+    H, W = depth.shape
+    v, u = np.mgrid[0:H:stride, 0:W:stride]
+    z = depth[v, u]
+    ok = np.isfinite(z) & (z > 0) & (z <= max_depth)
+    u, v, z = u[ok].astype(np.float32), v[ok].astype(np.float32), z[ok].astype(np.float32)
+    return _unproject_world(camera, T_world_cam, np.stack([u, v], -1), z), np.stack([u, v], -1)
+
+
+def _unproject_world(camera: Camera, T_world_cam, uv, z) -> np.ndarray:
+    x = (uv[:, 0] - float(camera.cx)) / float(camera.fx) * z
+    y = (uv[:, 1] - float(camera.cy)) / float(camera.fy) * z
+    xyz_cam = np.stack([x, y, z], -1).astype(np.float64)
+    T = np.asarray(T_world_cam, np.float64)
+    return (xyz_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def voxel_downsample(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Indices (sorted) of one point per occupied voxel: the point closest to the voxel centre.
+
+    Voxels are the cells ``floor(xyz / voxel_size)``.
+    """
+    if xyz.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    qa = np.floor(xyz / voxel_size).astype(np.int64)
+    d2 = np.sum((xyz - (qa + 0.5) * voxel_size) ** 2, -1)
+    q = qa - qa.min(0)
+    dims = q.max(0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    order = np.lexsort((d2, key))
+    first = np.ones(order.size, bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return np.sort(order[first])
+
+
+def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(H, W, C) image at (M, 2) sub-pixel positions (clamped at the border) -> (M, C)."""
+    H, W = img.shape[:2]
+    u = np.clip(uv[:, 0], 0, W - 1)
+    v = np.clip(uv[:, 1], 0, H - 1)
+    u0 = np.minimum(np.floor(u).astype(np.int64), W - 2 if W > 1 else 0)
+    v0 = np.minimum(np.floor(v).astype(np.int64), H - 2 if H > 1 else 0)
+    du, dv = (u - u0)[:, None], (v - v0)[:, None]
+    u1, v1 = np.minimum(u0 + 1, W - 1), np.minimum(v0 + 1, H - 1)
+    im = img.reshape(H, W, -1)
+    out = (im[v0, u0] * (1 - du) * (1 - dv) + im[v0, u1] * du * (1 - dv)
+           + im[v1, u0] * (1 - du) * dv + im[v1, u1] * du * dv)
+    return out.astype(np.float32)
+
+
+def keypoint_depth(depth: np.ndarray, uv: np.ndarray, rel_tol: float = 0.05) -> np.ndarray:
+    """Depth z at keypoints (nearest pixel); 0 where invalid or on a depth edge (the 4
+    neighbouring pixels disagree by more than ``rel_tol``)."""
+    H, W = depth.shape
+    ui = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
+    z = depth[vi, ui].astype(np.float32)
+    for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        zn = depth[np.clip(vi + dv, 0, H - 1), np.clip(ui + du, 0, W - 1)]
+        z = np.where(np.abs(zn - z) > rel_tol * np.maximum(z, 1e-6), 0.0, z)
+    return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
+
+
+def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
+                      cameras: Sequence[Camera], T_world_cams: Sequence[np.ndarray],
+                      extractor, config: PointCloudConfig, keypoints=None,
+                      progress=None) -> PointCloud:
+    """Build the cloud from in-memory reference frames.
+
+    Args:
+        rgbs: per frame (H, W, 3) float32 in [0, 1] (or uint8).
+        depths: per frame (H, W) float32 camera z (m), 0 = invalid.
+        keypoints: optional per-frame :class:`~jaxloc.features.Keypoints` already detected
+            (``config.keypoints_per_frame`` of them); detected here when None.
+    """
+    n = len(rgbs)
+    dense_xyz, dense_uv, dense_src = [], [], []
+    for k in range(n):
+        xyz, uv = backproject(cameras[k], T_world_cams[k], depths[k], config.pixel_stride,
+                              config.max_depth)
+        dense_xyz.append(xyz)
+        dense_uv.append(uv)
+        dense_src.append(np.full(len(xyz), k, np.int32))
+    xyz = np.concatenate(dense_xyz) if n else np.zeros((0, 3), np.float32)
+    if xyz.shape[0] == 0:
+        raise JaxlocError(f"pointcloud: no valid depth in {n} reference frame(s) (all depth is 0, "
+                          "non-finite or beyond max_depth); check the depth files / depth scale")
+    uv = np.concatenate(dense_uv)
+    src = np.concatenate(dense_src)
+    voxel = float(config.voxel_size)
+    keep = voxel_downsample(xyz, voxel)
+    while keep.size > config.max_dense_points:
+        voxel *= 1.25
+        keep = voxel_downsample(xyz, voxel)
+    xyz, uv, src = xyz[keep], uv[keep], src[keep]
+
+    rgb = np.zeros((len(xyz), 3), np.float32)
+    parts_desc = [None] * n
+    kp_xyz, kp_desc, kp_rgb, kp_uv, kp_src = [], [], [], [], []
+    for k in range(n):
+        img = _as_float(rgbs[k])
+        sel = np.nonzero(src == k)[0]
+        if sel.size:
+            parts_desc[k] = (sel, np.asarray(extractor.describe(img, uv[sel]), np.float32))
+            rgb[sel] = sample_bilinear(img, uv[sel])
+        if config.keypoints_per_frame > 0:
+            kps = keypoints[k] if keypoints is not None else extractor.detect(
+                img, config.keypoints_per_frame)
+            if len(kps.uv):
+                z = keypoint_depth(depths[k], kps.uv)
+                ok = (z > 0) & (z <= config.max_depth)
+                if ok.any():
+                    kp_xyz.append(_unproject_world(cameras[k], T_world_cams[k], kps.uv[ok], z[ok]))
+                    kp_desc.append(np.asarray(kps.descriptors[ok], np.float32))
+                    kp_rgb.append(sample_bilinear(img, kps.uv[ok]))
+                    kp_uv.append(kps.uv[ok].astype(np.float32))
+                    kp_src.append(np.full(int(ok.sum()), k, np.int32))
+        if progress is not None:
+            progress(k + 1, n)
+    dim = next((d.shape[1] for p in parts_desc if p is not None for d in [p[1]]), None)
+    if dim is None:
+        dim = int(getattr(extractor, "dim"))
+    desc = np.zeros((len(xyz), dim), np.float32)
+    for p in parts_desc:
+        if p is not None:
+            desc[p[0]] = p[1]
+    is_kp = np.zeros(len(xyz), bool)
+    if kp_xyz:
+        xyz = np.concatenate([xyz] + kp_xyz)
+        desc = np.concatenate([desc] + kp_desc)
+        rgb = np.concatenate([rgb] + kp_rgb)
+        uv = np.concatenate([uv] + kp_uv)
+        src = np.concatenate([src] + kp_src)
+        is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
+    return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
+                      rgb=np.clip(rgb, 0, 1).astype(np.float32), source=src.astype(np.int32),
+                      uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
+
+
+def _as_float(img: np.ndarray) -> np.ndarray:
+    return img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)

@@ -1,0 +1,87 @@
+"""Tiny in-memory scenes and a stand-in feature extractor for the map tests (private).
+
+The scene is a textured plane ``z = PLANE_Z`` (world) seen by cameras at z = 0 looking along +z
+(identity rotation, OpenCV axes), so depth is PLANE_Z - camera z everywhere and the colour at a
+pixel is a closed-form function of the world point.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from jaxloc.data.types import Frame, Scene
+from jaxloc.features.base import Keypoints
+from jaxloc.geometry import Camera
+
+PLANE_Z = 2.0
+W, H, F = 48, 36, 40.0
+
+
+def texture(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Smooth colour pattern on the plane, (..., 3) in [0.1, 0.9]."""
+    r = 0.5 + 0.4 * np.sin(3.0 * x + 1.0) * np.cos(2.0 * y)
+    g = 0.5 + 0.4 * np.sin(2.0 * y + 0.5 * x)
+    b = 0.5 + 0.4 * np.cos(4.0 * x - 3.0 * y)
+    return np.stack([r, g, b], -1).astype(np.float32)
+
+
+def camera() -> Camera:
+    return Camera.create(F, F, (W - 1) / 2, (H - 1) / 2, W, H)
+
+
+def render_plane(T_world_cam: np.ndarray, cam: Camera):
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    d = np.stack([(u - float(cam.cx)) / float(cam.fx), (v - float(cam.cy)) / float(cam.fy),
+                  np.ones_like(u)], -1) @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    t = (PLANE_Z - o[2]) / d[..., 2]
+    p = o + t[..., None] * d
+    depth_z = t * 1.0  # rotation is identity in these scenes: camera z == t * d_cam_z, d_cam_z = 1
+    return texture(p[..., 0], p[..., 1]), depth_z.astype(np.float32)
+
+
+def plane_frame(i: int, x: float, y: float, depth_ok: bool = True) -> Frame:
+    T = np.eye(4)
+    T[:3, 3] = [x, y, 0.0]
+    cam = camera()
+    rgb, depth = render_plane(T, cam)
+    return Frame(name=f"f{i:03d}", camera=cam, T_world_cam=T, load_rgb=lambda: rgb,
+                 load_depth=(lambda: depth) if depth_ok else (lambda: np.zeros_like(depth)))
+
+
+def plane_scene(n: int = 6, depth_ok: bool = True, spacing: float = 0.08) -> Scene:
+    refs = tuple(plane_frame(i, spacing * (i % 3), spacing * (i // 3), depth_ok) for i in range(n))
+    return Scene(name="plane", root=Path("/nonexistent/plane"), references=refs,
+                 queries=(plane_frame(99, 0.05, 0.03),))
+
+
+class PatchExtractor:
+    """Stand-in for jaxloc.features: descriptor = normalised 5x5 grey patch (minus its mean);
+    keypoints = the strongest local gradient-energy maxima."""
+
+    name = "patch"
+    dim = 25
+
+    def describe(self, rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        g = rgb.mean(-1)
+        gp = np.pad(g, 2, mode="edge")
+        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, g.shape[1] - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, g.shape[0] - 1)
+        offs = np.arange(-2, 3)
+        patch = gp[vi[:, None, None] + 2 + offs[:, None], ui[:, None, None] + 2 + offs[None, :]]
+        patch = patch.reshape(len(uv), -1)
+        patch = patch - patch.mean(1, keepdims=True)
+        return (patch / np.maximum(np.linalg.norm(patch, axis=1, keepdims=True), 1e-9)).astype(
+            np.float32)
+
+    def detect(self, rgb: np.ndarray, max_keypoints: int) -> Keypoints:
+        g = rgb.mean(-1)
+        gy, gx = np.gradient(g)
+        e = gx * gx + gy * gy
+        e[:3], e[-3:], e[:, :3], e[:, -3:] = 0, 0, 0, 0
+        flat = np.argsort(-e.ravel())[:max_keypoints]
+        uv = np.stack([flat % g.shape[1], flat // g.shape[1]], -1).astype(np.float32)
+        return Keypoints(uv=uv, descriptors=self.describe(rgb, uv),
+                         scores=e.ravel()[flat].astype(np.float32))
