@@ -137,6 +137,12 @@ def test_replica_cam_params_override(replica_root, sep):
     np.testing.assert_allclose(s.references[0].depth(), 13.107, rtol=1e-6)
     assert s.metadata["intrinsics_source"] == "cam_params.txt"
     assert s.metadata["png_depth_scale"] == 1000.0
+    np.testing.assert_allclose(float(s.queries[0].camera.fx), 50.0, atol=_CAM_TOL)
+    (scene / "query" / "cam_params.txt").write_text("H 68\nW 120\nfx 70\nfy 71\ncx 59\ncy 33\n")
+    q = load_scene("replica", data_dir=scene).queries[0]
+    np.testing.assert_allclose([q.camera.fx, q.camera.fy, q.camera.cx, q.camera.cy],
+                               [70, 71, 59, 33], atol=_CAM_TOL)
+    np.testing.assert_allclose(q.depth(), 13.107, rtol=1e-6)  # the scene-level depth scale
 
 
 def test_replica_cam_params_missing_key(replica_root):
@@ -252,7 +258,8 @@ def test_missing_depth_and_bad_images(replica_root):
     with pytest.raises(JaxlocError, match=r"depth000002.png: depth map is 10x10, expected 120x68"):
         s.references[2].depth()
     _write_rgb(scene / "results" / "frame000003.jpg", 60, 34, (0, 0, 0))
-    with pytest.raises(JaxlocError, match=r"results/frame000003.jpg: colour image is \(34, 60, 3\)"):
+    with pytest.raises(JaxlocError,
+                       match=r"results/frame000003.jpg: colour image is \(34, 60, 3\)"):
         s.references[3].rgb()
     (scene / "results" / "depth000004.png").unlink()
     with pytest.raises(JaxlocError, match=r"depth000004.png: depth image not found"):
@@ -510,3 +517,31 @@ def test_synthetic_killed_generation_leaves_no_cache(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         load_scene("synthetic", seed=0)
     assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_synthetic_generator_output_is_read(tmp_path):
+    """The real generator at a tiny size, read back through the registry."""
+    from jaxloc.data.synthetic import generate
+
+    out = generate(tmp_path / "syn", seed=1, width=32, height=24, num_references=4,
+                   num_queries=2, workers=1, progress=False)
+    s = load_scene("synthetic", data_dir=out)
+    assert len(s.references) == 4 and len(s.queries) == 2
+    cam = s.references[0].camera
+    np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [16.0, 16.0, 15.5, 11.5])
+    d = s.references[0].depth()
+    assert d.shape == (24, 32) and np.all(np.isfinite(d)) and d.max() > 0.1
+    assert s.queries[0].rgb().shape == (24, 32, 3)
+
+
+def test_cam_params_value_forms(tmp_path):
+    from jaxloc.data.replica import read_cam_params
+
+    p = tmp_path / "cam_params.txt"
+    p.write_text("H: 10\nwidth=20\nfx np.float64(12.5)\nFY 13 # comment\ncx:9.5\ncy 4.5\n"
+                 "depth_scale: 1000\n")
+    assert read_cam_params(p) == {"H": 10, "W": 20, "fx": 12.5, "fy": 13, "cx": 9.5, "cy": 4.5,
+                                  "png_depth_scale": 1000}
+    p.write_text("H 10\nW 20\nfx twelve\nfy 1\ncx 1\ncy 1\n")
+    with pytest.raises(JaxlocError, match=r"cam_params.txt:3: value of 'fx' is not a number"):
+        read_cam_params(p)

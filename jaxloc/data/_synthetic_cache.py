@@ -63,4 +63,5 @@ def load_synthetic(data_dir=None, scene: Optional[str] = None, seed: int = 0,
                      dataset="synthetic")
     s.metadata["seed"] = int(seed) if cached else None
     s.metadata["cached"] = cached
+    s.metadata["depth_source"] = "rendered by jaxloc.data.synthetic (exact)"
     return s

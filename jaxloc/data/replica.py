@@ -6,7 +6,8 @@ Layout ``nice-slam`` (detected by ``results/`` + ``traj.txt``)::
     <scene>/results/depth%06d.png      uint16 depth, metres x png_depth_scale (6553.5)
     <scene>/traj.txt                   one row-major 4x4 camera-to-world per line, line i = frame i
     <scene>/cam_params.txt             optional intrinsics (see below)
-    <scene>/query/results/..., <scene>/query/traj.txt   queries, same layout (optional)
+    <scene>/query/results/..., <scene>/query/traj.txt   queries, same layout (optional;
+                                       query/cam_params.txt, if present, applies to them)
 
 Every frame of ``results/`` is a reference (every ``ref_step``-th, default 1); every
 ``query_step``-th frame of ``query/`` (default 1) is a query. Without ``query/`` the scene has no
@@ -93,8 +94,10 @@ def read_cam_params(path: Path) -> dict:
         key = _KEY_ALIASES.get(parts[0].strip().lower())
         if key is None:
             continue
+        value = parts[1].split()[0]
+        m = re.fullmatch(r"[A-Za-z_][\w.]*\((.*)\)", value)  # e.g. np.float64(300.0)
         try:
-            out[key] = float(parts[1].split()[0])
+            out[key] = float(m.group(1) if m else value)
         except ValueError:
             raise JaxlocError(f"{path}:{lineno}: value of {parts[0]!r} is not a number: "
                               f"{parts[1]!r}") from None
@@ -228,7 +231,13 @@ def load_replica(data_dir=None, scene: Optional[str] = None, ref_step: Optional[
         qdir = root / "query"
         if qdir.is_dir():
             with_qdepth = (qdir / "results" / "depth000000.png").is_file()
-            queries, n_query_total = _nice_slam_frames(qdir, root, base, depth_scale, query_step,
+            qbase, qscale = base, depth_scale
+            if (qdir / "cam_params.txt").is_file():  # queries may have their own intrinsics
+                qp = read_cam_params(qdir / "cam_params.txt")
+                qbase = Camera.create(qp["fx"], qp["fy"], qp["cx"], qp["cy"], int(qp["W"]),
+                                      int(qp["H"]))
+                qscale = qp.get("png_depth_scale", depth_scale)
+            queries, n_query_total = _nice_slam_frames(qdir, root, qbase, qscale, query_step,
                                                        with_qdepth)
         else:
             queries, n_query_total = [], 0
@@ -239,7 +248,7 @@ def load_replica(data_dir=None, scene: Optional[str] = None, ref_step: Optional[
 
     cam = refs[0].camera if refs else None
     metadata = {
-        "dataset": dataset, "layout": layout, "depth_source": "sensor png",
+        "dataset": dataset, "layout": layout, "depth_source": f"depth png (uint16 / {depth_scale})",
         "png_depth_scale": depth_scale, "intrinsics_source": intr_source,
         "ref_step": ref_step, "query_step": query_step,
         "num_references": len(refs), "num_queries": len(queries),
