@@ -299,6 +299,27 @@ def test_register_depth_closed_form():
     assert np.all(plane[~footprint] == 0)
 
 
+def test_register_depth_matches_brute_force():
+    """The grouped z-buffer equals a per-pixel loop on a random depth map with holes."""
+    from jaxloc.geometry import Camera
+
+    rng = np.random.default_rng(0)
+    dcam = Camera.create(58.5, 57.0, 20.25, 14.75, 40, 30)
+    ccam = Camera.create(52.5, 50.0, 17.5, 13.125, 36, 27)
+    d = rng.uniform(0.5, 4.0, (30, 40))
+    d[rng.random((30, 40)) < 0.3] = 0.0
+    ref = np.full((27, 36), np.inf)
+    for v in range(30):
+        for u in range(40):
+            if d[v, u] > 0:
+                uc = int(np.rint(52.5 * (u - 20.25) / 58.5 + 17.5))
+                vc = int(np.rint(50.0 * (v - 14.75) / 57.0 + 13.125))
+                if 0 <= uc < 36 and 0 <= vc < 27:
+                    ref[vc, uc] = min(ref[vc, uc], d[v, u])
+    ref[np.isinf(ref)] = 0
+    np.testing.assert_array_equal(register_depth(d, dcam, ccam), ref.astype(np.float32))
+
+
 def _write_7scenes(root: Path, train=(1, 2), test=(3,), n=4, ext="png"):
     root.mkdir(parents=True)
     (root / "TrainSplit.txt").write_text("".join(f"sequence{s}\r\n" for s in train))

@@ -69,22 +69,45 @@ def register_depth(depth_m: np.ndarray, depth_camera: Camera, color_camera: Came
         (Hc, Wc) float32 depth registered to the colour image, 0 where no depth pixel lands.
 
     With ``x_d = K_d^-1 (u, v, 1) z`` and ``x_c = x_d`` (identity extrinsic), the colour pixel is
-    ``K_c x_c / z``; it is rounded to the nearest pixel and the smallest z per pixel is kept.
+    ``K_c x_c / z``, independent of z; it is rounded to the nearest pixel and the smallest valid
+    z per pixel is kept (z-buffer). The pixel mapping is computed once per camera pair.
     """
-    depth_m = np.asarray(depth_m, dtype=np.float64)
-    v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u]
-    x = (u - float(depth_camera.cx)) / float(depth_camera.fx)
-    y = (v - float(depth_camera.cy)) / float(depth_camera.fy)
-    uc = np.rint(float(color_camera.fx) * x + float(color_camera.cx)).astype(np.int64)
-    vc = np.rint(float(color_camera.fy) * y + float(color_camera.cy)).astype(np.int64)
-    W, H = color_camera.width, color_camera.height
-    inside = (uc >= 0) & (uc < W) & (vc >= 0) & (vc < H)
-    flat, z = vc[inside] * W + uc[inside], z[inside]
-    out = np.full(H * W, np.inf)
-    np.minimum.at(out, flat, z)
-    out[~np.isfinite(out)] = 0.0
-    return out.reshape(H, W).astype(np.float32)
+    depth_m = np.asarray(depth_m)
+    key = _camera_key(depth_camera) + _camera_key(color_camera)
+    if depth_m.shape != (depth_camera.height, depth_camera.width):
+        raise JaxlocError(f"depth map is {depth_m.shape}, expected "
+                          f"{(depth_camera.height, depth_camera.width)} (the depth camera's size)")
+    src, starts, targets = _pixel_mapping(key)
+    z = depth_m.reshape(-1)[src].astype(np.float64)
+    z[~(z > 0)] = np.inf
+    out = np.zeros(color_camera.height * color_camera.width)
+    if src.size:
+        zmin = np.minimum.reduceat(z, starts)
+        out[targets] = np.where(np.isfinite(zmin), zmin, 0.0)
+    return out.reshape(color_camera.height, color_camera.width).astype(np.float32)
+
+
+def _camera_key(cam: Camera) -> tuple:
+    return (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), cam.width, cam.height)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_mapping(key: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depth pixels that land inside the colour image, grouped by target colour pixel.
+
+    Returns (source flat indices sorted by target, start of each target's group, target flat
+    index of each group), for ``np.minimum.reduceat``.
+    """
+    dfx, dfy, dcx, dcy, dw, dh, cfx, cfy, ccx, ccy, cw, ch = key
+    v, u = np.mgrid[0:dh, 0:dw]
+    uc = np.rint(cfx * (u.ravel() - dcx) / dfx + ccx).astype(np.int64)
+    vc = np.rint(cfy * (v.ravel() - dcy) / dfy + ccy).astype(np.int64)
+    inside = np.nonzero((uc >= 0) & (uc < cw) & (vc >= 0) & (vc < ch))[0]
+    flat = vc[inside] * cw + uc[inside]
+    order = np.argsort(flat, kind="stable")
+    src, flat = inside[order], flat[order]
+    starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]]) if flat.size else flat
+    return src, starts, flat[starts] if flat.size else flat
 
 
 def read_7scenes_depth(path: Path, depth_camera: Camera, color_camera: Camera) -> np.ndarray:
