@@ -44,13 +44,16 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
 
-DEFAULT_CHUNK = 8192
-"""Map rows per loop step. 1024 queries x 8192 x float32 is a 32 MB similarity block."""
+DEFAULT_CHUNK = 1024
+"""Map rows per loop step. 1024 queries x 1024 x float32 is a 4 MB similarity block, which
+stays in cache between the matmul and the reductions: measured ~1.3-1.9x faster than 4096-8192
+row chunks on the 2-core Xeon (benchmarks/bench_structure.py)."""
 
 QUERY_BUCKET = 256
 """Queries are padded to a multiple of this many rows (one compile per bucket)."""
 
 _NEG = -3.0  # below any cosine similarity: marks padded rows/columns
+_BIG_INDEX = np.int32(2**30)
 
 
 def filter_by_score(scores: np.ndarray, threshold: float = 0.7) -> np.ndarray:
@@ -140,42 +143,53 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
                     jnp.asarray(p, jnp.int32), chunk)
 
 
-@functools.partial(jax.jit, static_argnames=("mutual",))
-def _match_kernel(query: Float[Array, "m d"], query_valid: Bool[Array, "m"], mmap: MatchMap,
-                  mutual: bool):
-    """Running best / argmax / second-best over map chunks (see module docstring).
+def _first_argmax(sim, best, axis: int, positions):
+    """First index along ``axis`` where ``sim`` equals its maximum ``best`` (= np.argmax).
 
-    Returns (best_sim (m,), best_row (m,) int32 row of the padded map, second_sim (m,),
-    best_query_of_row (n_chunks_padded, chunk) int32 or None).
+    Written as a min over an int32 mask: XLA's CPU variadic (value, index) reduce behind
+    jnp.argmax is ~3x slower than a plain reduce (measured in benchmarks/bench_structure.py).
+    """
+    hit = sim == jnp.expand_dims(best, axis)
+    return jnp.min(jnp.where(hit, jnp.expand_dims(positions, 1 - axis), _BIG_INDEX), axis=axis)
+
+
+@functools.partial(jax.jit, static_argnames=("mutual", "second"))
+def _match_kernel(query: Float[Array, "m d"], query_valid: Bool[Array, "m"], mmap: MatchMap,
+                  mutual: bool, second: bool):
+    """Running best / argmax (/ second best) over map chunks (see module docstring).
+
+    Returns (best_sim (m,), best_row (m,) int32 row of the padded map, second_sim (m,) (or
+    _NEG when ``second`` is False), best_query_of_row (n_chunks_padded, chunk) int32 (or a
+    dummy (1, 1) when ``mutual`` is False)).
     """
     m = query.shape[0]
     n_chunks_pad, chunk, _ = mmap.desc.shape
     n_real_chunks = (mmap.num_points + chunk - 1) // chunk
     col = jnp.arange(chunk, dtype=jnp.int32)
+    rows = jnp.arange(m, dtype=jnp.int32)
 
     def body(c, carry):
-        best, arg, second, colbest = carry
+        best, arg, sec, colbest = carry
         block = jax.lax.dynamic_index_in_dim(mmap.desc, c, 0, keepdims=False)  # (chunk, d)
         sim = query @ block.T  # (m, chunk)
-        row_valid = c * chunk + col < mmap.num_points
-        sim = jnp.where(row_valid[None, :], sim, _NEG)
+        sim = jnp.where((c * chunk + col < mmap.num_points)[None, :], sim, _NEG)
         cbest = jnp.max(sim, axis=1)
-        carg = jnp.argmax(sim, axis=1).astype(jnp.int32)
-        csecond = jnp.max(jnp.where(col[None, :] == carg[:, None], _NEG, sim), axis=1)
+        carg = _first_argmax(sim, cbest, 1, col)
         better = cbest > best  # strict: an earlier chunk wins ties, as np.argmax does
-        new_second = jnp.maximum(jnp.maximum(second, csecond), jnp.minimum(best, cbest))
-        new_best = jnp.where(better, cbest, best)
-        new_arg = jnp.where(better, c * chunk + carg, arg)
+        if second:
+            csec = jnp.max(jnp.where(col[None, :] == carg[:, None], _NEG, sim), axis=1)
+            sec = jnp.maximum(jnp.maximum(sec, csec), jnp.minimum(best, cbest))
         if mutual:
-            qbest = jnp.argmax(jnp.where(query_valid[:, None], sim, _NEG), axis=0)
-            colbest = jax.lax.dynamic_update_index_in_dim(colbest, qbest.astype(jnp.int32), c, 0)
-        return new_best, new_arg, new_second, colbest
+            simq = jnp.where(query_valid[:, None], sim, _NEG)
+            qbest = _first_argmax(simq, jnp.max(simq, axis=0), 0, rows)
+            colbest = jax.lax.dynamic_update_index_in_dim(colbest, qbest, c, 0)
+        return (jnp.where(better, cbest, best), jnp.where(better, c * chunk + carg, arg),
+                sec, colbest)
 
     init = (jnp.full((m,), _NEG, jnp.float32), jnp.zeros((m,), jnp.int32),
             jnp.full((m,), _NEG, jnp.float32),
             jnp.zeros((n_chunks_pad, chunk) if mutual else (1, 1), jnp.int32))
-    best, arg, second, colbest = jax.lax.fori_loop(0, n_real_chunks, body, init)
-    return best, arg, second, colbest
+    return jax.lax.fori_loop(0, n_real_chunks, body, init)
 
 
 def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *,
@@ -223,7 +237,7 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     qv_pad = np.zeros(m_pad, bool)
     qv_pad[:m] = q_ok
     best, row, second, colbest = jax.device_get(
-        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual))
+        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual, ratio is not None))
     best, row, second = best[:m], row[:m], second[:m]
     has_candidate = int(mmap.num_points) > 0
     index = np.asarray(mmap.index)
