@@ -566,3 +566,13 @@ def test_cam_params_value_forms(tmp_path):
     p.write_text("H 10\nW 20\nfx twelve\nfy 1\ncx 1\ncy 1\n")
     with pytest.raises(JaxlocError, match=r"cam_params.txt:3: value of 'fx' is not a number"):
         read_cam_params(p)
+
+
+def test_7scenes_png_and_jpg_of_one_frame_counted_once(tmp_path):
+    root = tmp_path / "chess"
+    _write_7scenes(root, n=2, ext="jpg")
+    _write_rgb(root / "seq-01" / "frame-000001.color.png", 640, 480, (1, 2, 3))
+    s = load_scene("7scenes", data_dir=root, ref_step=1)
+    assert [f.name for f in s.references[:2]] == ["seq-01/frame-000000.color.jpg",
+                                                  "seq-01/frame-000001.color.png"]
+    assert len(s.references) == 4

@@ -124,12 +124,12 @@ def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, depth_scale
     results = folder / "results"
     if not results.is_dir():
         raise JaxlocError(f"{results}: folder not found (expected results/frame%06d.jpg)")
-    indexed = []
-    for p in results.iterdir():
+    by_index: dict[int, Path] = {}
+    for p in sorted(results.iterdir(), key=lambda p: p.suffix.lower() == ".png"):  # .jpg first
         m = _FRAME_RE.match(p.name)
         if m:
-            indexed.append((int(m.group(1)), p))
-    indexed.sort()
+            by_index.setdefault(int(m.group(1)), p)
+    indexed = sorted(by_index.items())
     if not indexed:
         raise JaxlocError(f"{results}: no frame%06d.jpg images found")
     poses = read_traj_file(folder / "traj.txt")

@@ -152,8 +152,11 @@ def _sequence_frames(root: Path, seq: str, step: int, color_cam_base: Camera,
     folder = root / seq
     if not folder.is_dir():
         raise JaxlocError(f"{folder}: sequence folder not found (listed in the split file)")
-    indexed = sorted((int(m.group(1)), p) for p in folder.iterdir()
-                     if (m := _COLOR_RE.match(p.name)))
+    by_index: dict[int, Path] = {}
+    for p in sorted(folder.iterdir(), key=lambda p: p.suffix.lower() != ".png"):  # .png first
+        if (m := _COLOR_RE.match(p.name)):
+            by_index.setdefault(int(m.group(1)), p)
+    indexed = sorted(by_index.items())
     if not indexed:
         raise JaxlocError(f"{folder}: no frame-%06d.color.png (or .color.jpg) images found")
     n_pose = sum(1 for p in folder.iterdir() if p.name.endswith(".pose.txt"))
