@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import types
 from pathlib import Path
@@ -94,6 +95,7 @@ def test_replica_nice_slam_poses_intrinsics_depth(replica_root):
     assert rgb.shape == (68, 120, 3)
     np.testing.assert_allclose(rgb.mean((0, 1)), np.array(_colour(2)) / 255, atol=_JPEG_TOL)
     assert s.queries[0].has_depth
+    assert json.loads(json.dumps(s.metadata))["dataset"] == "replica"
 
 
 def test_replica_scene_folder_autodetect_and_root_errors(replica_root):
@@ -355,6 +357,7 @@ def test_7scenes_reader(tmp_path, ext):
     assert np.all(d[240:455, 33:320] == np.float32(1.5))
     assert np.count_nonzero(d) == (455 - 240) * (320 - 33)
     assert s.metadata["has_depth"] and s.metadata["train_sequences"] == ["seq-01", "seq-02"]
+    assert json.loads(json.dumps(s.metadata))["layout"] == "microsoft"
     # defaults: every 10th frame per sequence -> frame 0 of each
     s10 = load_scene("7scenes", data_dir=tmp_path / "7scenes" / "chess")
     assert [f.name for f in s10.references] == [f"seq-0{k}/frame-000000.color.{ext}"
@@ -451,6 +454,7 @@ def test_cambridge_poses_and_nvm_intrinsics(tmp_path):
     np.testing.assert_allclose(float(s.queries[0].camera.fx), 80.5, atol=_CAM_TOL)
     assert s.metadata["intrinsics_counts"] == {"nvm": 3, "nvm-median": 2, "default": 0}
     assert not s.metadata["has_depth"] and s.references[0].load_depth is None
+    assert json.loads(json.dumps(s.metadata))["intrinsics_source"] == "reconstruction.nvm"
     with pytest.raises(JaxlocError, match="no depth"):
         s.references[0].depth()
     s2 = load_scene("cambridge", data_dir=tmp_path / "KingsCollege", ref_step=2)
@@ -472,6 +476,7 @@ def test_cambridge_default_focal_and_depth_dir(tmp_path):
     np.testing.assert_allclose(s.references[0].depth(), 7.25)
     np.testing.assert_allclose(s.references[1].depth(), 2.5)
     assert s.metadata["has_depth"] and s.queries[0].load_depth is None
+    assert json.dumps(s.metadata)
     (ddir / "seq1" / "frame00002.png").unlink()
     with pytest.raises(JaxlocError, match=r"frame00002.png: depth for reference"):
         load_scene("cambridge", data_dir=root, depth_dir=ddir)
