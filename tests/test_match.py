@@ -125,3 +125,16 @@ def test_chunk_buckets_are_coarse():
     assert seq[:9] == [1, 1, 2, 3, 4, 6, 6, 8, 8]
     assert all(b >= n for n, b in enumerate(seq)) and all(b <= 1.5 * n for n, b in
                                                             enumerate(seq) if n > 1)
+
+
+def test_no_recompile_within_buckets():
+    """Map sizes in the same chunk bucket and query counts in the same bucket share a compile."""
+    from jaxloc import match
+
+    rng = np.random.default_rng(3)
+    m = rng.standard_normal((1000, 16)).astype(np.float32)
+    match_descriptors(m[:300], m, chunk=256)  # 4 chunks, 512 query rows
+    n = match._match_kernel._cache_size()
+    for p, q in [(900, 400), (769, 257), (1000, 512)]:
+        match_descriptors(m[:q], m[:p], chunk=256)
+    assert match._match_kernel._cache_size() == n

@@ -130,9 +130,19 @@ def test_degenerate_collinear_points_fail():
     assert res.status.startswith("failed:")
 
 
-def test_deterministic():
+@pytest.mark.parametrize("solver", ["usac-magsac", "opencv-p3p"])
+def test_deterministic(solver):
+    """Same inputs and seed -> bit-identical pose, whatever OpenCV's thread count."""
+    import cv2
+
     uv, xyz, _, _ = _matches(8, m=500, outlier_ratio=0.8, noise_px=1.0)
-    a, b = solve_pnp(uv, xyz, CAMERA, seed=3), solve_pnp(uv, xyz, CAMERA, seed=3)
+    a = solve_pnp(uv, xyz, CAMERA, seed=3, solver=solver)
+    threads = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        b = solve_pnp(uv, xyz, CAMERA, seed=3, solver=solver)
+    finally:
+        cv2.setNumThreads(threads)
     np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
     np.testing.assert_array_equal(a.inliers, b.inliers)
 
