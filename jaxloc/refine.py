@@ -1,0 +1,429 @@
+"""Rendering-based pose refinement (paper Sec. 3.3), solved as nonlinear least squares.
+
+The map is rendered **once** at the initial (PnP) pose, at ``N`` sampled pixels only; pixels
+with rendered depth >= ``min_depth`` are kept (the paper's blank-depth mask) and back-projected,
+and the pose update ``delta`` (SE(3) tangent, translation first) minimises the warping residual
+of :mod:`jaxloc.warp` (Eq. 10-11). The perturbation is on the left of the world-to-camera pose:
+
+    T_cam_world = se3_exp(delta) @ T_cam_world_init,  i.e.
+    T_world_cam = T_world_cam_init @ inv(se3_exp(delta)).
+
+Where the paper runs 250-500 Adam steps on Eq. 10, we solve the squared form with
+Levenberg-Marquardt (``optimistix``; ``jaxopt`` as a second backend, Gauss-Newton as a third),
+optionally with a robust loss (iteratively re-weighted), a blurred query pyramid solved coarse to
+fine, and R re-renders. The refined pose is kept only if the cost went down on the pixels valid
+before and after and enough pixels stayed valid; otherwise the PnP pose is returned with a
+status code saying why. A 6x6 covariance of ``delta`` (same tangent convention, at the returned
+pose) comes from the Gauss-Newton normal matrix: ``Sigma = sigma^2 (J^T W J)^-1`` with
+``sigma^2 = r^T W r / (3 n_valid - 6)`` (three colour residuals per pixel).
+
+Ablations (``RefineConfig.solver``): ``"adam"`` = the paper's optimiser on the same warping loss
+(optax Adam, lr 1e-3, 250 steps, best-loss pose kept); ``"photometric"`` = the iNeRF-style loss,
+re-rendering at every step and back-propagating through ``render_fn``; ``depth_mask=False`` =
+no blank-depth mask.
+
+``render_fn(camera, T_world_cam, uv_pixels) -> (rgb (N, 3), depth_z (N,))``: camera-z depth,
+0 = blank. Pass the neural map as ``jax.tree_util.Partial(render_pixels, nmap)`` so that its
+arrays travel as jit arguments instead of being baked into the compiled code as constants.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+from flax import struct
+from jaxtyping import Array, Float, Int
+
+from jaxloc.errors import JaxlocError
+from jaxloc.geometry import Camera, invert_pose, se3_exp, se3_log
+from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem,
+                         residual, residual_and_mask)
+
+RenderFn = Callable[[Camera, Array, Array], tuple[Array, Array]]
+
+STATUS_REFINED = 0
+STATUS_TOO_FEW_VALID = 1
+STATUS_COST_INCREASED = 2
+STATUS_SOLVER_FAILED = 3
+STATUS_NAMES = ("refined", "fallback: too few valid pixels", "fallback: cost increased",
+                "fallback: solver failed")
+
+SOLVERS = ("lm", "gauss_newton", "jaxopt_lm", "adam", "photometric")
+ROBUST_LOSSES = ("none", "huber", "cauchy")
+SAMPLINGS = ("uniform", "gradient")
+_UNINFORMATIVE_VARIANCE = 1e6  # covariance diagonal reported when too few pixels constrain the pose
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Options of the refinement (hashable: it is a static jit argument)."""
+
+    num_pixels: int = 4096
+    """N, pixels rendered at the initial pose (the paper's code: 250k on Replica)."""
+    margin_px: int = 16
+    """Pixels are sampled at least this far from the image border (paper code: 50 at 1200x680)."""
+    sampling: str = "uniform"
+    """"uniform" (integer pixels, uniform inside the margin) or "gradient" (drawn with
+    probability ~ query-image gradient magnitude). Deterministic given the key."""
+    min_depth: float = 0.01
+    """Blank-depth mask threshold (metres, camera z): N_v = {p_i | D(p_i) >= min_depth}."""
+    depth_mask: bool = True
+    """False = ablation without the blank-depth mask (blank pixels are kept)."""
+    solver: str = "lm"
+    """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
+    "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
+    max_steps: int = 50
+    """Iteration cap of one least-squares solve (per pyramid level and re-weighting round)."""
+    rtol: float = 1e-5
+    atol: float = 1e-6
+    """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad)."""
+    robust_loss: str = "none"
+    """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
+    robust_scale: float = 0.1
+    """Robust loss scale k, in colour units (images in [0, 1])."""
+    robust_iterations: int = 3
+    """Re-weighting rounds (weights from the current residuals) when a robust loss is on."""
+    rerenders: int = 1
+    """R: render at the current pose and solve again, R times in all (paper: 1)."""
+    pyramid_sigmas: tuple[float, ...] = ()
+    """Gaussian blur sigmas (pixels) of the query pyramid levels solved coarse to fine before
+    the sharp image, e.g. (4.0, 2.0); () = sharp image only."""
+    min_valid_pixels: int = 32
+    """Fall back to the PnP pose with fewer valid pixels than this (initial or final)."""
+    min_valid_fraction: float = 0.3
+    """... or when fewer than this fraction of the initially valid pixels stay in the image."""
+    adam_lr: float = 1e-3
+    adam_steps: int = 250
+    """Adam settings of the "adam" and "photometric" ablations (the paper's)."""
+
+    def __post_init__(self):
+        def bad(what):
+            raise JaxlocError(f"RefineConfig: {what}")
+        if self.solver not in SOLVERS:
+            bad(f"solver {self.solver!r} is unknown; use one of {', '.join(SOLVERS)}")
+        if self.robust_loss not in ROBUST_LOSSES:
+            bad(f"robust_loss {self.robust_loss!r} is unknown; use one of {', '.join(ROBUST_LOSSES)}")
+        if self.sampling not in SAMPLINGS:
+            bad(f"sampling {self.sampling!r} is unknown; use one of {', '.join(SAMPLINGS)}")
+        if self.num_pixels < 7:
+            bad(f"num_pixels={self.num_pixels} is too small; use at least 7 (a few thousand is typical)")
+        if self.rerenders < 1 or self.max_steps < 1 or self.robust_iterations < 1 or self.adam_steps < 1:
+            bad("rerenders, max_steps, robust_iterations and adam_steps must be >= 1")
+        if self.robust_scale <= 0:
+            bad(f"robust_scale={self.robust_scale} must be > 0")
+        if not isinstance(self.pyramid_sigmas, tuple):
+            bad("pyramid_sigmas must be a tuple of floats, e.g. (4.0, 2.0)")
+
+
+@struct.dataclass
+class RefineResult:
+    """Refined pose and diagnostics (batched along a leading axis by :func:`refine_batch`).
+
+    ``cost_initial`` / ``cost_final``: mean robust cost (squared colour residual norm without a
+    robust loss) of the first rendering's pixels that are valid at both the initial and the
+    candidate pose, at the initial and at the candidate (refined, possibly rejected) pose.
+    ``num_valid``: pixels valid at the candidate pose. ``covariance``: (6, 6) of the tangent
+    (translation first) at the returned pose, left perturbation of T_cam_world.
+    """
+
+    T_world_cam: Float[Array, "... 4 4"]
+    status: Int[Array, "..."]
+    cost_initial: Float[Array, "..."]
+    cost_final: Float[Array, "..."]
+    num_valid: Int[Array, "..."]
+    covariance: Float[Array, "... 6 6"]
+    num_steps: Int[Array, "..."]
+
+    def status_names(self) -> list[str] | str:
+        """Human-readable status (a list for a batched result)."""
+        codes = np.asarray(self.status)
+        if codes.ndim == 0:
+            return STATUS_NAMES[int(codes)]
+        return [STATUS_NAMES[int(c)] for c in codes.ravel()]
+
+
+# ----------------------------------------------------------------------------- pixel sampling
+
+def sample_pixels(query_rgb: Float[Array, "h w 3"], config: RefineConfig, key
+                  ) -> Float[Array, "n 2"]:
+    """N integer pixel positions (u, v) inside the margin; see ``RefineConfig.sampling``."""
+    h, w = query_rgb.shape[0], query_rgb.shape[1]
+    m, n = config.margin_px, config.num_pixels
+    if config.sampling == "uniform":
+        ku, kv = jax.random.split(key)
+        u = jax.random.randint(ku, (n,), m, w - m)
+        v = jax.random.randint(kv, (n,), m, h - m)
+    else:
+        grey = gaussian_blur(jnp.mean(query_rgb, -1, keepdims=True), 1.0)[..., 0]
+        gx = jnp.zeros_like(grey).at[:, 1:-1].set(0.5 * (grey[:, 2:] - grey[:, :-2]))
+        gy = jnp.zeros_like(grey).at[1:-1].set(0.5 * (grey[2:] - grey[:-2]))
+        g = jnp.sqrt(gx**2 + gy**2)[m:h - m, m:w - m]
+        g = g + 0.05 * jnp.mean(g) + 1e-12  # keep flat regions reachable
+        idx = jax.random.categorical(key, jnp.log(g).ravel(), shape=(n,))
+        wc = w - 2 * m
+        u, v = idx % wc + m, idx // wc + m
+    return jnp.stack([u, v], -1).astype(query_rgb.dtype)
+
+
+# ----------------------------------------------------------------------------- robust loss
+
+def _robust_rho(e2, config: RefineConfig):
+    """rho(e) of the squared residual norm e2 = |r_i|^2, scaled so that rho ~ e^2 for small e."""
+    k = config.robust_scale
+    if config.robust_loss == "huber":
+        e = jnp.sqrt(e2 + 1e-20)
+        return jnp.where(e <= k, e2, 2 * k * e - k * k)
+    if config.robust_loss == "cauchy":
+        return k * k * jnp.log1p(e2 / (k * k))
+    return e2
+
+
+def _robust_weight(e2, config: RefineConfig):
+    """IRLS weight w = rho'(e^2) (so that sqrt(w) r gives the re-weighted residual)."""
+    k = config.robust_scale
+    if config.robust_loss == "huber":
+        return jnp.minimum(1.0, k / jnp.sqrt(e2 + 1e-20))
+    if config.robust_loss == "cauchy":
+        return 1.0 / (1.0 + e2 / (k * k))
+    return jnp.ones_like(e2)
+
+
+# ----------------------------------------------------------------------------- solvers
+
+def _adam(loss_fn, delta0, config: RefineConfig):
+    """Adam on a scalar loss, keeping the best-loss iterate (the paper's optimiser)."""
+    opt = optax.adam(config.adam_lr)
+    value_and_grad = jax.value_and_grad(loss_fn)
+
+    def step(carry, _):
+        delta, state, best_delta, best_loss = carry
+        loss, g = value_and_grad(delta)
+        better = loss < best_loss
+        best_delta = jnp.where(better, delta, best_delta)
+        best_loss = jnp.where(better, loss, best_loss)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        updates, state = opt.update(g, state, delta)
+        return (optax.apply_updates(delta, updates), state, best_delta, best_loss), None
+
+    init = (delta0, opt.init(delta0), delta0, jnp.asarray(jnp.inf, delta0.dtype))
+    (delta, _, best_delta, best_loss), _ = jax.lax.scan(step, init, None, length=config.adam_steps)
+    final_loss = loss_fn(delta)
+    best_delta = jnp.where(final_loss < best_loss, delta, best_delta)
+    return best_delta
+
+
+def _warping_loss(delta, problem: WarpProblem):
+    """Eq. 10: mean over valid pixels of the colour-difference L2 norm (Adam ablation)."""
+    r, valid = residual_and_mask(delta, problem)
+    e = jnp.sqrt(jnp.sum(r * r, -1) + 1e-12) * problem.weight
+    return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
+
+
+def _solve(problem: WarpProblem, delta0, config: RefineConfig):
+    """One least-squares solve from ``delta0`` -> (delta, ok, num_steps)."""
+    if config.solver in ("lm", "gauss_newton"):
+        cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
+        sol = optx.least_squares(residual, cls(rtol=config.rtol, atol=config.atol), delta0,
+                                 args=problem, max_steps=config.max_steps, throw=False)
+        delta, ok, steps = sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    elif config.solver == "jaxopt_lm":
+        import jaxopt
+        lm = jaxopt.LevenbergMarquardt(lambda d, p: residual(d, p).ravel(), maxiter=config.max_steps,
+                                       stop_criterion="madsen-nielsen", xtol=config.rtol,
+                                       gtol=config.atol * 1e-3, materialize_jac=True,
+                                       solver="cholesky", implicit_diff=False)
+        delta, state = lm.run(delta0, problem)
+        ok, steps = jnp.asarray(True), state.iter_num
+    else:  # adam on the warping loss
+        delta = _adam(lambda d: _warping_loss(d, problem), delta0, config)
+        ok, steps = jnp.asarray(True), jnp.asarray(config.adam_steps)
+    finite = jnp.all(jnp.isfinite(delta))
+    return jnp.where(finite, delta, delta0), ok & finite, jnp.asarray(steps, jnp.int32)
+
+
+def _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config: RefineConfig):
+    """iNeRF-style ablation: re-render at every Adam step and back-propagate through render_fn."""
+    target, _ = bilinear_sample(query_rgb, uv)
+
+    def loss_fn(delta):
+        T = T_world_cam_init @ invert_pose(se3_exp(delta))
+        rgb, depth = render_fn(camera, T, uv)
+        keep = (depth >= config.min_depth) if config.depth_mask else jnp.ones_like(depth, bool)
+        e = jnp.sqrt(jnp.sum((rgb - target) ** 2, -1) + 1e-12)
+        return jnp.sum(jnp.where(keep, e, 0.0)) / jnp.maximum(jnp.sum(keep), 1)
+
+    delta = _adam(loss_fn, jnp.zeros(6, T_world_cam_init.dtype), config)
+    return T_world_cam_init @ invert_pose(se3_exp(delta))
+
+
+# ----------------------------------------------------------------------------- covariance
+
+def _covariance(problem: WarpProblem, T_new_init, num_valid):
+    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring)."""
+    def r_of(eps):
+        return residual(se3_log(se3_exp(eps) @ T_new_init), problem).ravel()
+
+    eps0 = jnp.zeros(6, T_new_init.dtype)
+    J = jax.jacfwd(r_of)(eps0)
+    r = r_of(eps0)
+    H = J.T @ J
+    dof = jnp.maximum(3 * num_valid - 6, 1)
+    sigma2 = jnp.sum(r * r) / dof
+    scale = jnp.trace(H) / 6 + 1e-30
+    cov = sigma2 * jnp.linalg.inv(H + 1e-9 * scale * jnp.eye(6, dtype=H.dtype))
+    cov = 0.5 * (cov + cov.T)
+    ok = (num_valid >= 7) & jnp.all(jnp.isfinite(cov))
+    return jnp.where(ok, cov, _UNINFORMATIVE_VARIANCE * jnp.eye(6, dtype=cov.dtype))
+
+
+# ----------------------------------------------------------------------------- one query
+
+def _render_problem(render_fn, query_rgb, camera, T_world_cam, uv, config):
+    rgb, depth = render_fn(camera, T_world_cam, uv)
+    rgb = rgb.astype(query_rgb.dtype)
+    depth = depth.astype(query_rgb.dtype)
+    keep = (depth >= config.min_depth) if config.depth_mask else jnp.ones_like(depth, bool)
+    return make_problem(query_rgb, camera, uv, rgb, depth, keep.astype(query_rgb.dtype))
+
+
+def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig):
+    uv = sample_pixels(query_rgb, config, key)
+    problem0 = _render_problem(render_fn, query_rgb, camera, T_world_cam_init, uv, config)
+    zero = jnp.zeros(6, query_rgb.dtype)
+    ok, steps = jnp.asarray(True), jnp.asarray(0, jnp.int32)
+
+    if config.solver == "photometric":
+        T_final = _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config)
+        steps = jnp.asarray(config.adam_steps, jnp.int32)
+        last_problem, T_last = problem0, invert_pose(T_final) @ T_world_cam_init
+    else:
+        levels = [gaussian_blur(query_rgb, s) for s in config.pyramid_sigmas] + [query_rgb]
+        n_irls = config.robust_iterations if config.robust_loss != "none" else 1
+        T = T_world_cam_init
+        for rnd in range(config.rerenders):
+            base = problem0 if rnd == 0 else _render_problem(render_fn, query_rgb, camera, T, uv,
+                                                             config)
+            delta = zero
+            for image in levels:
+                problem = base.replace(query_rgb=image)
+                for _ in range(n_irls):
+                    if config.robust_loss != "none":
+                        r, _ = residual_and_mask(delta, problem.replace(weight=base.weight))
+                        w = _robust_weight(jax.lax.stop_gradient(jnp.sum(r * r, -1)), config)
+                        problem = problem.replace(weight=base.weight * w)
+                    delta, ok_i, steps_i = _solve(problem, delta, config)
+                    ok, steps = ok & ok_i, steps + steps_i
+            T = T @ invert_pose(se3_exp(delta))
+        T_final = T
+        last_problem, T_last = problem, se3_exp(delta)
+
+    # Acceptance on the first rendering: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
+    delta_total = se3_log(invert_pose(T_final) @ T_world_cam_init)
+    r0, valid0 = residual_and_mask(zero, problem0)
+    rf, validf = residual_and_mask(delta_total, problem0)
+    both = valid0 & validf
+    n_both = jnp.maximum(jnp.sum(both), 1)
+    cost_initial = jnp.sum(jnp.where(both, _robust_rho(jnp.sum(r0 * r0, -1), config), 0)) / n_both
+    cost_final = jnp.sum(jnp.where(both, _robust_rho(jnp.sum(rf * rf, -1), config), 0)) / n_both
+    cost_final = jnp.where(jnp.isfinite(cost_final), cost_final, jnp.inf)
+    n0, nf = jnp.sum(valid0), jnp.sum(validf)
+    finite = jnp.all(jnp.isfinite(T_final))
+    enough_final = (nf >= config.min_valid_pixels) & (nf >= config.min_valid_fraction * n0)
+    status = jnp.where(
+        n0 < config.min_valid_pixels, STATUS_TOO_FEW_VALID,
+        jnp.where(~(ok & finite), STATUS_SOLVER_FAILED,
+                  jnp.where(~enough_final, STATUS_TOO_FEW_VALID,
+                            jnp.where(cost_final < cost_initial, STATUS_REFINED,
+                                      STATUS_COST_INCREASED)))).astype(jnp.int32)
+    refined = status == STATUS_REFINED
+    T_out = jnp.where(refined, T_final, T_world_cam_init)
+
+    _, valid_last = residual_and_mask(se3_log(T_last), last_problem)
+    cov_refined = _covariance(last_problem, T_last, jnp.sum(valid_last))
+    cov_init = _covariance(problem0, jnp.eye(4, dtype=T_out.dtype), n0)
+    cov = jnp.where(refined, cov_refined, cov_init)
+    return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _refine_jit(render_fn, query_rgb, camera, T_world_cam_init, key, config):
+    return _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _refine_batch_jit(render_fn, query_rgbs, camera, T_world_cam_inits, keys, config):
+    fn = functools.partial(_refine_one, config=config)
+    return jax.vmap(fn, in_axes=(None, 0, None, 0, 0))(render_fn, query_rgbs, camera,
+                                                       T_world_cam_inits, keys)
+
+
+def _as_pytree_fn(render_fn):
+    if isinstance(render_fn, jax.tree_util.Partial):
+        return render_fn
+    if not callable(render_fn):
+        raise JaxlocError("refine: render_fn is not callable; pass "
+                          "jax.tree_util.Partial(render_pixels, nmap) or a function")
+    return jax.tree_util.Partial(render_fn)
+
+
+def _check_inputs(query_rgb, camera: Camera, T_world_cam, batched: bool, config: RefineConfig):
+    want = (camera.height, camera.width, 3)
+    lead = 1 if batched else 0
+    if query_rgb.ndim != 3 + lead or tuple(query_rgb.shape[lead:]) != want:
+        raise JaxlocError(f"refine: query image has shape {tuple(query_rgb.shape)}, the camera "
+                          f"needs {'(B, ' if batched else '('}{want[0]}, {want[1]}, 3); resize the "
+                          "image or use camera.scaled()")
+    if T_world_cam.shape[lead:] != (4, 4) or (batched and T_world_cam.shape[0] != query_rgb.shape[0]):
+        raise JaxlocError(f"refine: initial pose has shape {tuple(T_world_cam.shape)}; expected "
+                          f"{'(B, 4, 4) with B = number of query images' if batched else '(4, 4)'}")
+    if 2 * config.margin_px >= min(camera.width, camera.height) - 1:
+        raise JaxlocError(f"refine: margin_px={config.margin_px} leaves no pixels in a "
+                          f"{camera.width}x{camera.height} image; lower RefineConfig.margin_px")
+
+
+def _float_dtype():
+    return jnp.result_type(float)
+
+
+def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
+                config: RefineConfig = RefineConfig(), key=None) -> RefineResult:
+    """Refine one query pose (Sec. 3.3); jit-compiled once per (config, image size, render_fn).
+
+    Args:
+        render_fn: ``(camera, T_world_cam (4,4), uv (N,2)) -> (rgb (N,3), depth_z (N,))``.
+        query_rgb: (H, W, 3) float image in [0, 1] matching ``camera``.
+        T_world_cam_init: (4, 4) initial (PnP) camera-to-world pose.
+        key: PRNG key for the pixel sampling (default ``PRNGKey(0)``).
+    """
+    query_rgb = jnp.asarray(query_rgb, _float_dtype())
+    T = jnp.asarray(T_world_cam_init, _float_dtype())
+    _check_inputs(query_rgb, camera, T, False, config)
+    key = jax.random.PRNGKey(0) if key is None else key
+    return _refine_jit(_as_pytree_fn(render_fn), query_rgb, camera, T, key, config)
+
+
+def refine_batch(render_fn: RenderFn, query_rgbs, camera: Camera, T_world_cam_inits,
+                 config: RefineConfig = RefineConfig(), key=None) -> RefineResult:
+    """Refine B queries of one camera in one compiled call (vmap over queries).
+
+    Query b uses the key ``jax.random.split(key, B)[b]``, so ``refine_pose`` with that key gives
+    the same result. Pad a ragged set by repeating a query and dropping its result.
+    """
+    query_rgbs = jnp.asarray(query_rgbs, _float_dtype())
+    T = jnp.asarray(T_world_cam_inits, _float_dtype())
+    _check_inputs(query_rgbs, camera, T, True, config)
+    key = jax.random.PRNGKey(0) if key is None else key
+    keys = jax.random.split(key, query_rgbs.shape[0])
+    return _refine_batch_jit(_as_pytree_fn(render_fn), query_rgbs, camera, T, keys, config)
+
+
+__all__ = ["RenderFn", "RefineConfig", "RefineResult", "refine_pose", "refine_batch",
+           "sample_pixels", "STATUS_NAMES", "STATUS_REFINED", "STATUS_TOO_FEW_VALID",
+           "STATUS_COST_INCREASED", "STATUS_SOLVER_FAILED", "SOLVERS"]

@@ -1,0 +1,121 @@
+"""The warping residual of PNeRFLoc's rendering-based refinement (paper Sec. 3.3, Eq. 10-11).
+
+A set of pixels ``p_i`` was rendered once at the initial camera pose, giving colours ``c_i`` and
+camera-z depths ``d_i``; back-projected, they are the points ``x_i`` in the *initial* camera frame.
+For a pose update ``delta`` (SE(3) tangent, translation first) the camera moves as
+
+    T_cam_world = se3_exp(delta) @ T_cam_world_init        (left perturbation of T_cam_world)
+
+so the point seen by the new camera is ``x'_i = se3_exp(delta) @ x_i`` and the warp is
+``W(p_i) = pi(x'_i)`` (Eq. 11). The residual of pixel i is (Eq. 10, squared in the LM form)
+
+    r_i(delta) = sqrt(w_i) * m_i(delta) * (I_q(W(p_i)) - c_i)          in R^3
+
+with ``I_q`` the query image sampled bilinearly, ``w_i`` the pixel's fixed weight (blank-depth
+mask times an optional robust weight) and ``m_i`` = 1 when ``W(p_i)`` lies inside the image and in
+front of the camera, else 0 (masked, not dropped: shapes stay fixed).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jaxtyping import Array, Bool, Float
+
+from jaxloc.geometry import Camera, project, se3_exp, unproject
+
+_MIN_WARPED_Z = 1e-6  # a warped point must lie this far in front of the camera (metres)
+
+
+def bilinear_sample(image: Float[Array, "h w c"], uv_pixels: Float[Array, "n 2"]
+                    ) -> tuple[Float[Array, "n c"], Bool[Array, "n"]]:
+    """Bilinear lookup of ``image`` at sub-pixel ``uv_pixels`` -> (values, inside).
+
+    Pixel centres are at integer (u, v) (see :mod:`jaxloc.geometry`). ``inside`` is True where
+    ``0 <= u <= W-1`` and ``0 <= v <= H-1``; outside it the value is the clamped border sample
+    (finite, with a finite gradient), and callers mask it.
+    """
+    h, w = image.shape[0], image.shape[1]
+    u, v = uv_pixels[..., 0], uv_pixels[..., 1]
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    u = jnp.clip(u, 0.0, w - 1.0)
+    v = jnp.clip(v, 0.0, h - 1.0)
+    u0 = jnp.clip(jnp.floor(u), 0, w - 2).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor(v), 0, h - 2).astype(jnp.int32)
+    a = (u - u0)[..., None]
+    b = (v - v0)[..., None]
+    top = image[v0, u0] * (1 - a) + image[v0, u0 + 1] * a
+    bottom = image[v0 + 1, u0] * (1 - a) + image[v0 + 1, u0 + 1] * a
+    return top * (1 - b) + bottom * b, inside
+
+
+@struct.dataclass
+class WarpProblem:
+    """Everything the warping residual needs; a pytree (vmaps over queries).
+
+    Attributes:
+        query_rgb: (H, W, 3) query image I_q (possibly blurred, for a pyramid level).
+        camera: intrinsics shared by the rendering and the query.
+        xyz_cam: (N, 3) rendered pixels back-projected into the initial camera frame.
+        rgb_rendered: (N, 3) rendered colours c_i.
+        weight: (N,) fixed per-pixel weights w_i >= 0 (blank-depth mask x robust weight).
+    """
+
+    query_rgb: Float[Array, "h w 3"]
+    camera: Camera
+    xyz_cam: Float[Array, "n 3"]
+    rgb_rendered: Float[Array, "n 3"]
+    weight: Float[Array, "n"]
+
+
+def make_problem(query_rgb, camera: Camera, uv_pixels: Float[Array, "n 2"],
+                 rgb_rendered: Float[Array, "n 3"], depth_z: Float[Array, "n"],
+                 weight: Float[Array, "n"]) -> WarpProblem:
+    """Back-project the rendered pixels (camera-z depth) and bundle the problem."""
+    return WarpProblem(query_rgb, camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
+                       weight)
+
+
+def warp(delta: Float[Array, "6"], problem: WarpProblem
+         ) -> tuple[Float[Array, "n 2"], Bool[Array, "n"]]:
+    """Eq. 11: warped pixels W(p_i) in the query, and whether each lies in front of the camera."""
+    T_new_init = se3_exp(delta)
+    xyz_new = problem.xyz_cam @ T_new_init[:3, :3].T + T_new_init[:3, 3]
+    uv, z = project(problem.camera, xyz_new)
+    return uv, z > _MIN_WARPED_Z
+
+
+def residual_and_mask(delta: Float[Array, "6"], problem: WarpProblem
+                      ) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
+    """Unweighted colour residual ``I_q(W(p_i)) - c_i`` and the validity mask m_i."""
+    uv, in_front = warp(delta, problem)
+    sampled, inside = bilinear_sample(problem.query_rgb, uv)
+    valid = inside & in_front & (problem.weight > 0)
+    r = jnp.where(valid[:, None], sampled - problem.rgb_rendered, 0.0)
+    return r, valid
+
+
+def residual(delta: Float[Array, "6"], problem: WarpProblem) -> Float[Array, "n 3"]:
+    """The weighted warping residual ``r_i(delta)`` (optimistix ``fn(y, args)`` shape)."""
+    r, _ = residual_and_mask(delta, problem)
+    return r * jnp.sqrt(problem.weight)[:, None]
+
+
+def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h w c"]:
+    """Separable Gaussian blur (edge-replicated), ``sigma`` in pixels; identity for sigma <= 0."""
+    if sigma <= 0:
+        return image
+    radius = max(1, int(3.0 * sigma + 0.5))
+    x = jnp.arange(-radius, radius + 1, dtype=image.dtype)
+    k = jnp.exp(-0.5 * (x / sigma) ** 2)
+    k = k / jnp.sum(k)
+    pad = jnp.pad(image, ((radius, radius), (radius, radius), (0, 0)), mode="edge")
+    h, w = image.shape[0], image.shape[1]
+    rows = sum(k[i] * pad[:, i:i + w] for i in range(2 * radius + 1))
+    return sum(k[i] * rows[i:i + h] for i in range(2 * radius + 1))
+
+
+__all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "residual",
+           "residual_and_mask", "gaussian_blur"]
+_ = jax
