@@ -124,7 +124,7 @@ class Localiser:
             dt = time.perf_counter() - t0
             times.update(self._refine.stage_seconds(out, dt) if hasattr(self._refine, "stage_seconds")
                          else {"render": 0.0, "refine": dt})
-            record["status"] = self._refine.status_name(out)
+            record["status"] = out.status_names()
             record["num_valid_pixels"] = int(out.num_valid)
             record["cost_initial"] = float(out.cost_initial)
             record["cost_final"] = float(out.cost_final)
@@ -148,6 +148,7 @@ def _errors(T_gt, T_est):
 def obtain_map(args, scene, extractor):
     """Load ``--map RUN``; else reuse (or train) the cached map for this scene."""
     from jaxloc import neural_map, train
+    from jaxloc.configs import get_preset
 
     if args.map:
         return neural_map.load_map(Path(args.map))
@@ -156,26 +157,18 @@ def obtain_map(args, scene, extractor):
         print(f"reusing the cached map {run}")
         return neural_map.load_map(run)
     print(f"no --map given: training one into {run} (reused next time)")
-    return train.train_map(scene, train.preset_config(args.preset), run, extractor)
+    return train.train_map(scene, get_preset(args.preset), run, extractor)
 
 
-def render_image(nmap, camera, T_world_cam, scale: float = 0.5, chunk: int = 16384) -> np.ndarray:
+def render_image(nmap, camera, T_world_cam, scale: float = 0.5) -> np.ndarray:
     """Full image rendered at a reduced resolution (for the strips figure)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxloc import neural_map
+    from jaxloc.neural_map import render_pixels_chunked
 
     cam = camera.scaled(max(int(camera.width * scale), 1), max(int(camera.height * scale), 1))
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     uv = np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
-    n = len(uv)
-    pad = (-n) % chunk
-    uv = np.concatenate([uv, np.zeros((pad, 2), np.float32)])
-    fn = jax.jit(neural_map.render_pixels)
-    T = jnp.asarray(T_world_cam, jnp.float32)
-    out = [np.asarray(fn(nmap, cam, T, jnp.asarray(uv[i:i + chunk]))[0]) for i in range(0, len(uv), chunk)]
-    return np.concatenate(out)[:n].reshape(cam.height, cam.width, 3)
+    rgb, _ = render_pixels_chunked(nmap, cam, np.asarray(T_world_cam, np.float32), uv)
+    return rgb.reshape(cam.height, cam.width, 3)
 
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
@@ -259,8 +252,9 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
             strips.append((Path(f.name).stem, img, render_image(nmap, f.camera, r["T_world_cam_pnp"]),
                            render_image(nmap, f.camera, r["T_world_cam"])))
     report.plot_strips(strips, out_dir / "strips.png")
-    rgb_points = np.asarray(getattr(nmap, "rgb", np.full((len(np.asarray(nmap.xyz_world)), 3), 0.7)))
-    viewer.write_viewer(out_dir / "viewer.html", np.asarray(nmap.xyz_world), rgb_points,
+    n_field = nmap.num_field_points  # field points carry colours; keypoint points do not
+    viewer.write_viewer(out_dir / "viewer.html", np.asarray(nmap.xyz_world)[:n_field],
+                        np.asarray(nmap.rgb),
                         [{"T_world_cam_gt": f.T_world_cam,
                           "T_world_cam_est": None if r.get("T_world_cam") is None else np.array(r["T_world_cam"]),
                           "t_err_m": r.get("t_err_m")} for f, r in zip(queries, ordered)],
