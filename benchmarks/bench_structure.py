@@ -14,8 +14,10 @@ Keys (seconds, median of repeats after a warm-up; compile time apart):
 
 * ``features_s_per_query``, ``features_cv2_sift_s_per_query``
 * ``match_s_per_query`` (``match_descriptors`` against the prepared, filtered map),
-  ``match_compile_s``, ``match_matmul_only_s`` (one jitted ``(q @ map.T).max(1)`` over the
-  whole filtered map: what the matmul alone costs) and ``match_vs_matmul_ratio``
+  ``match_compile_s``, ``match_matmul_only_s`` (the same chunked matmul with only a running
+  max, no argmax: what the matmul alone costs), ``match_vs_matmul_ratio``, ``match_gflops``
+* full mode only: ``match_chunk8192_s`` and ``match_chunk_default_vs_8192_speedup`` (the
+  default 1024-row chunk vs 8192), ``match_mutual_ratio_s`` (mutual + ratio tests on)
 * ``pnp_s_per_query`` (``solve_pnp`` with the paper's 20k iterations / 12 px, default solver)
 * ``structure_s_per_query`` = features + match + pnp
 * ``match_prepare_s`` (once per map: filter, normalise, pad, upload), ``structure_map_points``,
@@ -51,6 +53,14 @@ def _median_time(fn, repeats):
     return statistics.median(runs), out
 
 
+@jax.jit
+def _matmul_max_only(q, blocks, n_chunks):
+    """Lower bound for any argmax matcher: the same chunked matmul + one max reduce."""
+    def body(c, best):
+        return jnp.maximum(best, jnp.max(q @ blocks[c].T, axis=1))
+    return jax.lax.fori_loop(0, n_chunks, body, jnp.full((q.shape[0],), -3.0, jnp.float32))
+
+
 def _unit(x):
     return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
 
@@ -70,7 +80,8 @@ def synthetic_problem(num_points: int, seed: int = 0):
     true_idx = rng.choice(kept, n_true, replace=False)
     uv = rng.uniform([0, 0], [599, 339], (NUM_KEYPOINTS, 2))
     z = rng.uniform(1.0, 6.0, n_true)
-    xyz_cam = np.stack([(uv[:n_true, 0] - 299.5) / 300 * z, (uv[:n_true, 1] - 169.5) / 300 * z, z], 1)
+    xyz_cam = np.stack([(uv[:n_true, 0] - 299.5) / 300 * z,
+                        (uv[:n_true, 1] - 169.5) / 300 * z, z], 1)
     xyz[true_idx] = xyz_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
     uv[:n_true] += rng.normal(scale=0.7, size=(n_true, 2))
     q_desc = _unit(rng.standard_normal((NUM_KEYPOINTS, 128), dtype=np.float32))
@@ -82,7 +93,8 @@ def synthetic_problem(num_points: int, seed: int = 0):
 def _query_image():
     import cv2
     from skimage import data
-    return cv2.resize(data.astronaut(), (600, 340), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+    rgb = cv2.resize(data.astronaut(), (600, 340), interpolation=cv2.INTER_AREA)
+    return rgb.astype(np.float32) / 255
 
 
 def run(quick: bool) -> dict[str, float]:
@@ -95,7 +107,8 @@ def run(quick: bool) -> dict[str, float]:
     try:
         from jaxloc.features import get_extractor
         sift = get_extractor("sift")
-        out["features_s_per_query"], kp = _median_time(lambda: sift.detect(rgb, NUM_KEYPOINTS), repeats)
+        out["features_s_per_query"], kp = _median_time(
+            lambda: sift.detect(rgb, NUM_KEYPOINTS), repeats)
         out["features_num_keypoints"] = float(len(kp.uv))
     except ImportError:  # the extractor is someone else's module; fall back to raw cv2
         out["features_s_per_query"] = float("nan")
@@ -118,12 +131,21 @@ def run(quick: bool) -> dict[str, float]:
     out["match_s_per_query"], (idx, _, valid) = _median_time(
         lambda: match_descriptors(q_desc, mmap), repeats)
 
-    filtered = jnp.asarray(desc[scores >= SCORE_THRESHOLD])
     q_pad = jnp.zeros((1024, 128), jnp.float32).at[:NUM_KEYPOINTS].set(q_desc)
-    matmul = jax.jit(lambda q, m: jnp.max(q @ m.T, axis=1))
-    out["match_matmul_only_s"], _ = _median_time(lambda: matmul(q_pad, filtered), repeats)
+    n_chunks = -(-int(mmap.num_points) // mmap.chunk)
+    out["match_matmul_only_s"], _ = _median_time(
+        lambda: _matmul_max_only(q_pad, mmap.desc, n_chunks), repeats)
     out["match_vs_matmul_ratio"] = out["match_s_per_query"] / out["match_matmul_only_s"]
-    del filtered
+    out["match_gflops"] = 2e-9 * 1024 * 128 * float(mmap.num_points) / out["match_s_per_query"]
+    if not quick:  # the chunk-size choice, side by side in the same run
+        mmap_big = prepare_map(desc, chunk=8192, map_mask=scores >= SCORE_THRESHOLD)
+        out["match_chunk8192_s"], _ = _median_time(
+            lambda: match_descriptors(q_desc, mmap_big), repeats)
+        out["match_chunk_default_vs_8192_speedup"] = (out["match_chunk8192_s"]
+                                                      / out["match_s_per_query"])
+        out["match_mutual_ratio_s"], _ = _median_time(
+            lambda: match_descriptors(q_desc, mmap, mutual=True, ratio=0.9), repeats)
+        del mmap_big
 
     out["pnp_s_per_query"], res = _median_time(
         lambda: solve_pnp(uv[valid], xyz[idx[valid]], CAMERA), repeats)

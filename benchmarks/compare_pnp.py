@@ -8,7 +8,8 @@ Gaussian noise of sigma px; the pipeline is :func:`jaxloc.pnp.solve_pnp` with th
 settings (20k iterations, 12 px) and the LM polish. Reports per solver and case the median
 translation / rotation error, the success rate (< 5 cm and < 1 deg, status ok) and the median
 time per solve; ``(raw)`` rows skip jaxloc's LM polish (the solver's own output, which for
-poselib / pycolmap / USAC already includes their local optimisation). ``poselib`` / ``pycolmap`` are skipped when not installed.
+poselib / pycolmap / USAC already includes their local optimisation). ``poselib`` and
+``pycolmap`` are skipped when not installed.
 """
 
 from __future__ import annotations
@@ -63,25 +64,32 @@ def available(solver: str) -> bool:
 
 
 def compare(solvers, cases, trials: int, seed: int = 0):
+    """One row per (case, solver, polish). Solvers take turns on each problem, so load changes
+    on a shared machine hit them alike; times are medians over the trials."""
     rows = []
+    variants = [(s, p) for s in solvers for p in (True, False)]
     for m, outlier_ratio, noise in cases:
         rng = np.random.default_rng(seed)
         problems = [synthetic_matches(rng, m, outlier_ratio, noise) for _ in range(trials)]
-        for solver, polish in [(s, p) for s in solvers for p in (True, False)]:
-            t_err, r_err, times, ok = [], [], [], 0
-            for uv, xyz, T_gt, _ in problems:
+        stats = {v: ([], [], [], 0) for v in variants}
+        for uv, xyz, T_gt, _ in problems:
+            for solver, polish in variants:
                 t0 = time.perf_counter()
                 res = solve_pnp(uv, xyz, CAMERA, solver=solver, polish=polish)
-                times.append(time.perf_counter() - t0)
+                dt = time.perf_counter() - t0
                 te, re = (float(x) for x in pose_error(T_gt, res.T_world_cam))
+                t_err, r_err, times, ok = stats[(solver, polish)]
                 t_err.append(te if res.ok else np.inf)
                 r_err.append(re if res.ok else np.inf)
-                ok += res.ok and te < 0.05 and re < 1.0
-            rows.append(dict(solver=solver + ("" if polish else " (raw)"), m=m, outliers=outlier_ratio, noise=noise,
-                             t_err_cm=100 * float(np.median(t_err)),
-                             r_err_deg=float(np.median(r_err)), success=ok / trials,
-                             ms=1000 * float(np.median(times))))
-            r = rows[-1]
+                times.append(dt)
+                good = res.ok and te < 0.05 and re < 1.0
+                stats[(solver, polish)] = (t_err, r_err, times, ok + good)
+        for (solver, polish), (t_err, r_err, times, ok) in stats.items():
+            r = dict(solver=solver + ("" if polish else " (raw)"), m=m, outliers=outlier_ratio,
+                     noise=noise, t_err_cm=100 * float(np.median(t_err)),
+                     r_err_deg=float(np.median(r_err)), success=ok / trials,
+                     ms=1000 * float(np.median(times)))
+            rows.append(r)
             print(f"| {r['solver']:20s} | {m:5d} | {outlier_ratio:.0%} | {noise:.1f} | "
                   f"{r['t_err_cm']:8.3f} | {r['r_err_deg']:7.4f} | {r['success']:4.0%} | "
                   f"{r['ms']:8.1f} |", flush=True)

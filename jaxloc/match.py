@@ -124,7 +124,8 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
         raise JaxlocError(f"match.prepare_map: map descriptors must be (P, D), got shape "
                           f"{map_desc.shape}; stack one descriptor per map point")
     if chunk < 1:
-        raise JaxlocError(f"match.prepare_map: chunk must be >= 1, got {chunk}; use e.g. 8192")
+        raise JaxlocError(f"match.prepare_map: chunk must be >= 1, got {chunk}; "
+                          f"use e.g. {DEFAULT_CHUNK}")
     index = np.arange(map_desc.shape[0])
     if map_mask is not None:
         map_mask = np.asarray(map_mask, dtype=bool)
@@ -209,7 +210,7 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     Returns:
         idx: (M,) int32 index into the original (unfiltered) map; -1 where there is no
             candidate at all.
-        similarity: (M,) float32 cosine similarity of that match.
+        similarity: (M,) float32 cosine similarity of that match (-3 where idx is -1).
         valid: (M,) bool, False where a test rejected the match, the map had no candidate,
             or the query descriptor was not finite / zero.
     """
@@ -224,7 +225,8 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     d = mmap.desc.shape[2]
     if query_desc.ndim != 2 or query_desc.shape[1] != d:
         raise JaxlocError(f"match.match_descriptors: query descriptors have shape "
-                          f"{query_desc.shape} but the map has dimension {d}; use the same extractor")
+                          f"{query_desc.shape} but the map has dimension {d}; "
+                          "use the same extractor for both")
     m = query_desc.shape[0]
     if m == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)

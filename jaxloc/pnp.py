@@ -114,7 +114,8 @@ def reprojection_errors(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_worl
     xyz_cam = xyz_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     z = xyz_cam[:, 2]
     zs = np.where(z > _MIN_DEPTH, z, 1.0)
-    uv = np.stack([K[0, 0] * xyz_cam[:, 0] / zs + K[0, 2], K[1, 1] * xyz_cam[:, 1] / zs + K[1, 2]], 1)
+    uv = np.stack([K[0, 0] * xyz_cam[:, 0] / zs + K[0, 2],
+                   K[1, 1] * xyz_cam[:, 1] / zs + K[1, 2]], 1)
     err = np.linalg.norm(uv - uv_pixels, axis=1)
     return np.where(z > _MIN_DEPTH, err, np.inf), z
 
