@@ -12,7 +12,7 @@ import pytest
 from jaxloc.data import synthetic
 from jaxloc.errors import JaxlocError
 
-TINY = dict(width=80, height=48, num_references=24, num_queries=6, workers=1, progress=False)
+TINY = dict(width=80, height=48, num_references=40, num_queries=6, workers=1, progress=False)
 # depth reprojection: the PNG step is 0.15 mm, ray casting is float32 (~1 um at 5 m)
 _REPROJ_MEDIAN_M = 0.002
 _REPROJ_P90_M = 0.004
@@ -61,8 +61,8 @@ def test_layout_and_metadata(scenes):
                    "png_depth_scale": 6553.5}
     facts = json.loads((root / "scene.json").read_text())
     assert facts["seed"] == 0 and facts["generator_version"] == synthetic.GENERATOR_VERSION
-    assert (facts["num_references"], facts["num_queries"]) == (24, 6)
-    for sub, n in (("", 24), ("query/", 6)):
+    assert (facts["num_references"], facts["num_queries"]) == (40, 6)
+    for sub, n in (("", 40), ("query/", 6)):
         assert _poses(root / f"{sub}traj.txt").shape == (n, 4, 4)
         for i in (0, n - 1):
             img = cv2.imread(str(root / f"{sub}results/frame{i:06d}.jpg"))
@@ -98,7 +98,7 @@ def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
 
 
-@pytest.mark.parametrize("i,j", [(3, 4), (10, 11), (20, 19)])
+@pytest.mark.parametrize("i,j", [(3, 4), (17, 18), (30, 29)])
 def test_depth_reprojects_into_the_next_frame(scenes, i, j):
     """Back-project frame i's PNG depth with traj.txt, move it into frame j, compare with frame
     j's PNG depth (inverse depth interpolated bilinearly: exact on planes)."""
@@ -128,7 +128,7 @@ def test_depth_valid_everywhere_and_images_textured(scenes):
     root = scenes["a"]
     size = json.loads((root / "scene.json").read_text())["room_size_m"]
     diagonal = float(np.linalg.norm(size))
-    for sub, n in (("", 24), ("query/", 6)):
+    for sub, n in (("", 40), ("query/", 6)):
         for k in range(n):
             d = _depth(root / f"{sub}results/depth{k:06d}.png")
             assert d.min() > 0.2 and d.max() < diagonal, (sub, k)
@@ -216,7 +216,7 @@ def test_replica_reader_reads_the_scene(scenes):
     if not hasattr(data, "load_scene"):
         pytest.skip("jaxloc.data.load_scene not landed yet")
     scene = data.load_scene("replica", data_dir=str(scenes["a"]))
-    assert len(scene.references) == 24 and len(scene.queries) == 6
+    assert len(scene.references) == 40 and len(scene.queries) == 6
     f = scene.references[5]
     assert f.camera.width == 80 and float(f.camera.fx) == pytest.approx(40.0)
     np.testing.assert_allclose(f.T_world_cam, _poses(scenes["a"] / "traj.txt")[5], atol=1e-12)

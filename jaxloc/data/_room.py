@@ -19,10 +19,13 @@ import numpy as np
 TEXTURE_SIZE = 256  # texels per photo side; a photo covers 0.5-2 m, i.e. 2-8 mm per texel
 
 # name -> (loader attribute, crop fraction of the central square). Colour photos first.
-_PHOTOS = (("astronaut", 1.0), ("coffee", 1.0), ("chelsea", 1.0), ("rocket", 1.0),
-           ("immunohistochemistry", 1.0), ("retina", 0.55), ("stereo_motorcycle", 1.0),
-           ("brick", 1.0), ("grass", 1.0), ("gravel", 1.0), ("camera", 1.0), ("coins", 1.0),
-           ("page", 1.0), ("text", 1.0), ("moon", 1.0), ("clock", 1.0), ("cell", 0.8))
+# Left out for large uniform areas (more than 10 % of 16 x 16-texel blocks with std < 0.03):
+# rocket and camera (sky), retina (fundus), clock (wall).
+_PHOTOS = (("astronaut", 1.0), ("coffee", 1.0), ("chelsea", 1.0), ("immunohistochemistry", 1.0),
+           ("stereo_motorcycle", 1.0), ("brick", 1.0), ("grass", 1.0), ("gravel", 1.0),
+           ("coins", 1.0), ("page", 1.0), ("text", 1.0), ("moon", 1.0), ("cell", 0.8))
+
+_FINE_GRAINED = ("brick", "grass", "gravel", "text", "page", "immunohistochemistry", "moon")
 
 # Face slots: the six axis directions of a face normal, then "cylinder side".
 _DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
@@ -106,25 +109,27 @@ class Part:
     scale: np.ndarray
 
 
-def _material(rng: np.random.Generator, textures: Textures, scale_range, n_distinct: int = 1):
-    """Per-slot texture/tint/offset/scale; ``n_distinct`` > 1 gives each slot its own photo."""
-    t = len(textures.names)
-    tex = rng.integers(0, t, size=_SLOTS if n_distinct > 1 else 1)
-    tex = np.broadcast_to(tex, (_SLOTS,)).copy()
-    tint = np.empty((_SLOTS, 3))
-    for s in range(_SLOTS):
-        if textures.grey[tex[s]]:
-            hue = rng.uniform(0, 2 * np.pi)
-            sat = rng.uniform(0.25, 0.6)
-            tint[s] = 1.0 - sat * (0.5 + 0.5 * np.cos(hue + np.array([0.0, 2.1, 4.2])))
-        else:
-            tint[s] = rng.uniform(0.85, 1.0, 3)
-        tint[s] /= tint[s].max()
+def _tint(rng: np.random.Generator, grey: bool) -> np.ndarray:
+    """An RGB multiplier with max 1: a random colour for a grey photo, near-white otherwise."""
+    if grey:
+        hue, sat = rng.uniform(0, 2 * np.pi), rng.uniform(0.25, 0.6)
+        tint = 1.0 - sat * (0.5 + 0.5 * np.cos(hue + np.array([0.0, 2.1, 4.2])))
+    else:
+        tint = rng.uniform(0.85, 1.0, 3)
+    return tint / tint.max()
+
+
+def _material(rng: np.random.Generator, textures: Textures, scale_range, per_slot: bool = False):
+    """Texture/tint/offset/scale of the 7 face slots: one photo, tint and scale for the whole
+    part (``per_slot`` False) or one per slot; the offset is always per slot, so every side
+    shows another crop."""
+    k = _SLOTS if per_slot else 1
+    tex = rng.integers(0, len(textures.names), size=k)
+    tint = np.stack([_tint(rng, textures.grey[i]) for i in tex])
     offset = rng.uniform(0, 2, size=(_SLOTS, 2))
-    scale = np.full(_SLOTS, rng.uniform(*scale_range))
-    if n_distinct > 1:
-        scale = rng.uniform(*scale_range, size=_SLOTS)
-    return tex, tint, offset, scale
+    scale = rng.uniform(*scale_range, size=k)
+    return (np.broadcast_to(tex, (_SLOTS,)).copy(), np.broadcast_to(tint, (_SLOTS, 3)).copy(),
+            offset, np.broadcast_to(scale, (_SLOTS,)).copy())
 
 
 def _box(rng, textures, lo, hi, scale_range=(0.5, 1.2)) -> Part:
@@ -149,8 +154,13 @@ def room_layout(rng: np.random.Generator, textures: Textures,
     the middle of the room stays free for the camera except a small table at the centre.
     """
     lx, ly, lz = size
-    tex, tint, offset, scale = _material(rng, textures, (0.8, 2.0), n_distinct=6)
-    scale[4] = rng.uniform(0.5, 1.0)   # the floor, seen at grazing angles: finer texture
+    tex, tint, offset, scale = _material(rng, textures, (0.8, 2.0), per_slot=True)
+    # floor and ceiling are seen at grazing angles: fine-grained photos at a smaller scale
+    fine = [i for i, name in enumerate(textures.names) if name in _FINE_GRAINED] or [0]
+    for slot in (4, 5):
+        tex[slot] = fine[rng.integers(len(fine))]
+        tint[slot] = _tint(rng, textures.grey[tex[slot]])
+        scale[slot] = rng.uniform(0.4, 0.8)
     parts = [Part("room", np.zeros(3), np.array(size, float), tex, tint, offset, scale)]
 
     def place(u0, u1, depth, z0, z1, wall):
