@@ -121,6 +121,21 @@ def test_non_finite_inputs():
     assert solve_pnp(uv, xyz, bad_cam).status.startswith("failed:")
 
 
+def test_planar_scene():
+    """All points on one (tilted) wall: P3P handles planar scenes; not flagged degenerate."""
+    rng = np.random.default_rng(9)
+    T_gt = _pose(rng)
+    uv = rng.uniform([0, 0], [599, 339], (300, 2))
+    xn, yn = (uv[:, 0] - 299.5) / 300, (uv[:, 1] - 169.5) / 300
+    z = 3.0 / (1.0 - 0.3 * xn)  # the plane z = 3 + 0.3 x in the camera frame
+    xyz = np.stack([xn * z, yn * z, z], 1) @ T_gt[:3, :3].T + T_gt[:3, 3]
+    uv[:150] = rng.uniform([0, 0], [599, 339], (150, 2))
+    res = solve_pnp(uv, xyz, CAMERA)
+    assert res.ok
+    t_err, r_err = pose_error(T_gt, res.T_world_cam)
+    assert t_err < _EXACT_M and r_err < _EXACT_DEG
+
+
 def test_degenerate_collinear_points_fail():
     rng = np.random.default_rng(7)
     s = rng.uniform(0, 1, 50)
