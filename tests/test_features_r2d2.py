@@ -253,21 +253,22 @@ def test_multiscale_top5000_matches_reference(extractors, image):
 @needs_shared
 def test_extractor_detect_and_describe_agree(extractors):
     """detect = single scale, strongest first; describe at the detected (integer) pixels
-    reproduces the descriptors; at half-pixel offsets it is the normalised bilinear blend."""
+    reproduces the descriptors; at half-pixel offsets it is the normalised bilinear blend;
+    outside the image it clamps to the border."""
     import cv2
 
     ext = extractors("N16")
     assert isinstance(ext, Extractor) and ext.dim == 128
     rgb = cv2.resize(cv2.imread(str(R2D2_DIR / "reference" / "boat.png"))[:, :, ::-1],
-                     (160, 96), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+                     (288, 176), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
     kp = ext.detect(rgb, 100)
     assert 0 < len(kp) <= 100 and np.all(np.diff(kp.scores) <= 0)
     np.testing.assert_allclose(np.linalg.norm(kp.descriptors, axis=1), 1, atol=1e-5)
     np.testing.assert_allclose(ext.describe(rgb, kp.uv), kp.descriptors, atol=1e-5)
     dense = np.asarray(ext.dense(rgb)["descriptors"])
-    uv = np.array([[10.5, 20.0], [0.0, 0.0], [159.0, 95.0]], np.float32)
+    uv = np.array([[10.5, 20.0], [0.0, 0.0], [287.0, 175.0], [-3.0, 400.0]], np.float32)
     blend = dense[20, 10] + dense[20, 11]
-    want = np.stack([blend / np.linalg.norm(blend), dense[0, 0], dense[95, 159]])
+    want = np.stack([blend / np.linalg.norm(blend), dense[0, 0], dense[175, 287], dense[175, 0]])
     np.testing.assert_allclose(ext.describe(rgb, uv), want, atol=1e-5)
 
 

@@ -220,12 +220,16 @@ def _forward(variables, img_norm, mchan: int, rel_thr: float, rep_thr: float):
     return out
 
 
-def extract_keypoints(variables, mchan: int, img_norm: np.ndarray, config: R2D2Config):
+def extract_keypoints(variables, mchan: int, img_norm: np.ndarray, config: R2D2Config,
+                      full_res_out: dict | None = None):
     """Multi-scale R2D2 keypoints of one image, as the original ``extract_multiscale``.
 
     Args:
         variables, mchan: from :func:`variables_from_state_dict`.
         img_norm: (H, W, 3) float32 normalised image (:func:`normalise_rgb`).
+        config: scales, thresholds, top-k.
+        full_res_out: the network's output on ``img_norm`` itself (with the same thresholds), if
+            already computed; reused for the s = 1 level.
     Returns:
         xys (N, 3) float32 (x, y, scale), descriptors (N, 128) float32, scores (N,) float32, in
         ascending score order (the original's storage order), N <= config.top_k.
@@ -240,8 +244,11 @@ def extract_keypoints(variables, mchan: int, img_norm: np.ndarray, config: R2D2C
     while s + 0.001 >= max(config.min_scale, config.min_size / max(h, w)):
         if s - 0.001 <= min(config.max_scale, config.max_size / max(h, w)):
             nh, nw = level.shape[:2]
-            out = _forward(variables, jnp.asarray(level), mchan, config.reliability_thr,
-                           config.repeatability_thr)
+            if s == 1.0 and full_res_out is not None:
+                out = full_res_out
+            else:
+                out = _forward(variables, jnp.asarray(level), mchan, config.reliability_thr,
+                               config.repeatability_thr)
             y, x = np.nonzero(np.asarray(out["maxima"]))
             cs.append(np.asarray(out["reliability"])[y, x])
             qs.append(np.asarray(out["repeatability"])[y, x])
@@ -292,7 +299,8 @@ class R2D2Extractor:
     ``detect`` runs :func:`extract_keypoints` with ``config`` (default: PNeRFLoc's single-scale
     query settings) and ``top_k = max_keypoints``; ``describe`` bilinearly samples the single-scale
     dense descriptor map at the pixels and re-normalises. The last image's dense maps are cached,
-    so ``detect`` then ``describe`` on the same image runs the network once.
+    so ``detect`` then ``describe`` on the same image runs the network once (single-entry cache:
+    detecting in many images and then describing them runs it twice per image).
     """
 
     name = "r2d2"
@@ -313,9 +321,9 @@ class R2D2Extractor:
                                   "Quad_L2Net_ConfCFS (R2D2 WASF models) is supported")
         return cls(variables, mchan, config)
 
-    def dense(self, rgb: np.ndarray) -> dict[str, np.ndarray]:
-        """Single-scale maps at the image's resolution: descriptors (H, W, 128), reliability
-        (H, W), repeatability (H, W), maxima (H, W) bool (the NMS keypoint mask)."""
+    def dense(self, rgb: np.ndarray) -> dict[str, jax.Array]:
+        """Single-scale maps at the image's resolution (jax arrays): descriptors (H, W, 128),
+        reliability (H, W), repeatability (H, W), maxima (H, W) bool (the NMS keypoint mask)."""
         rgb = check_rgb(rgb, "r2d2")
         key = hashlib.blake2b(np.ascontiguousarray(rgb).tobytes(), digest_size=16).digest()
         key += repr((rgb.shape, self.config.reliability_thr, self.config.repeatability_thr)).encode()
@@ -331,7 +339,8 @@ class R2D2Extractor:
         if max_keypoints <= 0:
             return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
                              np.zeros((0,), np.float32))
-        xys, desc, scores = extract_keypoints(self.variables, self.mchan, normalise_rgb(rgb), cfg)
+        xys, desc, scores = extract_keypoints(self.variables, self.mchan, normalise_rgb(rgb), cfg,
+                                              full_res_out=self.dense(rgb))
         order = slice(None, None, -1)  # strongest first
         return Keypoints(np.ascontiguousarray(xys[order, :2]), np.ascontiguousarray(desc[order]),
                          np.ascontiguousarray(scores[order]))
@@ -387,7 +396,8 @@ def _main(argv: Sequence[str] | None) -> int:
                  repeatability=np.asarray(out["repeatability"]))
         print(f"wrote {args.dense}")
     if args.keypoints:
-        xys, desc, scores = extract_keypoints(ext.variables, ext.mchan, normalise_rgb(rgb), cfg)
+        xys, desc, scores = extract_keypoints(ext.variables, ext.mchan, normalise_rgb(rgb), cfg,
+                                              full_res_out=ext.dense(rgb) if args.dense else None)
         np.savez(args.keypoints, imsize=np.array([rgb.shape[1], rgb.shape[0]]), keypoints=xys,
                  descriptors=desc, scores=scores)
         print(f"wrote {args.keypoints} ({len(scores)} keypoints)")
