@@ -222,3 +222,31 @@ def test_replica_reader_reads_the_scene(scenes):
     np.testing.assert_allclose(f.T_world_cam, _poses(scenes["a"] / "traj.txt")[5], atol=1e-12)
     np.testing.assert_allclose(f.depth(), _depth(scenes["a"] / "results/depth000005.png"),
                                atol=1e-6)
+
+
+def test_embree_and_trimesh_backends_agree():
+    spec, embree = synthetic.build_scene(0, 32, 24, 4, 0)
+    if embree.backend != "embree":
+        pytest.skip("embreex is not installed")
+    slow = synthetic.RayCaster(spec.world.mesh.vertices, spec.world.mesh.faces, "trimesh")
+    cam = synthetic.Intrinsics.default(32, 24)
+    for T in spec.refs_T[:2]:
+        np.testing.assert_allclose(synthetic.cast_depth(slow, cam, T),
+                                   synthetic.cast_depth(embree, cam, T), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_parallel_rendering_writes_the_same_bytes(tmp_path):
+    """Worker processes (spawned) render exactly what the in-process path renders."""
+    opts = dict(TINY, num_references=6, num_queries=2)
+    serial = synthetic.generate(tmp_path / "serial", seed=0, **opts)
+    parallel = synthetic.generate(tmp_path / "parallel", seed=0, **dict(opts, workers=2))
+    assert _files(serial) == _files(parallel)
+
+
+def test_regenerating_removes_stale_frames(tmp_path):
+    out = synthetic.generate(tmp_path / "s", seed=0, **dict(TINY, num_references=5,
+                                                             num_queries=1))
+    synthetic.generate(out, seed=0, **dict(TINY, num_references=3, num_queries=1))
+    assert sorted(p.name for p in (out / "results").glob("frame*.jpg")) == [
+        "frame000000.jpg", "frame000001.jpg", "frame000002.jpg"]

@@ -69,23 +69,33 @@ class Intrinsics:
 
 
 class RayCaster:
-    """First-hit ray casting on a triangle mesh: embree if available, else trimesh's engine."""
+    """First-hit ray casting on a triangle mesh: embree (``backend="embree"``, via embreex,
+    trimesh's fast engine) or trimesh's pure-Python engine (``"trimesh"``, slow);
+    ``"auto"`` picks embree when it is installed."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        self.backend = "embree"
-        try:
-            from embreex import rtcore_scene
-            from embreex.mesh_construction import TriangleMesh
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, backend: str = "auto"):
+        if backend not in ("auto", "embree", "trimesh"):
+            raise JaxlocError(f"synthetic: unknown ray backend {backend!r}; use auto, embree "
+                              "or trimesh")
+        if backend in ("auto", "embree"):
+            try:
+                from embreex import rtcore_scene
+                from embreex.mesh_construction import TriangleMesh
+            except ImportError:
+                if backend == "embree":
+                    raise JaxlocError("synthetic: embreex is not installed; pip install "
+                                      "embreex or use the trimesh backend") from None
+            else:
+                self.backend = "embree"
+                self._scene = rtcore_scene.EmbreeScene()
+                TriangleMesh(scene=self._scene, vertices=vertices.astype(np.float32),
+                             indices=faces.astype(np.int32))
+                return
+        import trimesh
 
-            self._scene = rtcore_scene.EmbreeScene()
-            TriangleMesh(scene=self._scene, vertices=vertices.astype(np.float32),
-                         indices=faces.astype(np.int32))
-        except ImportError:
-            import trimesh
-
-            self.backend = "trimesh"
-            self._mesh = trimesh.Trimesh(vertices, faces, process=False)
-            self._engine = trimesh.ray.ray_triangle.RayMeshIntersector(self._mesh)
+        self.backend = "trimesh"
+        self._engine = trimesh.ray.ray_triangle.RayMeshIntersector(
+            trimesh.Trimesh(vertices, faces, process=False))
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``origins``, ``dirs`` (N, 3) -> (face (N,) int, -1 = miss; t (N,) in units of |dir|)."""
@@ -99,6 +109,8 @@ class RayCaster:
                                                    return_locations=True)
         face = np.full(len(origins), -1, np.int64)
         t = np.full(len(origins), np.inf)
+        if len(ray) == 0:
+            return face, t
         face[ray] = tri
         d = dirs[ray]
         t[ray] = np.einsum("ij,ij->i", loc - origins[ray], d) / np.einsum("ij,ij->i", d, d)
@@ -322,7 +334,8 @@ class SceneSpec:
 
 
 def build_scene(seed: int, width: int, height: int, num_references: int, num_queries: int,
-                focal: Optional[float] = None) -> tuple[SceneSpec, RayCaster]:
+                focal: Optional[float] = None,
+                ray_backend: str = "auto") -> tuple[SceneSpec, RayCaster]:
     """Room, lights, trajectory and query poses of ``seed`` (deterministic; no files)."""
     rng = np.random.default_rng(seed)
     size = (float(rng.uniform(4.6, 5.8)), float(rng.uniform(3.8, 4.6)),
@@ -331,7 +344,7 @@ def build_scene(seed: int, width: int, height: int, num_references: int, num_que
     parts = _room.room_layout(rng, textures, size)
     mesh = _room.room_mesh(parts)
     lights = _room.room_lights(rng, size)
-    caster = RayCaster(mesh.vertices, mesh.faces)
+    caster = RayCaster(mesh.vertices, mesh.faces, ray_backend)
     cam = Intrinsics.default(width, height, focal)
     refs_T = reference_trajectory(rng, size, num_references)
     table_xy = np.array(size[:2]) / 2
@@ -364,9 +377,9 @@ def _cam_params(cam: Intrinsics) -> str:
 _WORKER: dict = {}
 
 
-def _worker_init(world: World, cam: Intrinsics, antialias: bool) -> None:
+def _worker_init(world: World, cam: Intrinsics, antialias: bool, ray_backend: str) -> None:
     _WORKER.update(world=world, cam=cam, antialias=antialias,
-                   caster=RayCaster(world.mesh.vertices, world.mesh.faces))
+                   caster=RayCaster(world.mesh.vertices, world.mesh.faces, ray_backend))
 
 
 def _render_task(folder: str, index: int, T_world_cam: np.ndarray) -> int:
@@ -379,7 +392,7 @@ def _render_task(folder: str, index: int, T_world_cam: np.ndarray) -> int:
 def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
              num_references: int = 200, num_queries: int = 60, focal: Optional[float] = None,
              antialias: bool = True, workers: Optional[int] = None,
-             progress: bool = True) -> Path:
+             progress: bool = True, ray_backend: str = "auto") -> Path:
     """Write the synthetic scene of ``seed`` to ``out_dir`` (layout in the module docstring).
 
     Args:
@@ -392,6 +405,8 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         antialias: 4 colour samples per pixel (else the centre sample only).
         workers: rendering processes (default: the CPU count, at most 8; 1 = in-process).
         progress: show a tqdm bar.
+        ray_backend: ``"auto"``, ``"embree"`` or ``"trimesh"`` (see :class:`RayCaster`); the
+            backends agree to float32 precision, so the files do not depend on it in practice.
     Returns:
         ``out_dir``. ``scene.json`` is written last, so its presence marks a complete scene.
     """
@@ -403,18 +418,21 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         raise JaxlocError(f"synthetic: need >= 2 references and >= 0 queries (got "
                           f"{num_references}, {num_queries})")
     out_dir = Path(out_dir)
-    spec, caster = build_scene(seed, width, height, num_references, num_queries, focal)
+    spec, caster = build_scene(seed, width, height, num_references, num_queries, focal,
+                               ray_backend)
     folders = {"ref": out_dir / "results", "query": out_dir / "query" / "results"}
+    (out_dir / "scene.json").unlink(missing_ok=True)
     for f in folders.values():
         f.mkdir(parents=True, exist_ok=True)
-    (out_dir / "scene.json").unlink(missing_ok=True)
+        for stale in [*f.glob("frame[0-9]*.jpg"), *f.glob("depth[0-9]*.png")]:
+            stale.unlink()   # frames of an earlier, longer scene would be read as ours
     tasks = [(str(folders["ref"]), i, T) for i, T in enumerate(spec.refs_T)]
     tasks += [(str(folders["query"]), i, T) for i, T in enumerate(spec.queries_T)]
     workers = min(os.cpu_count() or 1, 8) if workers is None else max(1, int(workers))
     bar = tqdm(total=len(tasks), desc=f"synthetic seed {seed}", unit="frame",
                disable=not progress)
     if workers == 1:
-        _worker_init(spec.world, spec.camera, antialias)
+        _worker_init(spec.world, spec.camera, antialias, caster.backend)
         for task in tasks:
             _render_task(*task)
             bar.update()
@@ -422,7 +440,7 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(
                 workers, mp_context=ctx, initializer=_worker_init,
-                initargs=(spec.world, spec.camera, antialias)) as pool:
+                initargs=(spec.world, spec.camera, antialias, caster.backend)) as pool:
             for fut in concurrent.futures.as_completed([pool.submit(_render_task, *t)
                                                         for t in tasks]):
                 fut.result()
