@@ -144,6 +144,14 @@ def test_bad_inputs_are_one_line_errors():
     blank = ext.detect(np.zeros((40, 40, 3), np.float32), 10)
     assert len(blank) == 0 and blank.descriptors.shape == (0, 128)
     assert ext.describe(np.zeros((40, 40, 3), np.float32), np.zeros((0, 2))).shape == (0, 128)
+    # flat image -> zero rows (similarity 0 with everything); off-image pixels are clamped
+    uv = np.array([[0, 0], [39, 39], [-5, 3], [100, 100]], np.float32)
+    np.testing.assert_array_equal(ext.describe(np.zeros((40, 40, 3), np.float32), uv), 0.0)
+    rng = np.random.default_rng(0)
+    noise = rng.random((40, 40, 3)).astype(np.float32)
+    d = ext.describe(noise, uv)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(d[3], ext.describe(noise, np.array([[39, 39]], np.float32))[0])
 
 
 def test_speed_600x340():

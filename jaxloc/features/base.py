@@ -7,6 +7,10 @@ An extractor does two things on an (H, W, 3) float32 RGB image in [0, 1]:
 * ``describe(rgb, uv)`` -> (M, D) L2-normalised descriptors at arbitrary given pixels (a dense
   descriptor lookup; used for map points, whose pixel positions come from elsewhere).
 
+Descriptor rows have unit L2 norm, except where the image gives no signal at all (e.g. SIFT on a
+perfectly flat patch), where the row is all zeros: cosine similarity 0 with everything, so such
+points never match.
+
 ``describe(rgb, detect(rgb, n).uv)`` equals ``detect(rgb, n).descriptors`` (to float rounding) for
 every extractor here, so map descriptors built with ``describe`` match query descriptors from
 ``detect``.

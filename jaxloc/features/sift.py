@@ -160,7 +160,8 @@ class SiftExtractor:
     def describe(self, rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """(H, W, 3) RGB, (M, 2) pixels -> (M, 128) RootSIFT at those pixels.
 
-        Pixels outside the image are clamped to its border before description.
+        Pixels outside the image are clamped to its border before description. A perfectly flat
+        patch (no gradient) gets an all-zero row.
         """
         rgb = check_rgb(rgb, "sift.describe")
         uv = check_uv(uv, "sift.describe")
