@@ -93,16 +93,19 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     bins = (np.rint(np.arctan2(dy, dx) * (n_bins / (2 * np.pi))).astype(np.int32) % n_bins)
 
     r = int(round(4.5 * sigma))
+    # pad by r (magnitude 0 outside) so every window is a fixed set of flat-index offsets
+    mag = np.pad(mag, r)
+    bins = np.pad(bins, r)
+    wp = w + 2 * r
     off = np.arange(-r, r + 1)
     oy, ox = np.meshgrid(off, off, indexing="ij")
     weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
+    offsets = (oy * wp + ox).ravel().astype(np.int64)
     m = uv_pixels.shape[0]
-    xs = np.rint(uv_pixels[:, 0]).astype(np.int32)[:, None] + ox.ravel().astype(np.int32)[None]
-    ys = np.rint(uv_pixels[:, 1]).astype(np.int32)[:, None] + oy.ravel().astype(np.int32)[None]
-    outside = (xs < 0) | (xs >= w) | (ys < 0) | (ys >= h)
-    lin = np.clip(ys, 0, h - 1) * w + np.clip(xs, 0, w - 1)
+    u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
+    lin = ((v + r) * wp + (u + r))[:, None] + offsets[None]
     vals = np.take(mag.ravel(), lin) * weight[None]
-    vals[outside] = 0.0
     flat = np.take(bins.ravel(), lin) + (np.arange(m, dtype=np.int32) * n_bins)[:, None]
     hist = np.bincount(flat.ravel(), weights=vals.ravel(), minlength=m * n_bins).reshape(m, n_bins)
     hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
