@@ -185,8 +185,9 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
         cell_list.append(cells[ii, jj])
     pts = np.concatenate(pt_list)
     cells = np.concatenate(cell_list)
-    # The own cell of every point always passes (gap 0); make sure float rounding agrees.
-    own = np.floor(rel).astype(np.int64)
+    # A point's own cell, computed exactly as the query computes cells (float32 ops), so that
+    # ``occupied`` agrees with what :func:`sample_rays` looks up.
+    own = np.floor((xyz - origin) * np.float32(1.0 / s)).astype(np.int64)
 
     dims = cells.max(0) + 2
     def pack(c):
@@ -202,7 +203,9 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     col_of_pair = np.arange(len(key)) - np.repeat(start, count)
     cand[row_of_pair, col_of_pair] = pts
     occupied = np.zeros(n_cells + 1, bool)
-    occupied[np.searchsorted(ukey, pack(own))] = True
+    own_row = np.searchsorted(ukey, pack(own))
+    assert np.all(ukey[own_row] == pack(own)), "own cell missing from the table"
+    occupied[own_row] = True
     ucells = cells[start].astype(np.int32)
 
     table_size = 1 << int(np.ceil(np.log2(max(2 * n_cells, 2))))

@@ -1,0 +1,195 @@
+"""Hashed-grid K-NN against brute force; occupancy ray sampling against a numpy reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxloc.errors import JaxlocError
+from jaxloc.neighbours import build_grid, query_neighbours, sample_rays
+
+DIST_TOL = 1e-6  # metres, float32 distances vs the numpy reference
+
+
+def brute_force(xyz: np.ndarray, q: np.ndarray, radius: float, k: int):
+    """Reference: all points with d^2 <= r^2 (float32 like the grid), sorted by (d^2, index)."""
+    d2 = np.sum((xyz[None].astype(np.float32) - q[:, None].astype(np.float32)) ** 2, -1)
+    out = []
+    for i in range(len(q)):
+        m = np.flatnonzero(d2[i] <= np.float32(radius) ** 2)
+        out.append(m[np.lexsort((m, d2[i][m]))][:k])
+    return out, d2
+
+
+def check_against_brute_force(xyz, q, radius, k=8, **kw):
+    grid = build_grid(xyz, radius, k, **kw)
+    idx, dist, valid = (np.asarray(a) for a in query_neighbours(grid, jnp.asarray(q)))
+    ref, d2 = brute_force(xyz, q, radius, k)
+    for i, want in enumerate(ref):
+        got = idx[i][valid[i]]
+        assert np.array_equal(got, want), (i, got, want)
+        # valid slots come first, invalid ones are idx 0 / dist radius
+        assert np.all(valid[i][: len(want)]) and not np.any(valid[i][len(want):])
+        assert np.all(idx[i][len(want):] == 0)
+        np.testing.assert_allclose(dist[i][: len(want)], np.sqrt(d2[i][want]), atol=DIST_TOL)
+        assert np.all(np.diff(dist[i][: len(want)]) >= 0)
+    return idx, dist, valid
+
+
+def test_random_cloud_matches_brute_force():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(0, 1, (3000, 3)).astype(np.float32)
+    q = rng.uniform(-0.1, 1.1, (600, 3)).astype(np.float32)
+    _, _, valid = check_against_brute_force(xyz, q, 0.07, k=8)
+    assert 0 < valid.mean() < 1  # both full and partial neighbourhoods occur
+
+
+def test_surface_cloud_and_cell_sizes():
+    """Points on the faces of a box (like a voxel-downsampled room), queries near the faces."""
+    rng = np.random.default_rng(1)
+    n = 4000
+    xyz = rng.uniform(0, 1, (n, 3))
+    axis = rng.integers(0, 3, n)
+    xyz[np.arange(n), axis] = rng.integers(0, 2, n)  # snap one coordinate to a face
+    xyz = xyz.astype(np.float32)
+    q = xyz[rng.integers(0, n, 500)] + rng.normal(0, 0.02, (500, 3)).astype(np.float32)
+    for cell_size in (None, 0.02, 0.1):  # default (= radius), finer and coarser cells
+        check_against_brute_force(xyz, q, 0.04, k=8, cell_size=cell_size)
+
+
+def test_duplicates_ties_lower_index_first():
+    rng = np.random.default_rng(2)
+    base = rng.uniform(0, 1, (200, 3)).astype(np.float32)
+    xyz = np.concatenate([base, base, base[:50], base[:50]])  # up to 4 copies of a point
+    q = np.concatenate([base[:60], rng.uniform(0, 1, (100, 3)).astype(np.float32)])
+    idx, dist, valid = check_against_brute_force(xyz, q, 0.15, k=8)
+    # a query on a 4-times duplicated point gets the 4 copies first, in index order
+    np.testing.assert_array_equal(idx[0][:4], [0, 200, 400, 450])
+    np.testing.assert_array_equal(dist[0][:4], 0.0)
+    # many exact ties: all points at the same distance from the query
+    ring = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]] * 3,
+                    np.float32) * 0.5
+    check_against_brute_force(ring, np.zeros((1, 3), np.float32), 0.6, k=8)
+
+
+def test_far_and_non_finite_queries_are_invalid():
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(0, 1, (500, 3)).astype(np.float32)
+    grid = build_grid(xyz, 0.1)
+    q = np.array([[5, 5, 5], [-3, 0.5, 0.5], [1e10, 0, 0], [-1e30, 1e30, 0],
+                  [np.nan, 0.5, 0.5], [np.inf, 0, 0]], np.float32)
+    idx, dist, valid = query_neighbours(grid, jnp.asarray(q))
+    assert not np.any(np.asarray(valid))
+    assert np.all(np.asarray(idx) == 0)
+    assert np.all(np.isfinite(np.asarray(dist)))
+
+
+def test_large_outdoor_coordinates_and_sparse_cloud():
+    """Hundreds of metres across, far from the origin: the hash table, not a dense grid."""
+    rng = np.random.default_rng(4)
+    centres = rng.uniform(-400, 400, (30, 3)) + np.array([1000.0, -2000.0, 50.0])
+    xyz = (centres[:, None] + rng.normal(0, 0.3, (30, 100, 3))).reshape(-1, 3).astype(np.float32)
+    q = (xyz[rng.integers(0, len(xyz), 300)] + rng.normal(0, 0.2, (300, 3))).astype(np.float32)
+    grid, *_ = build_grid(xyz, 0.25), None
+    assert grid.num_cells < 1e6  # no dense allocation over the 800 m box
+    check_against_brute_force(xyz, q, 0.25, k=8)
+
+
+def test_k_larger_than_neighbourhood_and_batch_shapes():
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(0, 1, (50, 3)).astype(np.float32)
+    grid = build_grid(xyz, 0.3, k=64)
+    q = rng.uniform(0, 1, (4, 5, 3)).astype(np.float32)
+    idx, dist, valid = query_neighbours(grid, jnp.asarray(q))
+    assert idx.shape == dist.shape == valid.shape == (4, 5, 64)
+    assert idx.dtype == jnp.int32 and dist.dtype == jnp.float32 and valid.dtype == jnp.bool_
+    flat = check_against_brute_force(xyz, q.reshape(-1, 3), 0.3, k=64)[0]
+    np.testing.assert_array_equal(np.asarray(idx).reshape(-1, 64), flat)
+    # vmap over a batch axis gives the same answer
+    idx_v = jax.vmap(lambda x: query_neighbours(grid, x)[0])(jnp.asarray(q))
+    np.testing.assert_array_equal(np.asarray(idx_v), np.asarray(idx))
+
+
+def test_distance_gradient_finite():
+    xyz = np.array([[0, 0, 0], [0.05, 0, 0]], np.float32)
+    grid = build_grid(xyz, 0.1, k=2)
+    g = jax.grad(lambda x: jnp.sum(query_neighbours(grid, x)[1]))(jnp.zeros((1, 3)))
+    assert np.all(np.isfinite(np.asarray(g)))  # also at distance 0 (query on a point)
+    g = jax.grad(lambda x: jnp.sum(query_neighbours(grid, x)[1]))(jnp.array([[0.01, 0.0, 0.0]]))
+    np.testing.assert_allclose(np.asarray(g), [[0.0, 0.0, 0.0]], atol=1e-5)  # +1 - 1 along x
+
+
+def test_bad_input_raises():
+    with pytest.raises(JaxlocError):
+        build_grid(np.zeros((5, 2)), 0.1)
+    with pytest.raises(JaxlocError):
+        build_grid(np.zeros((0, 3)), 0.1)
+    with pytest.raises(JaxlocError):
+        build_grid(np.array([[0, 0, np.nan]]), 0.1)
+    with pytest.raises(JaxlocError):
+        build_grid(np.zeros((5, 3)), 0.0)
+
+
+def reference_samples(grid, xyz, origins, dirs, near, far, n_samples, n_candidates, u):
+    """numpy: candidates at near + (j + u) step, kept when their cell holds a point."""
+    origin, inv = np.asarray(grid.origin), np.float32(1.0 / grid.cell_size)
+    occupied_cells = {tuple(c) for c in np.floor((xyz - origin) * inv).astype(np.int64)}
+    step = (far - near) / n_candidates
+    ts, vs = [], []
+    for r in range(len(origins)):
+        t_c = near + (np.arange(n_candidates) + u[r]) * step
+        x = origins[r] + t_c[:, None] * dirs[r]
+        cells = np.floor((x.astype(np.float32) - origin) * inv).astype(np.int64)
+        keep = t_c[[tuple(c) in occupied_cells for c in cells]][:n_samples]
+        t = np.full(n_samples, far, np.float32)
+        t[: len(keep)] = keep
+        ts.append(t)
+        vs.append(np.arange(n_samples) < len(keep))
+    return np.array(ts), np.array(vs)
+
+
+def _wall_scene():
+    rng = np.random.default_rng(6)
+    xyz = np.concatenate([  # two walls, x = 1.013 and x = 2.027, 1 m x 1 m
+        np.column_stack([np.full(2000, 1.013), rng.uniform(0, 1, (2000, 2))]),
+        np.column_stack([np.full(2000, 2.027), rng.uniform(0, 1, (2000, 2))])]).astype(np.float32)
+    n_rays = 64
+    origins = np.column_stack([np.zeros(n_rays), rng.uniform(0.2, 0.8, (n_rays, 2))])
+    dirs = np.column_stack([np.ones(n_rays), rng.normal(0, 0.1, (n_rays, 2))])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs[-1] = [-1, 0, 0]  # looks away: no samples
+    return xyz, origins.astype(np.float32), dirs.astype(np.float32)
+
+
+def test_sample_rays_matches_reference():
+    xyz, origins, dirs = _wall_scene()
+    grid = build_grid(xyz, 0.05)
+    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), 0.1, 3.0, 16, 200)
+    t, valid = np.asarray(t), np.asarray(valid)
+    t_ref, v_ref = reference_samples(grid, xyz, origins, dirs, 0.1, 3.0, 16, 200,
+                                     np.full((len(origins), 200), 0.5))
+    # a candidate exactly on a cell boundary may round differently in float32: allow 1 ray
+    agree = np.all((valid == v_ref) & (np.abs(t - t_ref) < 1e-4), 1)
+    assert agree.mean() > 0.98, agree.mean()
+    assert not valid[-1].any() and np.all(t[-1] == 3.0)
+    assert valid[:-1, 0].mean() > 0.9  # nearly every other ray hits the first wall
+    tv = np.where(valid, t, 1e9)
+    assert np.all(np.diff(tv, axis=1)[valid[:, 1:]] > 0)  # increasing along the ray
+
+
+def test_sample_rays_jitter_stays_in_strata():
+    xyz, origins, dirs = _wall_scene()
+    grid = build_grid(xyz, 0.05)
+    near, far, n_c = 0.1, 3.0, 100
+    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c,
+                           key=jax.random.PRNGKey(0))
+    t0, _ = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c)
+    t, valid = np.asarray(t), np.asarray(valid)
+    assert valid.sum() > 0
+    assert not np.allclose(t[valid], np.asarray(t0)[valid])
+    s = (t[valid] - near) / ((far - near) / n_c)
+    assert np.all((s >= 0) & (s < n_c))
+    # every jittered sample lies in an occupied cell: it has a point within sqrt(3) cell sizes
+    x = origins[:, None] + t[..., None] * dirs[:, None]
+    d = np.sqrt(((x[valid][:, None] - xyz[None]) ** 2).sum(-1)).min(1)
+    assert np.all(d <= np.sqrt(3) * 0.05 + 1e-5)
