@@ -53,6 +53,20 @@ def _median_time(fn, repeats):
     return statistics.median(runs), out
 
 
+def _interleaved_medians(fns: dict, repeats: int) -> dict[str, float]:
+    """Median seconds of each function, calls alternating so that load changes on a shared
+    machine hit every variant alike (one warm-up call each first)."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    runs = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            runs[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in runs.items()}
+
+
 @jax.jit
 def _matmul_max_only(q, blocks, n_chunks):
     """Lower bound for any argmax matcher: the same chunked matmul + one max reduce."""
@@ -128,24 +142,23 @@ def run(quick: bool) -> dict[str, float]:
     t0 = time.perf_counter()
     match_descriptors(q_desc, mmap)
     out["match_compile_s"] = time.perf_counter() - t0
-    out["match_s_per_query"], (idx, _, valid) = _median_time(
-        lambda: match_descriptors(q_desc, mmap), repeats)
+    idx, _, valid = match_descriptors(q_desc, mmap)
 
     q_pad = jnp.zeros((1024, 128), jnp.float32).at[:NUM_KEYPOINTS].set(q_desc)
     n_chunks = -(-int(mmap.num_points) // mmap.chunk)
-    out["match_matmul_only_s"], _ = _median_time(
-        lambda: _matmul_max_only(q_pad, mmap.desc, n_chunks), repeats)
+    variants = {"match_s_per_query": lambda: match_descriptors(q_desc, mmap),
+                "match_matmul_only_s": lambda: _matmul_max_only(q_pad, mmap.desc, n_chunks)}
+    if not quick:  # the chunk-size choice and the optional tests, side by side in one run
+        mmap_big = prepare_map(desc, chunk=8192, map_mask=scores >= SCORE_THRESHOLD)
+        variants["match_chunk8192_s"] = lambda: match_descriptors(q_desc, mmap_big)
+        variants["match_mutual_ratio_s"] = lambda: match_descriptors(q_desc, mmap, mutual=True,
+                                                                     ratio=0.9)
+    out.update(_interleaved_medians(variants, repeats))
     out["match_vs_matmul_ratio"] = out["match_s_per_query"] / out["match_matmul_only_s"]
     out["match_gflops"] = 2e-9 * 1024 * 128 * float(mmap.num_points) / out["match_s_per_query"]
-    if not quick:  # the chunk-size choice, side by side in the same run
-        mmap_big = prepare_map(desc, chunk=8192, map_mask=scores >= SCORE_THRESHOLD)
-        out["match_chunk8192_s"], _ = _median_time(
-            lambda: match_descriptors(q_desc, mmap_big), repeats)
+    if not quick:
         out["match_chunk_default_vs_8192_speedup"] = (out["match_chunk8192_s"]
                                                       / out["match_s_per_query"])
-        out["match_mutual_ratio_s"], _ = _median_time(
-            lambda: match_descriptors(q_desc, mmap, mutual=True, ratio=0.9), repeats)
-        del mmap_big
 
     out["pnp_s_per_query"], res = _median_time(
         lambda: solve_pnp(uv[valid], xyz[idx[valid]], CAMERA), repeats)

@@ -36,6 +36,13 @@ from jaxloc.geometry import Camera, is_rigid, orthonormalize
 SOLVERS = ("opencv-p3p", "opencv-epnp", "opencv-sqpnp", "usac-magsac", "usac-accurate",
            "poselib", "pycolmap")
 DEFAULT_SOLVER = "usac-magsac"
+"""Picked by ``python -m benchmarks.compare_pnp --trials 5`` (12 cases: M = 100/300/1000,
+50/80 % outliers, 0.5/1 px noise; shared 2-core Xeon, load ~10): after the polish every solver
+reaches the same pose (mean of median errors 0.18 cm / 0.037 deg, 100 % within 5 cm / 1 deg);
+median / worst time per solve: usac-magsac 22 / 33 ms, poselib 13 / 50 ms, pycolmap
+23 / 104 ms, usac-accurate 38 / 80 ms, opencv-p3p 88 / 385 ms, opencv-epnp and opencv-sqpnp
+~1 / 3-6 s (classic RANSAC with 5-point samples at 80 % outliers runs all 20k iterations).
+USAC-MAGSAC is as accurate, has the best worst case and needs no package beyond OpenCV."""
 
 DEFAULT_MIN_INLIERS = 20
 DEFAULT_MIN_INLIER_RATIO = 0.01
