@@ -105,7 +105,8 @@ def test_depth_reprojects_into_the_next_frame(scenes, i, j):
     root = scenes["a"]
     cam = _intrinsics(root)
     T = _poses(root / "traj.txt")
-    d_i, d_j = _depth(root / f"results/depth{i:06d}.png"), _depth(root / f"results/depth{j:06d}.png")
+    d_i = _depth(root / f"results/depth{i:06d}.png")
+    d_j = _depth(root / f"results/depth{j:06d}.png")
     v, u = np.mgrid[0:d_i.shape[0], 0:d_i.shape[1]].astype(np.float64)
     xyz_cam_i = np.stack([(u - cam["cx"]) / cam["fx"] * d_i, (v - cam["cy"]) / cam["fy"] * d_i,
                           d_i], -1).reshape(-1, 3)

@@ -16,8 +16,8 @@ looks around, 1.2-1.8 m high, pitched down); queries are random poses 0.3-1 m an
 from the nearest reference that still see mostly content the references saw.
 
 Rendering: embree (``embreex``, trimesh's fast ray backend; trimesh's pure-Python engine as
-fallback). Colour averages a 4-sample rotated grid per pixel; depth is the camera z of an extra ray
-through the pixel centre, exact up to float32 ray casting and the 1/6553.5 m PNG step.
+fallback). Colour averages a 4-sample rotated grid per pixel; depth is the camera z of an
+extra ray through the pixel centre, exact up to float32 ray casting and the 1/6553.5 m PNG step.
 Deterministic: the same seed gives byte-identical files.
 
 CLI: ``python -m jaxloc.data.synthetic OUT --seed N``.
