@@ -7,7 +7,8 @@ Every surface is textured with a real photograph shipped inside scikit-image (``
 nothing downloaded). Texture coordinates come from the hit point: a planar mapping per face
 (the two world axes in the face's plane, so an image is upright on a wall) and a cylindrical
 mapping on cylinder sides; textures repeat with mirroring, so tiling has no seams. Shading is
-Lambertian (view-independent): ``albedo * (ambient + sum_l I_l max(0, n.l) / (1 + d_l^2 / r0^2))``.
+Lambertian (view-independent, no shadows), two point lights below the ceiling and a
+directional one: ``albedo * (a + s max(0, n.l_sun) + sum_l I_l max(0, n.l_l) / (1 + d_l^2/r0^2))``.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ class Textures:
 
 
 def load_textures(size: int = TEXTURE_SIZE) -> Textures:
-    """The skimage photos, centre-square cropped, area-resized to ``size``, contrast-stretched.
+    """The skimage photos, centre-square cropped, area-resized to ``size`` (a power of two),
+    local contrast equalised (CLAHE on lightness) and stretched to [0.15, 0.95].
 
     A photo that this scikit-image install cannot load offline is skipped (its name is then
     missing from ``names``, which the generator records in scene.json).
@@ -56,6 +58,8 @@ def load_textures(size: int = TEXTURE_SIZE) -> Textures:
     import cv2
     import skimage.data
 
+    if size < 2 or size & (size - 1):
+        raise ValueError(f"texture size must be a power of two (got {size})")
     names, images, grey = [], [], []
     for name, crop in _PHOTOS:
         try:
