@@ -52,6 +52,7 @@ class HashGrid:
 
     Attributes:
         xyz: (P + 1, 3) float32 points, the last row is the far-away sentinel.
+        xyz_soa: the same, transposed (3, P + 1): one gather per coordinate is faster on CPU.
         origin: (3,) float32 world position of cell (0, 0, 0)'s minimum corner.
         table_keys: (T, 3) int32 cell coordinates per hash slot (``INT32_MIN`` = empty).
         table_rows: (T,) int32 row of ``candidates`` per slot (``C`` = the empty row).
@@ -65,6 +66,7 @@ class HashGrid:
     """
 
     xyz: Float[Array, "p1 3"]
+    xyz_soa: Float[Array, "3 p1"]
     origin: Float[Array, "3"]
     table_keys: Int[Array, "t 3"]
     table_rows: Int[Array, "t"]
@@ -212,7 +214,7 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     table_keys, table_rows, max_probe = _insert(ucells, table_size)
     table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
-    return HashGrid(xyz=jnp.asarray(xyz_pad), origin=jnp.asarray(origin, jnp.float32),
+    return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()), origin=jnp.asarray(origin, jnp.float32),
                     table_keys=jnp.asarray(table_keys), table_rows=jnp.asarray(table_rows),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
                     radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe))
@@ -227,8 +229,10 @@ def _cell_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
     mask = grid.table_rows.shape[0] - 1
     home = _hash(cell, mask)
     slots = (home[:, None] + jnp.arange(grid.max_probe + 1, dtype=jnp.int32)) & mask  # (n, D+1)
-    hit = jnp.all(grid.table_keys[slots] == cell[:, None, :], -1) & finite[:, None]
-    rows = jnp.where(hit, grid.table_rows[slots], grid.num_cells)
+    keys = grid.table_keys.at[slots].get(mode="promise_in_bounds")           # (n, D+1, 3)
+    hit = jnp.all(keys == cell[:, None, :], -1) & finite[:, None]
+    rows = jnp.where(hit, grid.table_rows.at[slots].get(mode="promise_in_bounds"),
+                     grid.num_cells)
     return jnp.min(rows, -1)  # at most one slot matches; C otherwise
 
 
@@ -249,9 +253,10 @@ def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"]
     """
     batch = xyz.shape[:-1]
     x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
-    cand = grid.candidates[_cell_rows(grid, x)]                      # (n, L)
-    diff = grid.xyz[cand] - x[:, None, :]                             # (n, L, 3)
-    d2 = jnp.sum(diff * diff, -1)
+    # Gathers with in-bounds promises (all indices are valid by construction): no clamping.
+    cand = grid.candidates.at[_cell_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
+    d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - x[:, i:i + 1]) ** 2
+             for i in range(3))                                                  # (n, L)
     neg, col = jax.lax.top_k(-d2, grid.k)                              # stable: ties by column
     d2k = -neg
     valid = d2k <= np.float32(grid.radius) ** 2
@@ -296,7 +301,7 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
         u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
     t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
     x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
-    occ = grid.occupied[_cell_rows(grid, x.reshape(-1, 3))].reshape(n_rays, n_candidates)
+    occ = grid.occupied.at[_cell_rows(grid, x.reshape(-1, 3))].get(mode="promise_in_bounds").reshape(n_rays, n_candidates)
     rank = jnp.cumsum(occ, -1) - 1
     slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
     t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)
