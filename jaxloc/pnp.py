@@ -66,7 +66,8 @@ class PnPResult:
     """Outcome of :func:`solve_pnp` for one query.
 
     Attributes:
-        T_world_cam: (4, 4) float64 camera-to-world pose (identity when failed).
+        T_world_cam: (4, 4) float64 camera-to-world pose; when failed, the rejected pose
+            if there was one, else the identity.
         inliers: (M,) bool, inliers of the returned pose at the threshold.
         num_inliers: ``inliers.sum()``.
         status: ``"ok"`` or ``"failed: <reason>"``.
@@ -296,8 +297,9 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     try:
         found = _run_ransac(solver, uv_f, xyz_f, K, int(iterations), float(threshold_px),
                             float(confidence), int(seed))
-    except cv2.error as e:  # OpenCV rejects some degenerate inputs with an exception
-        return _failed(m, f"solver error: {str(e).strip().splitlines()[-1][:120]}")
+    except (cv2.error, RuntimeError, ValueError) as e:  # solvers reject some degenerate inputs
+        msg = (str(e).strip().splitlines() or [type(e).__name__])[-1][:120]
+        return _failed(m, f"solver error: {msg}")
     if found is None:
         return _failed(m, "no consensus (RANSAC found no model)")
     T_cam_world, mask = found
