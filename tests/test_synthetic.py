@@ -17,6 +17,7 @@ TINY = dict(width=80, height=48, num_references=40, num_queries=6, workers=1, pr
 _REPROJ_MEDIAN_M = 0.002
 _REPROJ_P90_M = 0.004
 _VISIBLE_TOL_M = 0.02   # larger errors are taken for occlusion / disocclusion
+_PLANAR_TOL = 1e-3      # 1/m: mixed difference of inverse depth on a 2x2 cell (0 on a plane)
 
 
 @pytest.fixture(scope="module")
@@ -90,39 +91,53 @@ def test_same_seed_same_bytes_other_seed_differs(scenes):
     assert json.loads(a["scene.json"])["room_size_m"] != json.loads(c["scene.json"])["room_size_m"]
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of ``img`` at (u, v), and each 2x2 cell's mixed difference a-b-c+d."""
     u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
     fu, fv = u - u0, v - v0
     a, b = img[v0, u0], img[v0, u0 + 1]
     c, d = img[v0 + 1, u0], img[v0 + 1, u0 + 1]
-    return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+    return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv, a - b - c + d
 
 
-@pytest.mark.parametrize("i,j", [(3, 4), (17, 18), (30, 29)])
-def test_depth_reprojects_into_the_next_frame(scenes, i, j):
-    """Back-project frame i's PNG depth with traj.txt, move it into frame j, compare with frame
-    j's PNG depth (inverse depth interpolated bilinearly: exact on planes)."""
-    root = scenes["a"]
+def _reprojection_errors(root: Path, i: int, j: int, T_world_j: np.ndarray):
+    """|z| errors of frame i's depth moved into camera ``T_world_j`` vs frame j's depth, and
+    the share of frame i's pixels compared (planar, non-occluded, inside frame j)."""
     cam = _intrinsics(root)
-    T = _poses(root / "traj.txt")
+    T_world_i = _poses(root / "traj.txt")[i]
     d_i = _depth(root / f"results/depth{i:06d}.png")
     d_j = _depth(root / f"results/depth{j:06d}.png")
     v, u = np.mgrid[0:d_i.shape[0], 0:d_i.shape[1]].astype(np.float64)
     xyz_cam_i = np.stack([(u - cam["cx"]) / cam["fx"] * d_i, (v - cam["cy"]) / cam["fy"] * d_i,
                           d_i], -1).reshape(-1, 3)
-    T_j_i = np.linalg.inv(T[j]) @ T[i]
+    T_j_i = np.linalg.inv(T_world_j) @ T_world_i
     xyz_cam_j = xyz_cam_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     z = xyz_cam_j[:, 2]
     uj = cam["fx"] * xyz_cam_j[:, 0] / z + cam["cx"]
     vj = cam["fy"] * xyz_cam_j[:, 1] / z + cam["cy"]
     inside = (z > 0.1) & (uj >= 0) & (uj < cam["W"] - 1) & (vj >= 0) & (vj < cam["H"] - 1)
-    assert inside.mean() > 0.4, "consecutive references should overlap"
-    z_j = 1.0 / _bilinear(1.0 / d_j, uj[inside], vj[inside])
-    err = np.abs(z_j - z[inside])
-    visible = err < _VISIBLE_TOL_M
-    assert visible.mean() > 0.7
-    assert np.median(err[visible]) < _REPROJ_MEDIAN_M
-    assert np.percentile(err[visible], 90) < _REPROJ_P90_M
+    inv_z_j, mixed = _bilinear(1.0 / d_j, uj[inside], vj[inside])
+    err = np.abs(1.0 / inv_z_j - z[inside])
+    compared = (err < _VISIBLE_TOL_M) & (np.abs(mixed) < _PLANAR_TOL)
+    return err[compared], compared.sum() / len(z)
+
+
+@pytest.mark.parametrize("i,j", [(3, 4), (17, 18), (30, 29)])
+def test_depth_reprojects_into_the_next_frame(scenes, i, j):
+    """Back-project frame i's PNG depth with traj.txt, move it into frame j, compare with frame
+    j's PNG depth (inverse depth interpolated bilinearly: exact on planes). Compared: points
+    landing on a planar 2x2 cell of frame j (not across a depth edge) and not occluded."""
+    root = scenes["a"]
+    T_world_j = _poses(root / "traj.txt")[j]
+    err, share = _reprojection_errors(root, i, j, T_world_j)
+    assert share > 0.3, "consecutive references should overlap"
+    assert np.median(err) < _REPROJ_MEDIAN_M
+    assert np.percentile(err, 90) < _REPROJ_P90_M
+    # negative control: frame j's pose 1 cm off along its optical axis is detected
+    shifted = T_world_j.copy()
+    shifted[:3, 3] += 0.01 * T_world_j[:3, 2]
+    err, _ = _reprojection_errors(root, i, j, shifted)
+    assert np.median(err) > 2 * _REPROJ_MEDIAN_M
 
 
 def test_depth_valid_everywhere_and_images_textured(scenes):

@@ -123,17 +123,14 @@ def _tint(rng: np.random.Generator, grey: bool) -> np.ndarray:
     return tint / tint.max()
 
 
-def _material(rng: np.random.Generator, textures: Textures, scale_range, per_slot: bool = False):
-    """Texture/tint/offset/scale of the 7 face slots: one photo, tint and scale for the whole
-    part (``per_slot`` False) or one per slot; the offset is always per slot, so every side
-    shows another crop."""
-    k = _SLOTS if per_slot else 1
-    tex = rng.integers(0, len(textures.names), size=k)
-    tint = np.stack([_tint(rng, textures.grey[i]) for i in tex])
+def _material(rng: np.random.Generator, textures: Textures, scale_range):
+    """Texture/tint/offset/scale of the 7 face slots of a part: one photo, tint and scale for
+    the whole part, a random offset per slot (every side shows another crop)."""
+    tex = int(rng.integers(0, len(textures.names)))
+    tint = _tint(rng, textures.grey[tex])
     offset = rng.uniform(0, 2, size=(_SLOTS, 2))
-    scale = rng.uniform(*scale_range, size=k)
-    return (np.broadcast_to(tex, (_SLOTS,)).copy(), np.broadcast_to(tint, (_SLOTS, 3)).copy(),
-            offset, np.broadcast_to(scale, (_SLOTS,)).copy())
+    scale = rng.uniform(*scale_range)
+    return (np.full(_SLOTS, tex), np.tile(tint, (_SLOTS, 1)), offset, np.full(_SLOTS, scale))
 
 
 def _box(rng, textures, lo, hi, scale_range=(0.5, 1.2)) -> Part:
@@ -158,13 +155,18 @@ def room_layout(rng: np.random.Generator, textures: Textures,
     the middle of the room stays free for the camera except a small table at the centre.
     """
     lx, ly, lz = size
-    tex, tint, offset, scale = _material(rng, textures, (0.8, 2.0), per_slot=True)
-    # floor and ceiling are seen at grazing angles: fine-grained photos at a smaller scale
-    fine = [i for i, name in enumerate(textures.names) if name in _FINE_GRAINED] or [0]
-    for slot in (4, 5):
-        tex[slot] = fine[rng.integers(len(fine))]
-        tint[slot] = _tint(rng, textures.grey[tex[slot]])
-        scale[slot] = rng.uniform(0.4, 0.8)
+    # six different photos: walls at 1.3-2 m per photo (an identical mirror-period copy is
+    # >= 2.6 m away); floor and ceiling, seen at grazing angles, fine-grained ones at 0.4-0.8 m
+    n = len(textures.names)
+    fine = [i for i, name in enumerate(textures.names) if name in _FINE_GRAINED]
+    fine = fine if len(fine) >= 2 else list(range(n))
+    tex = np.zeros(_SLOTS, np.int64)
+    tex[4:6] = rng.choice(fine, size=2, replace=False)
+    rest = [i for i in range(n) if i not in tex[4:6]]
+    tex[0:4] = rng.choice(rest, size=4, replace=len(rest) < 4)
+    tint = np.stack([_tint(rng, textures.grey[i]) for i in tex])
+    offset = rng.uniform(0, 2, size=(_SLOTS, 2))
+    scale = np.r_[rng.uniform(1.3, 2.0, 4), rng.uniform(0.4, 0.8, 2), 1.0]
     parts = [Part("room", np.zeros(3), np.array(size, float), tex, tint, offset, scale)]
 
     def place(u0, u1, depth, z0, z1, wall):
