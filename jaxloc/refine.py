@@ -35,6 +35,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optax
 import optimistix as optx
@@ -43,7 +44,7 @@ from jaxtyping import Array, Float, Int
 
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, invert_pose, se3_exp, se3_log
-from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem,
+from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, pack_quads,
                          residual, residual_and_mask)
 
 RenderFn = Callable[[Camera, Array, Array], tuple[Array, Array]]
@@ -79,22 +80,30 @@ class RefineConfig:
     solver: str = "lm"
     """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
     "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
-    max_steps: int = 50
-    """Iteration cap of one least-squares solve (per pyramid level and re-weighting round)."""
-    rtol: float = 1e-5
-    atol: float = 1e-6
-    """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad)."""
-    robust_loss: str = "none"
+    max_steps: int = 10
+    """Iteration cap of one least-squares solve on the sharp image (per re-weighting round).
+    Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
+    coarse_max_steps: int = 6
+    """Iteration cap of one solve on each blurred pyramid level."""
+    coarse_pixel_fraction: float = 0.25
+    """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
+    rtol: float = 1e-2
+    atol: float = 1e-3
+    """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad):
+    optimistix stops once the last step is below atol + rtol |delta|; with Gauss-Newton's
+    quadratic convergence the error is then far below the step (measured: same error as 1e-4)."""
+    robust_loss: str = "cauchy"
     """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
-    robust_scale: float = 0.1
+    robust_scale: float = 0.02
     """Robust loss scale k, in colour units (images in [0, 1])."""
-    robust_iterations: int = 3
-    """Re-weighting rounds (weights from the current residuals) when a robust loss is on."""
+    robust_iterations: int = 2
+    """Re-weighting rounds (weights from the current residuals) after the first, unweighted
+    solve on the sharp image, when a robust loss is on (blurred levels are not re-weighted)."""
     rerenders: int = 1
     """R: render at the current pose and solve again, R times in all (paper: 1)."""
-    pyramid_sigmas: tuple[float, ...] = ()
+    pyramid_sigmas: tuple[float, ...] = (4.0,)
     """Gaussian blur sigmas (pixels) of the query pyramid levels solved coarse to fine before
-    the sharp image, e.g. (4.0, 2.0); () = sharp image only."""
+    the sharp image, e.g. (8.0, 4.0); () = sharp image only. The rendered colours stay sharp."""
     min_valid_pixels: int = 32
     """Fall back to the PnP pose with fewer valid pixels than this (initial or final)."""
     min_valid_fraction: float = 0.3
@@ -114,8 +123,11 @@ class RefineConfig:
             bad(f"sampling {self.sampling!r} is unknown; use one of {', '.join(SAMPLINGS)}")
         if self.num_pixels < 7:
             bad(f"num_pixels={self.num_pixels} is too small; use at least 7 (a few thousand is typical)")
-        if self.rerenders < 1 or self.max_steps < 1 or self.robust_iterations < 1 or self.adam_steps < 1:
-            bad("rerenders, max_steps, robust_iterations and adam_steps must be >= 1")
+        counts = (self.rerenders, self.max_steps, self.coarse_max_steps, self.robust_iterations,
+                  self.adam_steps)
+        if min(counts) < 1:
+            bad("rerenders, max_steps, coarse_max_steps, robust_iterations and adam_steps "
+                "must be >= 1")
         if self.robust_scale <= 0:
             bad(f"robust_scale={self.robust_scale} must be > 0")
         if not isinstance(self.pyramid_sigmas, tuple):
@@ -226,16 +238,24 @@ def _warping_loss(delta, problem: WarpProblem):
     return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
-def _solve(problem: WarpProblem, delta0, config: RefineConfig):
-    """One least-squares solve from ``delta0`` -> (delta, ok, num_steps)."""
+def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int):
+    """One least-squares solve from ``delta0`` -> (delta, ok, num_steps).
+
+    ``ok`` is False on a solver error (singular system, non-finite values, divergence); running
+    out of steps is not an error here (the caller's acceptance test judges the result).
+    """
     if config.solver in ("lm", "gauss_newton"):
         cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
-        sol = optx.least_squares(residual, cls(rtol=config.rtol, atol=config.atol), delta0,
-                                 args=problem, max_steps=config.max_steps, throw=False)
-        delta, ok, steps = sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+        # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
+        solver = cls(rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky()))
+        sol = optx.least_squares(residual, solver, delta0,
+                                 args=problem, max_steps=max_steps, throw=False)
+        ok = ((sol.result == optx.RESULTS.successful)
+              | (sol.result == optx.RESULTS.nonlinear_max_steps_reached))
+        delta, steps = sol.value, sol.stats["num_steps"]
     elif config.solver == "jaxopt_lm":
         import jaxopt
-        lm = jaxopt.LevenbergMarquardt(lambda d, p: residual(d, p).ravel(), maxiter=config.max_steps,
+        lm = jaxopt.LevenbergMarquardt(lambda d, p: residual(d, p).ravel(), maxiter=max_steps,
                                        stop_criterion="madsen-nielsen", xtol=config.rtol,
                                        gtol=config.atol * 1e-3, materialize_jac=True,
                                        solver="cholesky", implicit_diff=False)
@@ -304,22 +324,32 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         steps = jnp.asarray(config.adam_steps, jnp.int32)
         last_problem, T_last = problem0, invert_pose(T_final) @ T_world_cam_init
     else:
-        levels = [gaussian_blur(query_rgb, s) for s in config.pyramid_sigmas] + [query_rgb]
-        n_irls = config.robust_iterations if config.robust_loss != "none" else 1
+        # The "adam" ablation is the paper's: one level, its own (L2-norm) loss, no re-weighting.
+        paper = config.solver == "adam"
+        sigmas = () if paper else config.pyramid_sigmas
+        coarse = [pack_quads(gaussian_blur(query_rgb, s)) for s in sigmas]
+        n_coarse = max(7, int(round(config.num_pixels * config.coarse_pixel_fraction)))
+        robust = config.robust_loss != "none" and not paper
         T = T_world_cam_init
         for rnd in range(config.rerenders):
             base = problem0 if rnd == 0 else _render_problem(render_fn, query_rgb, camera, T, uv,
                                                              config)
             delta = zero
-            for image in levels:
-                problem = base.replace(query_rgb=image)
-                for _ in range(n_irls):
-                    if config.robust_loss != "none":
-                        r, _ = residual_and_mask(delta, problem.replace(weight=base.weight))
-                        w = _robust_weight(jax.lax.stop_gradient(jnp.sum(r * r, -1)), config)
-                        problem = problem.replace(weight=base.weight * w)
-                    delta, ok_i, steps_i = _solve(problem, delta, config)
-                    ok, steps = ok & ok_i, steps + steps_i
+            # coarse to fine: blurred levels on a subset of the pixels, plain least squares
+            for quads in coarse:
+                problem = WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
+                                      base.rgb_rendered[:n_coarse], base.weight[:n_coarse])
+                delta, ok_i, steps_i = _solve(problem, delta, config, config.coarse_max_steps)
+                ok, steps = ok & ok_i, steps + steps_i
+            # sharp image, all pixels: one plain solve, then re-weighted rounds (IRLS)
+            problem = base
+            for it in range(1 + (config.robust_iterations if robust else 0)):
+                if it > 0:
+                    r, _ = residual_and_mask(delta, base)
+                    w = _robust_weight(jax.lax.stop_gradient(jnp.sum(r * r, -1)), config)
+                    problem = base.replace(weight=base.weight * w)
+                delta, ok_i, steps_i = _solve(problem, delta, config, config.max_steps)
+                ok, steps = ok & ok_i, steps + steps_i
             T = T @ invert_pose(se3_exp(delta))
         T_final = T
         last_problem, T_last = problem, se3_exp(delta)

@@ -18,8 +18,11 @@ front of the camera, else 0 (masked, not dropped: shapes stay fixed).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from flax import struct
 from jaxtyping import Array, Bool, Float
 
@@ -28,26 +31,84 @@ from jaxloc.geometry import Camera, project, se3_exp, unproject
 _MIN_WARPED_Z = 1e-6  # a warped point must lie this far in front of the camera (metres)
 
 
+def pack_quads(image: Float[Array, "h w c"]) -> Float[Array, "h w 4 c"]:
+    """The 2x2 texel neighbourhood of every pixel, ``[I(v,u), I(v,u+1), I(v+1,u), I(v+1,u+1)]``.
+
+    Sampling a packed image is one gather per point instead of four (edge-replicated at the
+    last row and column, which the clamped lookup never reads as a second corner).
+    """
+    right = jnp.concatenate([image[:, 1:], image[:, -1:]], 1)
+    down = jnp.concatenate([image[1:], image[-1:]], 0)
+    diag = jnp.concatenate([right[1:], right[-1:]], 0)
+    return jnp.stack([image, right, down, diag], -2)
+
+
+def _bilinear(quads, uv_pixels, with_grad: bool):
+    """Values (and d/du, d/dv) of the bilinear interpolant of a packed image, clamped positions."""
+    h, w = quads.shape[0], quads.shape[1]
+    u = jnp.clip(uv_pixels[..., 0], 0.0, w - 1.0)
+    v = jnp.clip(uv_pixels[..., 1], 0.0, h - 1.0)
+    u0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor(v), 0, max(h - 2, 0)).astype(jnp.int32)
+    a = (u - u0)[..., None]
+    b = (v - v0)[..., None]
+    corners = quads[v0, u0]  # (..., 4, C)
+    i00, i01, i10, i11 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :], corners[..., 3, :]
+    top = i00 + (i01 - i00) * a
+    bottom = i10 + (i11 - i10) * a
+    value = top + (bottom - top) * b
+    if not with_grad:
+        return value
+    d_du = (i01 - i00) * (1 - b) + (i11 - i10) * b
+    d_dv = bottom - top
+    # clamped coordinates do not move the sample (the caller masks them anyway)
+    d_du = jnp.where(((uv_pixels[..., 0] >= 0) & (uv_pixels[..., 0] <= w - 1))[..., None], d_du, 0)
+    d_dv = jnp.where(((uv_pixels[..., 1] >= 0) & (uv_pixels[..., 1] <= h - 1))[..., None], d_dv, 0)
+    return value, d_du, d_dv
+
+
+@jax.custom_jvp
+def _bilinear_value(quads, uv_pixels):
+    return _bilinear(quads, uv_pixels, False)
+
+
+@functools.partial(_bilinear_value.defjvp, symbolic_zeros=True)
+def _bilinear_value_jvp(primals, tangents):
+    # One pass gives the value and the image gradient at the sample (the same four texels), so
+    # a forward-mode Jacobian costs no extra gathers per tangent direction.
+    quads, uv_pixels = primals
+    d_quads, d_uv = tangents
+    value, d_du, d_dv = _bilinear(quads, uv_pixels, True)
+    tangent = jnp.zeros_like(value)
+    if not isinstance(d_uv, SymbolicZero):
+        tangent = tangent + d_du * d_uv[..., :1] + d_dv * d_uv[..., 1:]
+    if not isinstance(d_quads, SymbolicZero):
+        tangent = tangent + _bilinear_value(d_quads, uv_pixels)  # linear in the image
+    return value, tangent
+
+
+def _inside(shape, uv_pixels):
+    h, w = shape[0], shape[1]
+    u, v = uv_pixels[..., 0], uv_pixels[..., 1]
+    return (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+
+
+def sample_quads(quads: Float[Array, "h w 4 c"], uv_pixels: Float[Array, "n 2"]
+                 ) -> tuple[Float[Array, "n c"], Bool[Array, "n"]]:
+    """:func:`bilinear_sample` of an image packed by :func:`pack_quads`."""
+    return _bilinear_value(quads, uv_pixels), _inside(quads.shape, uv_pixels)
+
+
 def bilinear_sample(image: Float[Array, "h w c"], uv_pixels: Float[Array, "n 2"]
                     ) -> tuple[Float[Array, "n c"], Bool[Array, "n"]]:
     """Bilinear lookup of ``image`` at sub-pixel ``uv_pixels`` -> (values, inside).
 
     Pixel centres are at integer (u, v) (see :mod:`jaxloc.geometry`). ``inside`` is True where
     ``0 <= u <= W-1`` and ``0 <= v <= H-1``; outside it the value is the clamped border sample
-    (finite, with a finite gradient), and callers mask it.
+    (finite, with zero gradient), and callers mask it. Differentiable in ``image`` and ``uv``
+    (custom JVP: the interpolant's exact derivative inside each cell).
     """
-    h, w = image.shape[0], image.shape[1]
-    u, v = uv_pixels[..., 0], uv_pixels[..., 1]
-    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-    u = jnp.clip(u, 0.0, w - 1.0)
-    v = jnp.clip(v, 0.0, h - 1.0)
-    u0 = jnp.clip(jnp.floor(u), 0, w - 2).astype(jnp.int32)
-    v0 = jnp.clip(jnp.floor(v), 0, h - 2).astype(jnp.int32)
-    a = (u - u0)[..., None]
-    b = (v - v0)[..., None]
-    top = image[v0, u0] * (1 - a) + image[v0, u0 + 1] * a
-    bottom = image[v0 + 1, u0] * (1 - a) + image[v0 + 1, u0 + 1] * a
-    return top * (1 - b) + bottom * b, inside
+    return sample_quads(pack_quads(image), uv_pixels)
 
 
 @struct.dataclass
@@ -55,14 +116,15 @@ class WarpProblem:
     """Everything the warping residual needs; a pytree (vmaps over queries).
 
     Attributes:
-        query_rgb: (H, W, 3) query image I_q (possibly blurred, for a pyramid level).
+        query_quads: (H, W, 4, 3) query image I_q packed by :func:`pack_quads` (possibly
+            blurred, for a pyramid level).
         camera: intrinsics shared by the rendering and the query.
         xyz_cam: (N, 3) rendered pixels back-projected into the initial camera frame.
         rgb_rendered: (N, 3) rendered colours c_i.
         weight: (N,) fixed per-pixel weights w_i >= 0 (blank-depth mask x robust weight).
     """
 
-    query_rgb: Float[Array, "h w 3"]
+    query_quads: Float[Array, "h w 4 3"]
     camera: Camera
     xyz_cam: Float[Array, "n 3"]
     rgb_rendered: Float[Array, "n 3"]
@@ -73,7 +135,7 @@ def make_problem(query_rgb, camera: Camera, uv_pixels: Float[Array, "n 2"],
                  rgb_rendered: Float[Array, "n 3"], depth_z: Float[Array, "n"],
                  weight: Float[Array, "n"]) -> WarpProblem:
     """Back-project the rendered pixels (camera-z depth) and bundle the problem."""
-    return WarpProblem(query_rgb, camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
+    return WarpProblem(pack_quads(query_rgb), camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
                        weight)
 
 
@@ -90,7 +152,7 @@ def residual_and_mask(delta: Float[Array, "6"], problem: WarpProblem
                       ) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
     """Unweighted colour residual ``I_q(W(p_i)) - c_i`` and the validity mask m_i."""
     uv, in_front = warp(delta, problem)
-    sampled, inside = bilinear_sample(problem.query_rgb, uv)
+    sampled, inside = sample_quads(problem.query_quads, uv)
     valid = inside & in_front & (problem.weight > 0)
     r = jnp.where(valid[:, None], sampled - problem.rgb_rendered, 0.0)
     return r, valid
@@ -116,6 +178,6 @@ def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h
     return sum(k[i] * rows[i:i + h] for i in range(2 * radius + 1))
 
 
-__all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "residual",
+__all__ = ["WarpProblem", "bilinear_sample", "pack_quads", "sample_quads", "make_problem", "warp", "residual",
            "residual_and_mask", "gaussian_blur"]
 _ = jax
