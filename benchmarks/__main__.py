@@ -17,10 +17,12 @@ import sys
 import time
 import traceback
 
-BENCHES = ("neighbours", "render", "train", "structure", "refine", "pipeline")
+BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline")
 
 TARGETS = {  # key: (comparison, bound, source issue)
+    "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
     "neighbour_queries_per_s": (">=", 1e6, "#3"),
+    "train_seconds_to_28db": ("<=", 300.0, "#3"),
     "structure_s_per_query": ("<=", 0.3, "#4"),
     "refine_lm_s": ("<=", 0.1, "#5"),
     "lm_vs_adam_speedup": (">=", 10.0, "#5"),

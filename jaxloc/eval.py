@@ -83,6 +83,7 @@ class Localiser:
         self.keep = np.asarray(keep)
         self.map_desc = np.asarray(nmap.descriptors)[self.keep].astype(np.float32)
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
+        self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
         self.refine_config = refine_config or refine.RefineConfig()
         self.render_fn = jax.tree_util.Partial(neural_map.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
@@ -98,7 +99,7 @@ class Localiser:
         times["features"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        idx, _, valid = self._match.match_descriptors(kps.descriptors, self.map_desc)
+        idx, _, valid = self._match.match_descriptors(kps.descriptors, self.match_map)
         idx, valid = np.asarray(idx), np.asarray(valid)
         times["matching"] = time.perf_counter() - t0
 
