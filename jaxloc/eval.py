@@ -282,6 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ransac-iterations", type=int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=float, default=EvalConfig.ransac_threshold_px)
     p.add_argument("--no-refine", action="store_true", help="stop after PnP (ablation)")
+    from jaxloc.refine import ROBUST_LOSSES, SOLVERS, RefineConfig
+
+    d = RefineConfig()
+    p.add_argument("--solver", choices=SOLVERS, default=d.solver,
+                   help="refinement solver: lm / gauss_newton (optimistix), jaxopt_lm, or the "
+                        "ablations adam (warping + Adam) and photometric (iNeRF-style)")
+    p.add_argument("--num-pixels", type=int, default=d.num_pixels, help="pixels rendered once")
+    p.add_argument("--rerenders", type=int, default=d.rerenders, help="render + solve rounds")
+    p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss)
+    p.add_argument("--no-depth-mask", action="store_true", help="ablation: keep blank pixels")
     p.add_argument("--max-queries", type=int, default=None, help="only the first N queries")
     return p
 
@@ -296,7 +306,12 @@ def _main(argv: Sequence[str] | None) -> int:
     cfg = EvalConfig(score_threshold=args.score_threshold, max_keypoints=args.max_keypoints,
                      ransac_iterations=args.ransac_iterations,
                      ransac_threshold_px=args.ransac_threshold, refine=not args.no_refine)
-    results = evaluate(scene, nmap, extractor, Path(args.out), cfg, max_queries=args.max_queries)
+    from jaxloc.refine import RefineConfig
+
+    rcfg = RefineConfig(solver=args.solver, num_pixels=args.num_pixels, rerenders=args.rerenders,
+                        robust_loss=args.robust_loss, depth_mask=not args.no_depth_mask)
+    results = evaluate(scene, nmap, extractor, Path(args.out), cfg, refine_config=rcfg,
+                       max_queries=args.max_queries)
     print((Path(args.out) / "summary.md").read_text())
     print(f"wrote {args.out}/results.json, poses.txt, error_cdf.png, strips.png, viewer.html")
     return 0 if results["num_failed"] < results["num_queries"] else 1
