@@ -55,9 +55,12 @@ class HashGrid:
         xyz_soa: the same, transposed (3, P + 1): one gather per coordinate is faster on CPU.
         origin: (3,) float32 world position of cell (0, 0, 0)'s minimum corner.
         table_keys: (T, 3) int32 cell coordinates per hash slot (``INT32_MIN`` = empty).
-        table_rows: (T,) int32 row of ``candidates`` per slot (``C`` = the empty row).
-        candidates: (C + 1, L) int32 sorted point indices within ``radius`` of each cell's
-            box, padded with ``P`` (the sentinel); row ``C`` is all sentinel.
+        table_rows: (T,) int32 cell id per slot (``C`` = no cell, i.e. no candidates).
+        cell_row: (C + 1,) int32 first row of the cell in ``candidates``.
+        cell_split: (C + 1,) int32, 1 where the cell's list was split into 8 octant lists
+            (rows ``cell_row + octant``), 0 where the cell has one row.
+        candidates: (R + 1, L) int32 sorted point indices within ``radius`` of each cell's (or
+            octant's) box, padded with ``P`` (the sentinel); the last row is all sentinel.
         occupied: (C + 1,) bool, True where the cell itself contains at least one point.
         radius: neighbour radius (m), static.
         cell_size: cell side ``s`` (m), static.
@@ -70,7 +73,9 @@ class HashGrid:
     origin: Float[Array, "3"]
     table_keys: Int[Array, "t 3"]
     table_rows: Int[Array, "t"]
-    candidates: Int[Array, "c1 l"]
+    cell_row: Int[Array, "c1"]
+    cell_split: Int[Array, "c1"]
+    candidates: Int[Array, "r1 l"]
     occupied: Bool[Array, "c1"]
     radius: float = struct.field(pytree_node=False)
     cell_size: float = struct.field(pytree_node=False)
@@ -83,7 +88,7 @@ class HashGrid:
 
     @property
     def num_cells(self) -> int:
-        return self.candidates.shape[0] - 1
+        return self.cell_row.shape[0] - 1
 
 
 def _hash_np(cells: np.ndarray, mask: int) -> np.ndarray:
@@ -130,6 +135,67 @@ def _insert(keys: np.ndarray, table_size: int) -> tuple[np.ndarray, np.ndarray, 
     used = table_rows >= 0
     table_keys[used] = keys[table_rows[used]]
     return table_keys, table_rows, d
+
+
+def _split_long_lists(cand: np.ndarray, count: np.ndarray, cells: np.ndarray, xyz: np.ndarray,
+                      origin: np.ndarray, s: float, reach2: float, k: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Replace the longest candidate lists by 8 octant lists, to shorten the padded width L.
+
+    Every query pays for the longest list (fixed shapes), and a few cells (room edges and
+    corners, clutter) have lists 2-3x the median. A cell with ``count > tau`` gets 8 rows, one
+    per octant (box of side s/2), each holding the cell's points within ``radius`` of the
+    octant box -- a subset, so still exact. ``tau`` is chosen among quantiles of ``count`` to
+    minimise the new width ``max(tau, longest octant list)`` (then the fewest splits).
+
+    Returns (candidates (R + 1, L), cell_row (C + 1,), cell_split (C + 1,)).
+    """
+    n_cells, width = len(count), cand.shape[1]
+    sentinel = len(xyz)
+    long_ = np.flatnonzero(count > np.quantile(count, 0.5))
+    if len(long_) == 0:
+        return cand, np.append(np.arange(n_cells), n_cells).astype(np.int32), \
+            np.zeros(n_cells + 1, np.int32)
+    # octant lists of the candidate cells: (n_long, 8, width) membership
+    pts = np.concatenate([xyz, np.full((1, 3), np.nan, np.float32)]).astype(np.float64)
+    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
+    inside = np.zeros((len(long_), 8, width), bool)                 # octant membership
+    for part in np.array_split(np.arange(len(long_)), max(1, len(long_) * width // 200_000)):
+        p = pts[cand[long_[part]]] - origin                         # (n, width, 3)
+        box_lo = (cells[long_[part]][:, None, :] + octs[None] * 0.5) * s  # (n, 8, 3)
+        gap = np.maximum(np.maximum(box_lo[:, :, None] - p[:, None],
+                                    p[:, None] - (box_lo[:, :, None] + 0.5 * s)), 0.0)
+        inside[part] = np.sum(gap * gap, -1) <= reach2               # NaN (padding) -> False
+    sub_count = inside.sum(-1).max(-1)                              # longest octant list per cell
+    best = (width, 0, None)
+    for q in np.linspace(0.5, 1.0, 26):
+        tau = int(np.quantile(count, q))
+        split = count[long_] > tau
+        new_width = max(tau, int(sub_count[split].max()) if split.any() else 0, k)
+        key = (new_width, int(split.sum()))
+        if key < best[:2]:
+            best = (new_width, int(split.sum()), split)
+    new_width, _, split = best
+    if split is None or not split.any():
+        return cand, np.append(np.arange(n_cells), n_cells).astype(np.int32), \
+            np.zeros(n_cells + 1, np.int32)
+    is_split = np.zeros(n_cells, bool)
+    is_split[long_[split]] = True
+    n_rows = np.where(is_split, 8, 1)
+    cell_row = np.concatenate([[0], np.cumsum(n_rows)]).astype(np.int32)   # (C + 1,), last = R
+    out = np.full((int(cell_row[-1]) + 1, new_width), sentinel, np.int32)
+    keep = ~is_split
+    out[cell_row[:-1][keep]] = cand[:n_cells][keep, :new_width]
+    sub = inside[split]                                             # (n_split, 8, width)
+    src = cand[long_[split]]
+    order = np.argsort(~sub, axis=-1, kind="stable")                # members first, in order
+    lists = np.where(np.take_along_axis(sub, order, -1),
+                     np.take_along_axis(np.broadcast_to(src[:, None], sub.shape), order, -1),
+                     sentinel)[..., :new_width]
+    rows = cell_row[:-1][long_[split]][:, None] + np.arange(8)
+    out[rows.reshape(-1)] = lists.reshape(-1, new_width)
+    cell_split = np.append(is_split, False).astype(np.int32)
+    return out, cell_row, cell_split
 
 
 def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
@@ -204,11 +270,15 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     row_of_pair = np.repeat(np.arange(n_cells), count)
     col_of_pair = np.arange(len(key)) - np.repeat(start, count)
     cand[row_of_pair, col_of_pair] = pts
+    ucells_all = cells[start]
     occupied = np.zeros(n_cells + 1, bool)
     own_row = np.searchsorted(ukey, pack(own))
     assert np.all(ukey[own_row] == pack(own)), "own cell missing from the table"
     occupied[own_row] = True
     ucells = cells[start].astype(np.int32)
+
+    cand, cell_row, cell_split = _split_long_lists(cand, count, ucells_all, xyz, origin, s,
+                                                   reach2, int(k))
 
     table_size = 1 << int(np.ceil(np.log2(max(2 * n_cells, 2))))
     table_keys, table_rows, max_probe = _insert(ucells, table_size)
@@ -216,24 +286,37 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
     return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()), origin=jnp.asarray(origin, jnp.float32),
                     table_keys=jnp.asarray(table_keys), table_rows=jnp.asarray(table_rows),
+                    cell_row=jnp.asarray(cell_row), cell_split=jnp.asarray(cell_split),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
                     radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe))
 
 
-def _cell_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
-    """Row of ``grid.candidates`` for the cell containing each position (``C`` if none)."""
+def _cell_ids(grid: HashGrid, x: Float[Array, "n 3"]
+              ) -> tuple[Int[Array, "n"], Int[Array, "n 3"], Float[Array, "n 3"]]:
+    """Cell id of each position (``C`` if its cell is not stored), its cell, and ``rel``."""
     rel = (x - grid.origin) * np.float32(1.0 / grid.cell_size)
     finite = jnp.all(jnp.isfinite(rel), -1)
-    rel = jnp.where(finite[:, None], rel, np.float32(-_COORD_CLIP))
-    cell = jnp.floor(jnp.clip(rel, -_COORD_CLIP, _COORD_CLIP)).astype(jnp.int32)
+    rel = jnp.clip(jnp.where(finite[:, None], rel, np.float32(-_COORD_CLIP)),
+                   -_COORD_CLIP, _COORD_CLIP)
+    cell = jnp.floor(rel).astype(jnp.int32)
     mask = grid.table_rows.shape[0] - 1
     home = _hash(cell, mask)
     slots = (home[:, None] + jnp.arange(grid.max_probe + 1, dtype=jnp.int32)) & mask  # (n, D+1)
     keys = grid.table_keys.at[slots].get(mode="promise_in_bounds")           # (n, D+1, 3)
     hit = jnp.all(keys == cell[:, None, :], -1) & finite[:, None]
-    rows = jnp.where(hit, grid.table_rows.at[slots].get(mode="promise_in_bounds"),
-                     grid.num_cells)
-    return jnp.min(rows, -1)  # at most one slot matches; C otherwise
+    ids = jnp.where(hit, grid.table_rows.at[slots].get(mode="promise_in_bounds"),
+                    grid.num_cells)
+    return jnp.min(ids, -1), cell, rel  # at most one slot matches; C otherwise
+
+
+def _candidate_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
+    """Row of ``grid.candidates`` for each position (its cell's, or its octant's if split)."""
+    cid, cell, rel = _cell_ids(grid, x)
+    octant_xyz = jnp.floor(rel * 2.0).astype(jnp.int32) - 2 * cell      # 0/1 per axis (exact)
+    octant = (octant_xyz[:, 0] * 4 + octant_xyz[:, 1] * 2 + octant_xyz[:, 2])
+    first = grid.cell_row.at[cid].get(mode="promise_in_bounds")
+    split = grid.cell_split.at[cid].get(mode="promise_in_bounds")
+    return first + split * jnp.clip(octant, 0, 7)
 
 
 @jax.jit
@@ -254,7 +337,7 @@ def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"]
     batch = xyz.shape[:-1]
     x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
     # Gathers with in-bounds promises (all indices are valid by construction): no clamping.
-    cand = grid.candidates.at[_cell_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
+    cand = grid.candidates.at[_candidate_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
     d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - x[:, i:i + 1]) ** 2
              for i in range(3))                                                  # (n, L)
     neg, col = jax.lax.top_k(-d2, grid.k)                              # stable: ties by column
@@ -301,7 +384,7 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
         u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
     t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
     x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
-    occ = grid.occupied.at[_cell_rows(grid, x.reshape(-1, 3))].get(mode="promise_in_bounds").reshape(n_rays, n_candidates)
+    occ = grid.occupied.at[_cell_ids(grid, x.reshape(-1, 3))[0]].get(mode="promise_in_bounds").reshape(n_rays, n_candidates)
     rank = jnp.cumsum(occ, -1) - 1
     slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
     t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)
