@@ -112,3 +112,62 @@ def matchability_labels(xyz_world: np.ndarray, descriptors: np.ndarray, source: 
         hits[sel] += (err <= label_px)
     has = tests > 0
     return cand[has], (hits[has] / tests[has]).astype(np.float32)
+
+
+def score_threshold_sweep(nmap, queries: Sequence, extractor, thresholds=(0.0, 0.3, 0.5, 0.7, 0.9),
+                          max_keypoints: int = 800, pnp_iterations: int = 20000,
+                          threshold_px: float = 12.0) -> list[dict]:
+    """Matching time and PnP recall at (5 cm, 5 deg) against the score threshold S_t.
+
+    For each S_t the map is filtered to the points with S >= S_t (:func:`jaxloc.match
+    .prepare_map` with ``map_mask``), every query's keypoints are matched (one-way argmax cosine,
+    Eq. 7) and the pose solved with :func:`jaxloc.pnp.solve_pnp` (no refinement).
+
+    Args:
+        nmap: a :class:`jaxloc.neural_map.NeuralMap`.
+        queries: :class:`~jaxloc.data.types.Frame` s with ground-truth poses.
+    Returns:
+        one dict per threshold: ``threshold``, ``num_points`` kept, ``match_ms_median`` (per
+        query, after a warm-up), ``recall_5cm_5deg``, ``median_t_m``, ``median_r_deg``.
+    """
+    import time
+
+    from jaxloc.geometry import pose_error
+    from jaxloc.match import match_descriptors, prepare_map
+    from jaxloc.pnp import solve_pnp
+
+    scores = np.asarray(nmap.scores)
+    desc = np.asarray(nmap.descriptors)
+    xyz = np.asarray(nmap.xyz_world)
+    kps = [extractor.detect(f.rgb(), max_keypoints) for f in queries]
+    rows = []
+    for th in thresholds:
+        mask = scores >= th
+        if not mask.any():
+            rows.append({"threshold": float(th), "num_points": 0, "match_ms_median": float("nan"),
+                         "recall_5cm_5deg": 0.0, "median_t_m": float("nan"),
+                         "median_r_deg": float("nan")})
+            continue
+        mm = prepare_map(desc, map_mask=mask)
+        match_descriptors(kps[0].descriptors, mm)  # warm-up / compile
+        times, ok, t_err, r_err = [], [], [], []
+        for f, kp in zip(queries, kps):
+            t0 = time.perf_counter()
+            idx, _, valid = match_descriptors(kp.descriptors, mm)
+            times.append(time.perf_counter() - t0)
+            res = solve_pnp(kp.uv[valid], xyz[idx[valid]], f.camera, iterations=pnp_iterations,
+                            threshold_px=threshold_px)
+            if res.status != "ok":
+                ok.append(False)
+                t_err.append(np.inf)
+                r_err.append(np.inf)
+                continue
+            te, re = pose_error(np.asarray(f.T_world_cam), res.T_world_cam)
+            t_err.append(float(te))
+            r_err.append(float(re))
+            ok.append(float(te) <= 0.05 and float(re) <= 5.0)
+        rows.append({"threshold": float(th), "num_points": int(mask.sum()),
+                     "match_ms_median": 1e3 * float(np.median(times)),
+                     "recall_5cm_5deg": float(np.mean(ok)), "median_t_m": float(np.median(t_err)),
+                     "median_r_deg": float(np.median(r_err))})
+    return rows

@@ -77,6 +77,9 @@ class TrainConfig:
     """Adam learning rate of the MLPs (field and adaptation)."""
     lr_points: float = 2e-2
     """Adam learning rate of the per-point attributes (colour, confidence)."""
+    lr_grad_factor: float = 0.05
+    """Learning rate of the per-point colour gradients relative to ``lr_points`` (they are
+    small numbers, colour change per voxel)."""
     lr_decay: float = 0.1
     """Final learning rate as a fraction of the initial one (cosine)."""
     depth_weight: float = 0.1

@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float
 from jaxloc.configs import FieldConfig
 
 _EPS_DIST = 1e-4       # m, floor of the inverse-distance weights
-_DENSITY_BIAS = 1.5    # initial softplus(1.5 - 1) ~ 1 -> sigma ~ 1 / voxel
+_DENSITY_BIAS = 4.0    # initial softplus(4 - 1) ~ 3 -> sigma ~ 3 / voxel: opaque after ~2 samples
 
 
 def positional_encoding(x: Float[Array, "... c"], n_freqs: int) -> Float[Array, "... e"]:

@@ -49,6 +49,7 @@ class NeuralMap:
         is_keypoint: (P,) bool, True for back-projected reference keypoints.
         features: (P_f, F) float32 scene-specific neural features of the field points.
         rgb: (P_f, 3) float32 learned point colours in [0, 1].
+        rgb_grad: (P_f, 3, 3) float32 learned colour gradients (per metre, world axes).
         confidence: (P_f,) float32 learned confidence gamma in [0, 1].
         grid: neighbour grid over the P_f field points.
         field_params: flax parameters of :class:`jaxloc.field.PointField`.
@@ -63,6 +64,7 @@ class NeuralMap:
     is_keypoint: jax.Array
     features: Float[Array, "pf f"]
     rgb: Float[Array, "pf 3"]
+    rgb_grad: Float[Array, "pf 3 3"]
     confidence: Float[Array, "pf"]
     grid: HashGrid
     field_params: dict
@@ -103,8 +105,9 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
                 step_len: float | None = None):
     """Shared rendering core (training and :func:`render_pixels`).
 
-    ``point_attrs(idx (r, s, k)) -> (features (r, s, k, F), gamma (r, s, k), rgb (r, s, k, 3))``
-    supplies per-point attributes (precomputed in a map, from the adaptation module while
+    ``point_attrs(idx (r, s, k)) -> (features (r, s, k, F), gamma (r, s, k), rgb (r, s, k, 3),
+    rgb_grad (r, s, k, 3, 3))`` supplies per-point attributes; a point's colour at sample x is
+    ``rgb + rgb_grad @ (x - p)`` (first-order colour model, clipped to [0, 1]), (precomputed in a map, from the adaptation module while
     training). ``step_len`` (default (far - near) / n_candidates, the candidate spacing) is the
     interval of the last sample and the cap on every interval, so that a sample before a jump
     over empty space does not absorb the gap. Returns (rgb (r, 3), depth_t (r,) distance along
@@ -119,7 +122,8 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
     idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
     nvalid = nvalid & svalid[..., None]
     p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
-    f, gamma, c = point_attrs(idx)
+    f, gamma, c, g = point_attrs(idx)
+    c = jnp.clip(c + jnp.einsum("rskcx,rskx->rskc", g, x[:, :, None, :] - p), 0.0, 1.0)
     sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid)
     if step_len is None:
         step_len = (far - near) / n_candidates
@@ -140,7 +144,7 @@ def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 
     field = make_field(nmap.field_config, nmap.voxel_size)
 
     def attrs(idx):
-        return nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx]
+        return nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.rgb_grad[idx]
 
     rgb, depth_t, acc = render_rays(field, nmap.field_params, nmap.grid, attrs, o, d,
                                     nmap.near, nmap.far, nmap.field_config.n_samples,
@@ -198,6 +202,7 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         is_keypoint=np.asarray(nmap.is_keypoint, bool),
         features=np.asarray(nmap.features, np.float16),
         rgb=np.asarray(nmap.rgb, np.float16),
+        rgb_grad=np.asarray(nmap.rgb_grad, np.float16),
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
         meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
@@ -220,7 +225,8 @@ def load_map(run_dir: Path) -> NeuralMap:
     try:
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in ("xyz_world", "descriptors", "scores", "is_keypoint",
-                                   "features", "rgb", "confidence", "field_params", "meta")}
+                                   "features", "rgb", "rgb_grad", "confidence", "field_params",
+                                   "meta")}
         meta = json.loads(a["meta"].tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"].tobytes())
     except (zipfile.BadZipFile, ValueError, KeyError, EOFError, OSError, UnicodeDecodeError,
@@ -240,6 +246,7 @@ def load_map(run_dir: Path) -> NeuralMap:
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(a["descriptors"], jnp.float32),
         scores=jnp.asarray(a["scores"], jnp.float32), is_keypoint=jnp.asarray(a["is_keypoint"]),
         features=jnp.asarray(a["features"], jnp.float32), rgb=jnp.asarray(a["rgb"], jnp.float32),
+        rgb_grad=jnp.asarray(a["rgb_grad"], jnp.float32),
         confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
         field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,
         voxel_size=float(meta["voxel_size"]), near=float(meta["near"]), far=float(meta["far"]),

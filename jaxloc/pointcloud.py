@@ -32,6 +32,9 @@ class PointCloud:
         xyz_world: (P, 3) float32 positions.
         descriptors: (P, D) float32 scene-agnostic descriptors, L2-normalised rows.
         rgb: (P, 3) float32 colour in [0, 1] at the source pixel.
+        rgb_grad: (P, 3, 3) float32 d colour / d x_world around the point, least-squares fit on
+            the source frame's pixels within about half a voxel (:func:`fit_colour_gradients`);
+            the field colours a sample x near point p as ``rgb + rgb_grad @ (x - p)``.
         source: (P,) int32 index of the source frame (in the frame list the cloud was built from).
         uv_source: (P, 2) float32 pixel of the point in its source frame.
         is_keypoint: (P,) bool, True for back-projected detected keypoints.
@@ -41,6 +44,7 @@ class PointCloud:
     xyz_world: np.ndarray
     descriptors: np.ndarray
     rgb: np.ndarray
+    rgb_grad: np.ndarray
     source: np.ndarray
     uv_source: np.ndarray
     is_keypoint: np.ndarray
@@ -137,6 +141,60 @@ def keypoint_depth(depth: np.ndarray, uv: np.ndarray, rel_tol: float = 0.05) -> 
     return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
 
 
+_GRAD_HALF = 2          # the gradient fit uses a (2 * 2 + 1)^2 pixel grid around the point
+_GRAD_SAME_SURFACE = 0.05   # neighbour pixels whose depth differs by > 5 % are another surface
+_GRAD_RIDGE = 0.05     # ridge, in units of (voxel / 2)^2 per sample
+
+
+def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
+                         T_world_cam: np.ndarray, uv: np.ndarray, voxel_size: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """First-order colour model around each point, fitted on its source frame.
+
+    For the point at pixel ``uv_i`` (depth z_i) the pixels ``uv_i + s (a, b)``,
+    a, b in [-2, 2], with s ~ half a voxel's footprint / 2, that lie on the same surface are
+    back-projected to x_j; ``(c_i, G_i) = argmin sum_j |c_i + G_i (x_j - x_i) - c_j|^2 +
+    ridge |G_i|^2`` (ridge against degenerate, e.g. planar, neighbourhoods).
+
+    Returns:
+        rgb (M, 3) fitted colours c_i, grad (M, 3, 3) G_i (world units, per metre).
+    """
+    H, W = depth.shape
+    fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
+    ui = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
+    zi = depth[vi, ui].astype(np.float64)
+    zi = np.where(zi > 0, zi, 1.0)
+    step = np.clip(np.round(0.25 * voxel_size * fx / zi), 1, 8).astype(np.int64)
+    offs = np.arange(-_GRAD_HALF, _GRAD_HALF + 1)
+    du, dv = [a.ravel() for a in np.meshgrid(offs, offs)]
+    uj = np.clip(ui[:, None] + du[None] * step[:, None], 0, W - 1)
+    vj = np.clip(vi[:, None] + dv[None] * step[:, None], 0, H - 1)
+    zj = depth[vj, uj].astype(np.float64)
+    ok = (zj > 0) & (np.abs(zj - zi[:, None]) <= _GRAD_SAME_SURFACE * zi[:, None])
+    R = np.asarray(T_world_cam, np.float64)[:3, :3]
+    xj = np.stack([(uj - cx) / fx * zj, (vj - cy) / fy * zj, zj], -1)
+    xi = np.stack([(ui - cx) / fx * zi, (vi - cy) / fy * zi, zi], -1)
+    rel = (xj - xi[:, None]) @ R.T                                     # (M, 25, 3) world
+    img = rgb.astype(np.float64)
+    cj = img[vj, uj]                                                   # (M, 25, 3)
+    w = ok.astype(np.float64)
+    # affine least squares in [1, rel] per point: (M, 4, 4) normal equations
+    X = np.concatenate([np.ones(rel.shape[:-1] + (1,)), rel], -1)
+    A = np.einsum("mj,mja,mjb->mab", w, X, X)
+    lam = _GRAD_RIDGE * (0.5 * voxel_size) ** 2 * np.maximum(w.sum(1), 1.0)
+    A[:, 1:, 1:] += lam[:, None, None] * np.eye(3)
+    A[:, 0, 0] += 1e-9
+    B = np.einsum("mj,mja,mjc->mac", w, X, cj)                        # (M, 4, 3)
+    sol = np.linalg.solve(A, B)
+    c = np.clip(sol[:, 0], 0.0, 1.0)
+    grad = np.swapaxes(sol[:, 1:], 1, 2)                              # (M, 3 colour, 3 xyz)
+    few = w.sum(1) < 4
+    c[few] = img[vi[few], ui[few]]
+    grad[few] = 0.0
+    return c.astype(np.float32), grad.astype(np.float32)
+
+
 def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                       cameras: Sequence[Camera], T_world_cams: Sequence[np.ndarray],
                       extractor, config: PointCloudConfig, keypoints=None,
@@ -171,6 +229,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     xyz, uv, src = xyz[keep], uv[keep], src[keep]
 
     rgb = np.zeros((len(xyz), 3), np.float32)
+    rgb_grad = np.zeros((len(xyz), 3, 3), np.float32)
     parts_desc = [None] * n
     kp_xyz, kp_desc, kp_rgb, kp_uv, kp_src = [], [], [], [], []
     for k in range(n):
@@ -178,7 +237,8 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         sel = np.nonzero(src == k)[0]
         if sel.size:
             parts_desc[k] = (sel, np.asarray(extractor.describe(img, uv[sel]), np.float32))
-            rgb[sel] = sample_bilinear(img, uv[sel])
+            rgb[sel], rgb_grad[sel] = fit_colour_gradients(img, depths[k], cameras[k],
+                                                           T_world_cams[k], uv[sel], voxel)
         if config.keypoints_per_frame > 0:
             kps = keypoints[k] if keypoints is not None else extractor.detect(
                 img, config.keypoints_per_frame)
@@ -205,11 +265,14 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         xyz = np.concatenate([xyz] + kp_xyz)
         desc = np.concatenate([desc] + kp_desc)
         rgb = np.concatenate([rgb] + kp_rgb)
+        rgb_grad = np.concatenate([rgb_grad, np.zeros((len(xyz) - len(rgb_grad), 3, 3),
+                                                      np.float32)])
         uv = np.concatenate([uv] + kp_uv)
         src = np.concatenate([src] + kp_src)
         is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
     return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
-                      rgb=np.clip(rgb, 0, 1).astype(np.float32), source=src.astype(np.int32),
+                      rgb=np.clip(rgb, 0, 1).astype(np.float32), rgb_grad=rgb_grad,
+                      source=src.astype(np.int32),
                       uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
 
 

@@ -118,11 +118,13 @@ def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: T
     dirs = jnp.einsum("rij,rj->ri", T[:, :3, :3], d_cam / norm[:, None])
     origins = T[:, :3, 3]
     pts = params["points"]
+    inv_voxel = field.sigma_scale  # = 1 / voxel size; colour_grad is stored per voxel
 
     def attrs(idx):
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
-        return feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx])
+        return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
+                pts["colour_grad"][idx] * inv_voxel)
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len)
@@ -151,7 +153,7 @@ def make_train_step(cfg: TrainConfig, field, adapt, optimiser, near: float, far:
 
     def step(params, opt_state, data, grid, key):
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, data, grid, key)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optax.global_norm(grads))
+        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree.norm(grads))
         grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, 0.0), grads)
         updates, new_opt = optimiser.update(grads, opt_state, params)
         new_params = optax.apply_updates(params, updates)
@@ -166,10 +168,15 @@ def make_optimiser(cfg: TrainConfig):
     def sched(lr):
         return optax.cosine_decay_schedule(lr, max(cfg.steps, 1), alpha=cfg.lr_decay)
 
+    def labels(params):
+        out = {k: jax.tree_util.tree_map(lambda _: "mlp", v) for k, v in params.items()
+               if k != "points"}
+        out["points"] = {k: "grads" if k == "colour_grad" else "points" for k in params["points"]}
+        return out
+
     return optax.multi_transform(
-        {"mlp": optax.adam(sched(cfg.lr_mlp)), "points": optax.adam(sched(cfg.lr_points))},
-        lambda params: {k: jax.tree_util.tree_map(lambda _: "points" if k == "points" else "mlp",
-                                                  v) for k, v in params.items()})
+        {"mlp": optax.adam(sched(cfg.lr_mlp)), "points": optax.adam(sched(cfg.lr_points)),
+         "grads": optax.adam(sched(cfg.lr_points * cfg.lr_grad_factor))}, labels)
 
 
 # ----------------------------------------------------------------------------- train_map
@@ -281,6 +288,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)
     params = {"field": f_params, "adapt": a_params,
               "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
+                         "colour_grad": jnp.asarray(cloud.rgb_grad[:n_dense] * voxel, jnp.float32),
                          "confidence": jnp.full((n_dense,), 2.0, jnp.float32)}}
     optimiser = make_optimiser(config)
     opt_state = optimiser.init(params)
@@ -385,6 +393,7 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
         xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
+        rgb_grad=pts["colour_grad"] / voxel,
         confidence=jax.nn.sigmoid(pts["confidence"]), grid=grid,
         field_params=params["field"], field_config=config.field, voxel_size=float(voxel),
         near=float(near), far=float(far), n_candidates=int(n_cand), extractor=extractor_name)

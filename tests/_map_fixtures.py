@@ -85,3 +85,38 @@ class PatchExtractor:
         uv = np.stack([flat % g.shape[1], flat // g.shape[1]], -1).astype(np.float32)
         return Keypoints(uv=uv, descriptors=self.describe(rgb, uv),
                          scores=e.ravel()[flat].astype(np.float32))
+
+
+def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
+    """An untrained NeuralMap of a square plane patch |x|, |y| <= half at z = PLANE_Z."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxloc.configs import FieldConfig
+    from jaxloc.neighbours import build_grid
+    from jaxloc.neural_map import NeuralMap, make_field, n_candidates_for
+
+    g = np.arange(-half, half + 1e-9, voxel)
+    x, y = np.meshgrid(g, g)
+    xyz = np.stack([x.ravel(), y.ravel(), np.full(x.size, PLANE_Z)], -1).astype(np.float32)
+    cfg = FieldConfig(width=16, feature_dim=8, near=0.5, far=4.0)
+    field = make_field(cfg, voxel)
+    S, K = cfg.n_samples, cfg.k
+    params = field.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, 3)), jnp.zeros((1, 3)),
+                        jnp.zeros((1, S, K, 3)), jnp.zeros((1, S, K, cfg.feature_dim)),
+                        jnp.ones((1, S, K)), jnp.full((1, S, K, 3), 0.5),
+                        jnp.ones((1, S, K), bool))
+    P = len(xyz)
+    rng = np.random.default_rng(seed)
+    desc = rng.normal(size=(P, 4)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    radius = cfg.radius_voxels * voxel
+    return NeuralMap(
+        xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc),
+        scores=jnp.asarray(rng.uniform(size=P), jnp.float32), is_keypoint=jnp.zeros(P, bool),
+        features=jnp.asarray(rng.normal(size=(P, cfg.feature_dim)) * 0.1, jnp.float32),
+        rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])), rgb_grad=jnp.zeros((P, 3, 3)),
+        confidence=jnp.ones(P, jnp.float32),
+        grid=build_grid(xyz, radius, K), field_params=params, field_config=cfg,
+        voxel_size=voxel, near=cfg.near, far=cfg.far,
+        n_candidates=n_candidates_for(cfg, voxel, cfg.near, cfg.far), extractor="patch")

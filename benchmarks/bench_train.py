@@ -1,0 +1,125 @@
+"""Training-step and rendering speed of the default ("cpu") preset.
+
+``run(quick)`` returns
+
+* ``train_step_s``: median seconds of one jitted optimiser step (default preset sizes:
+  rays per step, samples per ray, K, MLP widths), after warm-up, ``block_until_ready``;
+* ``train_compile_s``: the first call (trace + compile + run) of the step;
+* ``render_rays_per_s``: rays per second of :func:`jaxloc.neural_map.render_pixels` (full field
+  rendering at the preset's samples per ray), jitted, 8192 rays per call.
+
+The scene is a synthetic box room of dense points (``quick``: a small room, fewer repeats) so the
+benchmark needs no dataset on disk; point density, K and sample counts follow the preset.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _room_points(voxel: float, size=(4.0, 3.0, 2.5)) -> np.ndarray:
+    """Points on the 6 walls of a box room, one per voxel."""
+    sx, sy, sz = size
+    pts = []
+    for axis, extent in enumerate(size):
+        others = [a for a in range(3) if a != axis]
+        g0 = np.arange(0, size[others[0]], voxel)
+        g1 = np.arange(0, size[others[1]], voxel)
+        a, b = np.meshgrid(g0, g1)
+        for wall in (0.0, extent):
+            p = np.zeros((a.size, 3))
+            p[:, others[0]], p[:, others[1]], p[:, axis] = a.ravel(), b.ravel(), wall
+            pts.append(p)
+    return (np.concatenate(pts) - np.array([sx, sy, sz]) / 2).astype(np.float32)
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    from jaxloc.adapt import Adaptation
+    from jaxloc.configs import cpu_preset
+    from jaxloc.geometry import Camera
+    from jaxloc.neighbours import build_grid
+    from jaxloc.neural_map import NeuralMap, make_field, n_candidates_for, render_pixels
+    from jaxloc.train import RayData, make_optimiser, make_train_step
+
+    cfg = cpu_preset()
+    fc = cfg.field
+    voxel = cfg.points.voxel_size
+    xyz = _room_points(voxel, (2.0, 1.5, 1.5) if quick else (4.0, 3.0, 2.5))
+    P, D = len(xyz), 128
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(P, D)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    radius = fc.radius_voxels * voxel
+    grid = build_grid(xyz, radius, fc.k)
+    near, far = fc.near, 4.0
+    n_cand = n_candidates_for(fc, voxel, near, far)
+    step_len = (far - near) / n_cand
+    field = make_field(fc, voxel)
+    adapt = Adaptation(feature_dim=fc.feature_dim, width=fc.adapt_width)
+    S, K = fc.n_samples, fc.k
+    f_params = field.init(jax.random.PRNGKey(0), jnp.zeros((1, S, 3)), jnp.zeros((1, 3)),
+                          jnp.zeros((1, S, K, 3)), jnp.zeros((1, S, K, fc.feature_dim)),
+                          jnp.ones((1, S, K)), jnp.full((1, S, K, 3), 0.5),
+                          jnp.ones((1, S, K), bool))
+    a_params = adapt.init(jax.random.PRNGKey(1), jnp.zeros((1, D)), jnp.zeros((1, 3)))
+    params = {"field": f_params, "adapt": a_params,
+              "points": {"colour": jnp.zeros((P, 3)), "colour_grad": jnp.zeros((P, 3, 3)),
+                         "confidence": jnp.full((P,), 2.0)}}
+    n_img, H, W = 8, 340, 600
+    T = np.tile(np.eye(4, dtype=np.float32), (n_img, 1, 1))
+    T[:, :3, 3] = rng.uniform(-0.5, 0.5, (n_img, 3))
+    data = RayData(
+        images=jnp.asarray(rng.integers(0, 255, (n_img, H, W, 3), dtype=np.uint8)),
+        depths=jnp.ones((n_img, H, W), jnp.float16),
+        intrinsics=jnp.asarray(np.tile([300.0, 300.0, 299.5, 169.5], (n_img, 1)), jnp.float32),
+        T_world_cam=jnp.asarray(T), descriptors=jnp.asarray(desc, jnp.float16),
+        xyz_unit=jnp.asarray(xyz / np.abs(xyz).max()), label_idx=jnp.arange(1000, dtype=jnp.int32),
+        label=jnp.asarray(rng.uniform(size=1000), jnp.float32))
+    opt = make_optimiser(cfg)
+    opt_state = opt.init(params)
+    step = make_train_step(cfg, field, adapt, opt, near, far, n_cand, step_len)
+    key = jax.random.PRNGKey(0)
+
+    t0 = time.perf_counter()
+    out = step(params, opt_state, data, grid, key)
+    jax.block_until_ready(out)
+    compile_s = time.perf_counter() - t0
+    params, opt_state = out[0], out[1]
+    times = []
+    for i in range(3 if quick else 10):
+        t0 = time.perf_counter()
+        out = step(params, opt_state, data, grid, jax.random.fold_in(key, i + 1))
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+        params, opt_state = out[0], out[1]
+
+    nmap = NeuralMap(
+        xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
+        is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
+        rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)), confidence=jnp.ones(P), grid=grid, field_params=f_params,
+        field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)
+    cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
+    n_rays = 8192
+    uv = jnp.asarray(np.stack([rng.uniform(0, 599, n_rays), rng.uniform(0, 339, n_rays)], -1),
+                     jnp.float32)
+    render = jax.jit(render_pixels)
+    jax.block_until_ready(render(nmap, cam, jnp.eye(4), uv))
+    rtimes = []
+    for _ in range(2 if quick else 5):
+        t0 = time.perf_counter()
+        jax.block_until_ready(render(nmap, cam, jnp.eye(4), uv))
+        rtimes.append(time.perf_counter() - t0)
+    return {"train_step_s": float(np.median(times)), "train_compile_s": float(compile_s),
+            "render_rays_per_s": float(n_rays / np.median(rtimes)),
+            "train_num_points": float(P)}
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=1))

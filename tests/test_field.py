@@ -1,0 +1,118 @@
+"""Radiance field (PointNeRF aggregation) and map rendering: shapes, finiteness, closed-form
+plane depth, blank rays, pose gradients, save/load."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxloc.configs import FieldConfig
+from jaxloc.errors import JaxlocError
+from jaxloc.field import PointField, positional_encoding
+from jaxloc.geometry import se3_exp
+from jaxloc.neural_map import load_map, render_pixels, save_map
+
+from _map_fixtures import PLANE_Z, camera, plane_map
+
+_DEPTH_TOL_VOXELS = 2.0   # untrained field: depth within one search radius (2 voxels) of the plane
+
+
+def _field_inputs(R=5, S=6, K=4, F=8, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(R, S, 3)).astype(np.float32)
+    d = rng.normal(size=(R, 3)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = x[:, :, None] + 0.01 * rng.normal(size=(R, S, K, 3)).astype(np.float32)
+    f = rng.normal(size=(R, S, K, F)).astype(np.float32)
+    gamma = rng.uniform(0.1, 1, (R, S, K)).astype(np.float32)
+    c = rng.uniform(0.1, 0.9, (R, S, K, 3)).astype(np.float32)
+    valid = rng.uniform(size=(R, S, K)) > 0.3
+    valid[0] = False  # ray 0 meets no point
+    return [jnp.asarray(a) for a in (x, d, p, f, gamma, c, valid)]
+
+
+@pytest.mark.parametrize("residual", [True, False])
+def test_field_shapes_finite_and_empty(residual):
+    cfg = FieldConfig(feature_dim=8, width=16, colour_residual=residual)
+    field = PointField(cfg, radius=0.04, sigma_scale=50.0)
+    args = _field_inputs()
+    params = field.init(jax.random.PRNGKey(0), *args)
+    sigma, rgb = field.apply(params, *args)
+    assert sigma.shape == (5, 6) and rgb.shape == (5, 6, 3)
+    assert np.all(np.isfinite(sigma)) and np.all(np.isfinite(rgb))
+    assert np.all(np.asarray(sigma) >= 0) and np.all((np.asarray(rgb) >= 0) & (np.asarray(rgb) <= 1))
+    np.testing.assert_array_equal(np.asarray(sigma[0]), 0.0)   # no neighbours -> no density
+    np.testing.assert_array_equal(np.asarray(rgb[0]), 0.0)
+
+
+def test_residual_colour_starts_at_inverse_distance_weighted_colour():
+    cfg = FieldConfig(feature_dim=8, width=16, colour_residual=True)
+    field = PointField(cfg, radius=0.04, sigma_scale=50.0)
+    x, d, p, f, gamma, c, valid = _field_inputs()
+    params = field.init(jax.random.PRNGKey(0), x, d, p, f, gamma, c, valid)
+    _, rgb = field.apply(params, x, d, p, f, gamma, c, valid)
+    dist = np.linalg.norm(np.asarray(x)[:, :, None] - np.asarray(p), axis=-1)
+    w = np.where(valid, gamma / np.maximum(dist, 1e-4), 0)
+    ok = w.sum(-1) > 0
+    want = (w[..., None] * np.asarray(c)).sum(-2) / np.where(ok, w.sum(-1), 1)[..., None]
+    np.testing.assert_allclose(np.asarray(rgb)[ok], want[ok], atol=1e-5)
+
+
+def test_positional_encoding():
+    x = jnp.asarray([[0.25, -0.5, 1.0]])
+    e = positional_encoding(x, 2)
+    assert e.shape == (1, 3 * 5)
+    np.testing.assert_allclose(e[0, 3:6], np.sin(np.pi * np.asarray(x[0])), atol=1e-6)
+
+
+def _pose(x, y):
+    T = np.eye(4, dtype=np.float32)
+    T[:3, 3] = [x, y, 0.0]
+    return jnp.asarray(T)
+
+
+def test_render_pixels_plane_depth_and_blank():
+    nmap = plane_map(voxel=0.01, half=0.3)
+    cam = camera()
+    # pixels looking at the patch (|x|, |y| < 0.3 at z = 2 -> within ~ +-6 px of the centre)
+    uv_on = jnp.asarray([[23.5, 17.5], [20.0, 15.0], [27.0, 20.0]], jnp.float32)
+    uv_off = jnp.asarray([[1.0, 1.0], [46.0, 34.0]], jnp.float32)  # far outside the patch
+    rgb, depth = jax.jit(render_pixels)(nmap, cam, _pose(0.0, 0.0), jnp.concatenate([uv_on, uv_off]))
+    depth = np.asarray(depth)
+    np.testing.assert_allclose(depth[:3], PLANE_Z, atol=_DEPTH_TOL_VOXELS * nmap.voxel_size)
+    np.testing.assert_array_equal(depth[3:], 0.0)
+    np.testing.assert_array_equal(np.asarray(rgb)[3:], 0.0)
+    assert np.all(np.asarray(rgb)[:3] > 0.05)
+
+
+def test_render_pixels_gradient_wrt_pose_finite():
+    nmap = plane_map(voxel=0.02, half=0.4)
+    cam = camera()
+    uv = jnp.asarray([[23.5, 17.5], [20.0, 15.0], [1.0, 1.0]], jnp.float32)
+    T0 = _pose(0.01, -0.02)
+
+    def f(xi):
+        rgb, depth = render_pixels(nmap, cam, T0 @ se3_exp(xi), uv)
+        return jnp.sum(rgb) + jnp.sum(depth)
+
+    g = jax.jit(jax.grad(f))(jnp.zeros(6))
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert np.abs(np.asarray(g)[2]) > 1e-3  # moving along z changes the rendering
+
+
+def test_save_load_roundtrip_and_corrupt(tmp_path):
+    nmap = plane_map(voxel=0.02, half=0.2)
+    path = save_map(nmap, tmp_path)
+    back = load_map(tmp_path)
+    uv = jnp.asarray([[23.5, 17.5], [21.0, 16.0]], jnp.float32)
+    a = render_pixels(nmap, camera(), _pose(0, 0), uv)
+    b = render_pixels(back, camera(), _pose(0, 0), uv)
+    np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-2)  # float16 storage
+    np.testing.assert_allclose(np.asarray(back.scores), np.asarray(nmap.scores), atol=1e-3)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(JaxlocError, match="truncated or corrupt") as e:
+        load_map(tmp_path)
+    assert "\n" not in str(e.value)
+    with pytest.raises(JaxlocError, match="not found"):
+        load_map(tmp_path / "nowhere")

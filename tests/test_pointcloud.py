@@ -1,0 +1,112 @@
+"""Point cloud: back-projection against a known plane, voxel downsampling vs brute force."""
+
+import numpy as np
+import pytest
+
+from jaxloc.configs import PointCloudConfig
+from jaxloc.errors import JaxlocError
+from jaxloc.geometry import Camera, se3_exp
+from jaxloc.pointcloud import (PointCloud, backproject, build_point_cloud, keypoint_depth,
+                               sample_bilinear, voxel_downsample)
+
+from _map_fixtures import PLANE_Z, PatchExtractor, plane_scene
+
+_TOL_M = 1e-5
+
+
+def test_backproject_plane_known_pose():
+    cam = Camera.create(50.0, 55.0, 15.5, 11.5, 32, 24)
+    T = np.asarray(se3_exp(np.array([0.3, -0.2, 0.5, 0.1, -0.2, 0.05])), np.float64)
+    depth = np.full((24, 32), 1.7, np.float32)
+    depth[0, 0] = 0.0          # invalid
+    depth[1, 1] = np.nan       # invalid
+    xyz, uv = backproject(cam, T, depth)
+    assert xyz.shape == (24 * 32 - 2, 3)
+    # every point is on the plane z_cam = 1.7 of this camera, on the ray of its pixel
+    x_cam = (xyz - T[:3, 3]) @ T[:3, :3]
+    np.testing.assert_allclose(x_cam[:, 2], 1.7, atol=_TOL_M)
+    np.testing.assert_allclose(x_cam[:, 0] / x_cam[:, 2] * 50.0 + 15.5, uv[:, 0], atol=1e-3)
+    np.testing.assert_allclose(x_cam[:, 1] / x_cam[:, 2] * 55.0 + 11.5, uv[:, 1], atol=1e-3)
+
+
+def test_backproject_stride_and_max_depth():
+    cam = Camera.create(10.0, 10.0, 4.5, 4.5, 10, 10)
+    depth = np.full((10, 10), 2.0, np.float32)
+    depth[:, 5:] = 30.0
+    xyz, uv = backproject(cam, np.eye(4), depth, stride=2, max_depth=20.0)
+    assert len(xyz) == 5 * 3  # columns 0, 2, 4 valid
+    assert np.all(uv % 2 == 0)
+
+
+def test_voxel_downsample_matches_brute_force():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-0.3, 0.5, (3000, 3)).astype(np.float32)
+    v = 0.1
+    keep = voxel_downsample(xyz, v)
+    cells = np.floor(xyz / v).astype(int)
+    uniq = {tuple(c) for c in cells}
+    assert len(keep) == len(uniq)
+    assert len({tuple(c) for c in cells[keep]}) == len(uniq)  # one per voxel
+    # brute force: the kept point of each voxel is the one closest to the voxel centre
+    d2 = np.sum((xyz - (cells + 0.5) * v) ** 2, 1)
+    for i in keep[:200]:
+        same = np.all(cells == cells[i], 1)
+        assert d2[i] <= d2[same].min() + 1e-12
+
+
+def test_bilinear_and_keypoint_depth():
+    img = np.arange(12, dtype=np.float32).reshape(3, 4, 1)
+    np.testing.assert_allclose(sample_bilinear(img, np.array([[1.5, 0.5]]))[0, 0], 3.5)
+    depth = np.full((5, 5), 2.0, np.float32)
+    depth[:, 3:] = 4.0  # depth edge between columns 2 and 3
+    z = keypoint_depth(depth, np.array([[1.0, 2.0], [2.0, 2.0], [4.0, 2.0]], np.float32))
+    np.testing.assert_allclose(z, [2.0, 0.0, 4.0])
+
+
+def test_build_point_cloud_on_plane(tmp_path):
+    scene = plane_scene(4)
+    refs = scene.references
+    cfg = PointCloudConfig(voxel_size=0.06, pixel_stride=1, keypoints_per_frame=20)
+    cloud = build_point_cloud([f.rgb() for f in refs], [f.depth() for f in refs],
+                              [f.camera for f in refs], [f.T_world_cam for f in refs],
+                              PatchExtractor(), cfg)
+    np.testing.assert_allclose(cloud.xyz_world[:, 2], PLANE_Z, atol=_TOL_M)
+    assert cloud.is_keypoint.sum() == 4 * 20
+    assert not cloud.is_keypoint[: (~cloud.is_keypoint).sum()].any()  # dense points first
+    np.testing.assert_allclose(np.linalg.norm(cloud.descriptors, axis=1), 1.0, atol=1e-4)
+    assert np.all((cloud.rgb >= 0) & (cloud.rgb <= 1))
+    # dense points: one per voxel
+    dense = cloud.xyz_world[~cloud.is_keypoint]
+    assert len({tuple(c) for c in np.floor(dense / cloud.voxel_size).astype(int)}) == len(dense)
+    # the descriptor is the extractor's at the source pixel
+    i = 7
+    k = cloud.source[i]
+    want = PatchExtractor().describe(refs[k].rgb(), cloud.uv_source[i:i + 1])
+    np.testing.assert_allclose(cloud.descriptors[i], want[0], atol=1e-6)
+    cloud.save(tmp_path / "pc.npz")
+    again = PointCloud.load(tmp_path / "pc.npz")
+    np.testing.assert_array_equal(again.xyz_world, cloud.xyz_world)
+
+
+def test_max_points_grows_voxel():
+    scene = plane_scene(2)
+    refs = scene.references
+    cfg = PointCloudConfig(voxel_size=0.01, max_dense_points=300, pixel_stride=1,
+                           keypoints_per_frame=0)
+    cloud = build_point_cloud([f.rgb() for f in refs], [f.depth() for f in refs],
+                              [f.camera for f in refs], [f.T_world_cam for f in refs],
+                              PatchExtractor(), cfg)
+    assert cloud.num_points <= 300 and cloud.voxel_size > 0.01
+
+
+def test_empty_depth_is_one_line_error(tmp_path):
+    scene = plane_scene(3, depth_ok=False)
+    refs = scene.references
+    with pytest.raises(JaxlocError, match="no valid depth") as e:
+        build_point_cloud([f.rgb() for f in refs], [f.depth() for f in refs],
+                          [f.camera for f in refs], [f.T_world_cam for f in refs],
+                          PatchExtractor(), PointCloudConfig())
+    assert "\n" not in str(e.value)
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(JaxlocError, match="cannot read point cloud"):
+        PointCloud.load(tmp_path / "bad.npz")

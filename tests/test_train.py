@@ -1,0 +1,108 @@
+"""Training: a tiny run improves PSNR, resumes from its checkpoint, bad input fails in one line,
+non-finite steps are skipped and persistent ones abort."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxloc.configs import FieldConfig, PointCloudConfig, TrainConfig, get_preset
+from jaxloc.data.types import Scene
+from jaxloc.errors import JaxlocError
+from jaxloc.neural_map import load_map
+from jaxloc.train import CHECKPOINT_FILE, TRAIN_JSON, split_references, train_map
+
+from _map_fixtures import PLANE_Z, PatchExtractor, plane_scene
+
+TINY = TrainConfig(
+    name="tiny",
+    points=PointCloudConfig(voxel_size=0.06, pixel_stride=1, keypoints_per_frame=40),
+    field=FieldConfig(width=16, adapt_width=16, feature_dim=8, n_samples=6, near=0.5, far=4.0,
+                      candidate_step_voxels=0.5),
+    steps=80, rays_per_step=256, lr_mlp=5e-3, lr_points=2e-2, holdout_every=3,
+    holdout_pixels=400, checkpoint_every=40, label_points=1500, score_batch=128)
+
+
+@pytest.fixture(scope="module")
+def resumed_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    scene = plane_scene(9)
+    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=0)
+    untrained = json.loads((out / TRAIN_JSON).read_text())
+    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=40)
+    first = json.loads((out / TRAIN_JSON).read_text())
+    nmap = train_map(scene, TINY, out, PatchExtractor(), progress=False)
+    second = json.loads((out / TRAIN_JSON).read_text())
+    return out, untrained, first, second, nmap
+
+
+def test_training_improves_psnr_and_writes_map(resumed_run):
+    out, untrained, first, second, nmap = resumed_run
+    assert untrained["steps"] == 0
+    assert second["psnr_holdout"] > untrained["psnr_holdout"] + 0.1
+    assert second["psnr_holdout"] > 22.0
+    assert second["depth_abs_err_holdout_median"] < 0.06
+    for key in ("psnr_holdout", "seconds", "steps", "num_points"):
+        assert key in second
+    assert second["num_points"] == nmap.num_points
+    assert (out / "map.npz").stat().st_size == second["map_bytes"] < 100e6
+    back = load_map(out)
+    assert back.num_points == nmap.num_points
+    s = np.asarray(back.scores)
+    assert np.all((s >= 0) & (s <= 1)) and s.std() > 0.01  # learned, not constant
+
+
+def test_resume_continues_step_count(resumed_run):
+    _, _, first, second, _ = resumed_run
+    assert first["steps"] == 40 and second["steps"] == 80
+    assert second["history"][0]["step"] > 40   # the second call did not start from 0
+
+
+def test_split_references():
+    tr, ho = split_references(40, 20)
+    assert ho == [10, 30] and len(tr) == 38
+    tr, ho = split_references(2, 20)
+    assert ho == [] and tr == [0, 1]
+
+
+def test_presets():
+    cpu, paper = get_preset("cpu"), get_preset("paper")
+    assert paper.field.k == 8 and paper.field.n_samples == 24 and paper.field.width == 256
+    assert paper.rays_per_step == 3136 and cpu.name == "cpu"
+    with pytest.raises(JaxlocError, match="unknown preset"):
+        get_preset("gpu9000")
+
+
+def test_bad_inputs_one_line(tmp_path):
+    one = plane_scene(1)
+    with pytest.raises(JaxlocError, match="at least 2") as e:
+        train_map(one, TINY, tmp_path / "a", PatchExtractor(), progress=False)
+    assert "\n" not in str(e.value)
+    with pytest.raises(JaxlocError, match="no valid depth"):
+        train_map(plane_scene(4, depth_ok=False), TINY, tmp_path / "b", PatchExtractor(),
+                  progress=False)
+
+
+def test_truncated_checkpoint_one_line(resumed_run, tmp_path):
+    out, *_ = resumed_run
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(out, run)
+    data = (run / CHECKPOINT_FILE).read_bytes()
+    (run / CHECKPOINT_FILE).write_bytes(data[: len(data) // 3])
+    cfg = dataclasses.replace(TINY, steps=120)
+    with pytest.raises(JaxlocError, match="checkpoint is truncated") as e:
+        train_map(plane_scene(9), cfg, run, PatchExtractor(), progress=False)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.slow
+def test_persistent_nan_aborts(tmp_path):
+    cfg = dataclasses.replace(TINY, lr_mlp=float("nan"), max_bad_steps=5, steps=40)
+    with pytest.raises(JaxlocError, match="non-finite") as e:
+        train_map(plane_scene(6), cfg, tmp_path, PatchExtractor(), progress=False)
+    assert "\n" not in str(e.value)
