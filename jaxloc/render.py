@@ -32,14 +32,15 @@ def sample_deltas(t: Float[Array, "r s"], valid: Bool[Array, "r s"],
                   ) -> Float[Array, "r s"]:
     """Interval ``delta_k`` of each valid sample (0 for invalid ones).
 
-    ``delta_k = t_{k'} - t_k`` where ``k'`` is the next valid sample of the ray. The last
-    valid sample of a ray gets ``last_delta`` when given, otherwise the median of that ray's
-    other intervals (the sample spacing, robust to jumps across empty space); a ray with a
-    single valid sample then falls back to ``max_delta``, or to the median interval of the
-    whole batch when ``max_delta`` is None as well. With ``max_delta`` every interval is
-    clipped to at most ``max_delta`` (useful when samples skip empty space, so that one
-    sample before a gap does not absorb the whole gap). Assumes the valid ``t`` of each row
-    increase (as :func:`jaxloc.neighbours.sample_rays` returns them).
+    ``delta_k = t_{k'} - t_k`` where ``k'`` is the next valid sample of the ray (Eq. 1). The
+    last valid sample of a ray gets ``last_delta`` when given, otherwise the interval before
+    it (``t_k - t_{k''}``, ``k''`` the previous valid sample: the local sample spacing); a ray
+    with a single valid sample then falls back to ``max_delta``, or, when that is None too,
+    to the mean of those last intervals over the batch (0 if no ray has two samples). With
+    ``max_delta`` every interval is clipped to at most ``max_delta`` (useful when samples skip
+    empty space, so that the sample before a gap does not absorb the whole gap). Assumes the
+    valid ``t`` of each row increase, as :func:`jaxloc.neighbours.sample_rays` returns them.
+    Cost: two cumulative min/max scans and two gathers per row (no sort).
 
     Args:
         t: (R, S) sample distances. valid: (R, S) bool.
@@ -48,26 +49,31 @@ def sample_deltas(t: Float[Array, "r s"], valid: Bool[Array, "r s"],
     """
     t = jnp.where(valid, t, 0.0).astype(jnp.float32)
     n_s = t.shape[-1]
-    # distance to the next valid sample: scan from the back for the next valid t
-    col = jnp.arange(n_s)
-    nxt_col = jnp.where(valid, col, n_s)
-    nxt_col = jax.lax.cummin(nxt_col[..., ::-1], axis=nxt_col.ndim - 1)[..., ::-1]  # first valid >= k
-    nxt_col = jnp.concatenate([nxt_col[..., 1:], jnp.full_like(nxt_col[..., :1], n_s)], -1)
-    has_next = nxt_col < n_s
-    t_next = jnp.take_along_axis(t, jnp.minimum(nxt_col, n_s - 1), -1)
-    inner = jnp.where(valid & has_next, t_next - t, jnp.nan)  # intervals with a next sample
+    ax = t.ndim - 1
+    col = jnp.arange(n_s, dtype=jnp.int32)
+    # index of the next valid sample strictly after k (n_s if none), of the previous (-1)
+    nxt = jax.lax.cummin(jnp.where(valid, col, n_s), axis=ax, reverse=True)
+    nxt = jnp.concatenate([nxt[..., 1:], jnp.full_like(nxt[..., :1], n_s)], -1)
+    prv = jax.lax.cummax(jnp.where(valid, col, -1), axis=ax)
+    prv = jnp.concatenate([jnp.full_like(prv[..., :1], -1), prv[..., :-1]], -1)
+    has_next, has_prev = valid & (nxt < n_s), valid & (prv >= 0)
+    fwd = jnp.take_along_axis(t, jnp.minimum(nxt, n_s - 1), -1) - t
+    back = t - jnp.take_along_axis(t, jnp.maximum(prv, 0), -1)
     if max_delta is not None:
-        inner = jnp.minimum(inner, max_delta)
+        fwd, back = jnp.minimum(fwd, max_delta), jnp.minimum(back, max_delta)
+    is_last = valid & ~has_next
     if last_delta is not None:
-        last = jnp.full(t.shape[:-1], np.float32(last_delta))
+        last = jnp.full_like(t, np.float32(last_delta))
     else:
-        last = jnp.nanmedian(inner, axis=-1)
-        fallback = (jnp.float32(max_delta) if max_delta is not None
-                    else jnp.nan_to_num(jnp.nanmedian(inner), nan=0.0))
-        last = jnp.where(jnp.isnan(last), fallback, last)
-    delta = jnp.where(valid & has_next, inner, last[..., None])
-    delta = jnp.where(valid, jnp.maximum(delta, 0.0), 0.0)
-    return delta
+        if max_delta is not None:
+            fallback = jnp.float32(max_delta)
+        else:
+            with_prev = is_last & has_prev
+            fallback = jnp.sum(jnp.where(with_prev, back, 0.0)) / jnp.maximum(
+                jnp.sum(with_prev), 1)
+        last = jnp.where(has_prev, back, fallback)
+    delta = jnp.where(has_next, fwd, jnp.where(is_last, last, 0.0))
+    return jnp.maximum(delta, 0.0)
 
 
 def composite_weights(sigma: Float[Array, "r s"], delta: Float[Array, "r s"]

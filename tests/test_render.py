@@ -76,9 +76,9 @@ def test_deltas_policy():
     t = jnp.array([[1.0, 1.1, 1.2, 2.0, 0.0], [3.0, 0, 0, 0, 0], [1.0, 0, 1.5, 0, 2.5]])
     v = jnp.array([[1, 1, 1, 1, 0], [1, 0, 0, 0, 0], [1, 0, 1, 0, 1]], bool)
     d = np.asarray(sample_deltas(t, v))
-    np.testing.assert_allclose(d[0], [0.1, 0.1, 0.8, 0.1, 0.0], atol=1e-6)  # last: median
-    np.testing.assert_allclose(d[2], [0.5, 0, 1.0, 0, 0.75], atol=1e-6)  # next valid sample
-    assert d[1, 0] > 0  # single sample: batch median
+    np.testing.assert_allclose(d[0], [0.1, 0.1, 0.8, 0.8, 0.0], atol=1e-6)  # last: previous
+    np.testing.assert_allclose(d[2], [0.5, 0, 1.0, 0, 1.0], atol=1e-6)  # next valid sample
+    np.testing.assert_allclose(d[1, 0], 0.9, atol=1e-6)  # single sample: batch mean of lasts
     d = np.asarray(sample_deltas(t, v, last_delta=0.05, max_delta=0.2))
     np.testing.assert_allclose(d[0], [0.1, 0.1, 0.2, 0.05, 0.0], atol=1e-6)
     np.testing.assert_allclose(d[1, 0], 0.05)
