@@ -10,6 +10,8 @@ the surfaces like real ray samples: a random surface point moved along the norma
 * ``neighbour_naive_queries_per_s`` and ``neighbour_speedup_vs_naive``: the textbook variant
   measured in the same run -- cells of side ``r``, each padded to the maximum occupancy ``M``,
   the 3 x 3 x 3 cells around the query gathered (27 M candidates) and fully sorted.
+* ``neighbour_queries_per_cpu_s``: the same per CPU-second of this process (time.process_time),
+  a figure less inflated by other users of a shared machine.
 * ``neighbour_build_s``: host-side :func:`build_grid` time.
 * ``sample_rays_per_s``: :func:`jaxloc.neighbours.sample_rays` with 400 candidates and 24
   samples per ray from cameras inside the room.
@@ -121,6 +123,11 @@ def run(quick: bool = False) -> dict:
     jax.block_until_ready(grid)
     build_s = time.perf_counter() - t0
     compile_s, run_s = compile_and_time(nb.query_neighbours, grid, q, repeats=repeats)
+    # CPU seconds of this process per query: less sensitive to other users of the machine
+    cpu0 = time.process_time()
+    for _ in range(repeats):
+        jax.block_until_ready(nb.query_neighbours(grid, q))
+    cpu_s = (time.process_time() - cpu0) / repeats
 
     naive = build_naive(xyz, radius)
     nq, nargs = make_naive_query(naive, 8)
@@ -145,6 +152,7 @@ def run(quick: bool = False) -> dict:
     return {
         "neighbour_queries_per_s": rate,
         "neighbour_compile_s": compile_s,
+        "neighbour_queries_per_cpu_s": n_queries / cpu_s,
         "neighbour_build_s": build_s,
         "neighbour_naive_queries_per_s": naive_rate,
         "neighbour_speedup_vs_naive": rate / naive_rate,

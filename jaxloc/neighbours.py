@@ -14,7 +14,7 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
   cut off). Any query ``x`` inside the box can only have neighbours in that list, hence the
   lookup is exact for any input cloud (duplicates, dense clusters, ...), and a query costs
   one row gather of ``L`` indices instead of 27 padded cells.
-* Cells are found through an open-addressing hash table (power-of-two size ``T >= 2 C``,
+* Cells are found through an open-addressing hash table (power-of-two size ``T >= 4 C``,
   multiplicative xor hash of the three int32 cell coordinates). Every stored key sits at most
   ``max_probe`` slots after its home slot (static, measured at build), so probing
   ``max_probe + 1`` slots and comparing the full key is exact; it works for scenes hundreds
@@ -65,7 +65,9 @@ class HashGrid:
         radius: neighbour radius (m), static.
         cell_size: cell side ``s`` (m), static.
         k: number of neighbours returned, static.
-        max_probe: longest probe distance of any stored key, static.
+        occupied_keys: (To, 3) int32 hash table (same scheme) of the occupied cells only,
+            smaller and so faster for :func:`sample_rays`.
+        max_probe, occupied_probe: longest probe distance of any key in each table, static.
     """
 
     xyz: Float[Array, "p1 3"]
@@ -77,10 +79,12 @@ class HashGrid:
     cell_split: Int[Array, "c1"]
     candidates: Int[Array, "r1 l"]
     occupied: Bool[Array, "c1"]
+    occupied_keys: Int[Array, "to 3"]
     radius: float = struct.field(pytree_node=False)
     cell_size: float = struct.field(pytree_node=False)
     k: int = struct.field(pytree_node=False)
     max_probe: int = struct.field(pytree_node=False)
+    occupied_probe: int = struct.field(pytree_node=False)
 
     @property
     def num_points(self) -> int:
@@ -104,6 +108,11 @@ def _hash(cells: Int[Array, "n 3"], mask: int) -> Int[Array, "n"]:
     h = (c[:, 0] * np.uint32(_HASH_PRIMES[0])) ^ (c[:, 1] * np.uint32(_HASH_PRIMES[1])) \
         ^ (c[:, 2] * np.uint32(_HASH_PRIMES[2]))
     return (h & np.uint32(mask)).astype(jnp.int32)
+
+
+def _table_size(n_keys: int) -> int:
+    """Power of two >= 4 n_keys: load factor <= 1/4 keeps probe sequences short (~5)."""
+    return 1 << int(np.ceil(np.log2(max(4 * n_keys, 2))))
 
 
 def _insert(keys: np.ndarray, table_size: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -280,33 +289,54 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     cand, cell_row, cell_split = _split_long_lists(cand, count, ucells_all, xyz, origin, s,
                                                    reach2, int(k))
 
-    table_size = 1 << int(np.ceil(np.log2(max(2 * n_cells, 2))))
-    table_keys, table_rows, max_probe = _insert(ucells, table_size)
+    table_keys, table_rows, max_probe = _insert(ucells, _table_size(n_cells))
+    occ_cells = ucells[occupied[:-1]]
+    occupied_keys, _, occupied_probe = _insert(occ_cells, _table_size(len(occ_cells)))
     table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
     return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()), origin=jnp.asarray(origin, jnp.float32),
                     table_keys=jnp.asarray(table_keys), table_rows=jnp.asarray(table_rows),
                     cell_row=jnp.asarray(cell_row), cell_split=jnp.asarray(cell_split),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
-                    radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe))
+                    occupied_keys=jnp.asarray(occupied_keys),
+                    radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe),
+                    occupied_probe=int(occupied_probe))
+
+
+def _cells(grid: HashGrid, x: Float[Array, "n 3"]
+           ) -> tuple[Int[Array, "n 3"], Float[Array, "n 3"], Bool[Array, "n"]]:
+    """Integer cell of each position, its float cell coordinate ``rel``, and finiteness."""
+    rel = (x - grid.origin) * np.float32(1.0 / grid.cell_size)
+    finite = jnp.all(jnp.isfinite(rel), -1)
+    rel = jnp.clip(jnp.where(finite[:, None], rel, np.float32(-_COORD_CLIP)),
+                   -_COORD_CLIP, _COORD_CLIP)
+    return jnp.floor(rel).astype(jnp.int32), rel, finite
+
+
+def _probe(keys: Int[Array, "t 3"], max_probe: int, cell: Int[Array, "n 3"]
+           ) -> tuple[Int[Array, "n d"], Bool[Array, "n d"]]:
+    """Slots ``home .. home + max_probe`` of each cell and where the stored key matches."""
+    mask = keys.shape[0] - 1
+    home = _hash(cell, mask)
+    slots = (home[:, None] + jnp.arange(max_probe + 1, dtype=jnp.int32)) & mask  # (n, D+1)
+    stored = keys.at[slots].get(mode="promise_in_bounds")                      # (n, D+1, 3)
+    return slots, jnp.all(stored == cell[:, None, :], -1)
 
 
 def _cell_ids(grid: HashGrid, x: Float[Array, "n 3"]
               ) -> tuple[Int[Array, "n"], Int[Array, "n 3"], Float[Array, "n 3"]]:
     """Cell id of each position (``C`` if its cell is not stored), its cell, and ``rel``."""
-    rel = (x - grid.origin) * np.float32(1.0 / grid.cell_size)
-    finite = jnp.all(jnp.isfinite(rel), -1)
-    rel = jnp.clip(jnp.where(finite[:, None], rel, np.float32(-_COORD_CLIP)),
-                   -_COORD_CLIP, _COORD_CLIP)
-    cell = jnp.floor(rel).astype(jnp.int32)
-    mask = grid.table_rows.shape[0] - 1
-    home = _hash(cell, mask)
-    slots = (home[:, None] + jnp.arange(grid.max_probe + 1, dtype=jnp.int32)) & mask  # (n, D+1)
-    keys = grid.table_keys.at[slots].get(mode="promise_in_bounds")           # (n, D+1, 3)
-    hit = jnp.all(keys == cell[:, None, :], -1) & finite[:, None]
-    ids = jnp.where(hit, grid.table_rows.at[slots].get(mode="promise_in_bounds"),
-                    grid.num_cells)
+    cell, rel, finite = _cells(grid, x)
+    slots, hit = _probe(grid.table_keys, grid.max_probe, cell)
+    ids = jnp.where(hit & finite[:, None],
+                    grid.table_rows.at[slots].get(mode="promise_in_bounds"), grid.num_cells)
     return jnp.min(ids, -1), cell, rel  # at most one slot matches; C otherwise
+
+
+def _is_occupied(grid: HashGrid, x: Float[Array, "n 3"]) -> Bool[Array, "n"]:
+    """True where the cell of ``x`` contains at least one point."""
+    cell, _, finite = _cells(grid, x)
+    return jnp.any(_probe(grid.occupied_keys, grid.occupied_probe, cell)[1], -1) & finite
 
 
 def _candidate_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
@@ -384,7 +414,7 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
         u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
     t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
     x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
-    occ = grid.occupied.at[_cell_ids(grid, x.reshape(-1, 3))[0]].get(mode="promise_in_bounds").reshape(n_rays, n_candidates)
+    occ = _is_occupied(grid, x.reshape(-1, 3)).reshape(n_rays, n_candidates)
     rank = jnp.cumsum(occ, -1) - 1
     slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
     t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)
