@@ -349,23 +349,19 @@ def _candidate_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
     return first + split * jnp.clip(octant, 0, 7)
 
 
-@jax.jit
-def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"]
-                     ) -> tuple[Int[Array, "... k"], Float[Array, "... k"], Bool[Array, "... k"]]:
-    """The ``K = grid.k`` nearest points within ``grid.radius`` of each query, exactly.
+def _chunked(fn, x: Float[Array, "n 3"], chunk: int):
+    """``fn(x)`` evaluated ``chunk`` rows at a time (``lax.map``; last chunk padded)."""
+    n = x.shape[0]
+    if n <= chunk:
+        return fn(x)
+    pad = (-n) % chunk
+    xp = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, 3))]) if pad else x
+    out = jax.lax.map(fn, xp.reshape(-1, chunk, 3))
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
-    Args:
-        grid: from :func:`build_grid`.
-        xyz: (..., 3) query positions (world frame). NaN/inf queries get no neighbours.
 
-    Returns:
-        idx: (..., K) int32 point indices sorted by increasing distance (ties: lower index
-            first); 0 in invalid slots.
-        dist: (..., K) float32 Euclidean distances ``|p_idx - x|``; ``radius`` in invalid slots.
-        valid: (..., K) bool, True where a neighbour with ``dist <= radius`` was found.
-    """
-    batch = xyz.shape[:-1]
-    x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
+def _query_flat(grid: HashGrid, x: Float[Array, "n 3"]
+                ) -> tuple[Int[Array, "n k"], Float[Array, "n k"], Bool[Array, "n k"]]:
     # Gathers with in-bounds promises (all indices are valid by construction): no clamping.
     cand = grid.candidates.at[_candidate_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
     d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - x[:, i:i + 1]) ** 2
@@ -376,6 +372,29 @@ def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"]
     idx = jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0)
     safe = jnp.where(valid & (d2k > 0), d2k, 1.0)
     dist = jnp.where(valid, jnp.where(d2k > 0, jnp.sqrt(safe), 0.0), np.float32(grid.radius))
+    return idx, dist, valid
+
+
+@partial(jax.jit, static_argnames=("chunk",))
+def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int = 4096
+                     ) -> tuple[Int[Array, "... k"], Float[Array, "... k"], Bool[Array, "... k"]]:
+    """The ``K = grid.k`` nearest points within ``grid.radius`` of each query, exactly.
+
+    Args:
+        grid: from :func:`build_grid`.
+        xyz: (..., 3) query positions (world frame). NaN/inf queries get no neighbours.
+        chunk: queries are processed ``chunk`` at a time (``lax.map``) so that the (chunk, L)
+            intermediates stay in cache (~1.25x faster than one pass over 256k queries).
+
+    Returns:
+        idx: (..., K) int32 point indices sorted by increasing distance (ties: lower index
+            first); 0 in invalid slots.
+        dist: (..., K) float32 Euclidean distances ``|p_idx - x|``; ``radius`` in invalid slots.
+        valid: (..., K) bool, True where a neighbour with ``dist <= radius`` was found.
+    """
+    batch = xyz.shape[:-1]
+    x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
+    idx, dist, valid = _chunked(partial(_query_flat, grid), x, chunk)
     shape = batch + (grid.k,)
     return idx.reshape(shape), dist.reshape(shape), valid.reshape(shape)
 
@@ -414,7 +433,8 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
         u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
     t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
     x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
-    occ = _is_occupied(grid, x.reshape(-1, 3)).reshape(n_rays, n_candidates)
+    occ = _chunked(partial(_is_occupied, grid), x.reshape(-1, 3), 16384)
+    occ = occ.reshape(n_rays, n_candidates)
     rank = jnp.cumsum(occ, -1) - 1
     slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
     t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)

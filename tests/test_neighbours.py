@@ -105,6 +105,11 @@ def test_k_larger_than_neighbourhood_and_batch_shapes():
     assert idx.dtype == jnp.int32 and dist.dtype == jnp.float32 and valid.dtype == jnp.bool_
     flat = check_against_brute_force(xyz, q.reshape(-1, 3), 0.3, k=64)[0]
     np.testing.assert_array_equal(np.asarray(idx).reshape(-1, 64), flat)
+    # processing in chunks (lax.map, padded last chunk) gives the same answer
+    for chunk in (3, 7):
+        out_c = query_neighbours(grid, jnp.asarray(q), chunk=chunk)
+        for a, b in zip(out_c, (idx, dist, valid)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # vmap over a batch axis gives the same answer
     idx_v = jax.vmap(lambda x: query_neighbours(grid, x)[0])(jnp.asarray(q))
     np.testing.assert_array_equal(np.asarray(idx_v), np.asarray(idx))
