@@ -19,12 +19,23 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
   ``max_probe`` slots after its home slot (static, measured at build), so probing
   ``max_probe + 1`` slots and comparing the full key is exact; it works for scenes hundreds
   of metres wide because no dense array over the bounding box is ever allocated.
+* Every query pays for the longest list (fixed shapes), and a few cells (room edges and
+  corners, clutter) have lists 2-3x the median; those cells are split into 8 octants with
+  their own (shorter, still exact) lists, found by the query's octant bits without another
+  hash lookup. On the 200k-point room benchmark this cuts ``L`` from 151 to 96.
 * The sentinel is one extra point far away (``1e18`` m), so padded slots fail the radius test
   without extra masking; cells that are not in the table map to an all-sentinel row.
+* A second, smaller table holds only the occupied cells (those containing a point) for
+  :func:`sample_rays`.
 
 Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
 distances -> the ``K`` smallest by ``lax.top_k`` (ties: lower point index first, because the
 candidate lists are sorted by index and ``top_k`` is stable). Returned sorted by distance.
+Queries run in chunks of 4096 (``lax.map``) so intermediates stay in cache. Measured
+alternatives that lost on this CPU (benchmarks in the commit log): full ``argsort`` (~8x
+slower than ``top_k``), ``k`` rounds of masked min (~1.2-2x slower), a Batcher sorting network
+over the candidates (>10x slower and long compiles), storing candidate coordinates per cell
+(one contiguous row gather; no faster, 4x the memory).
 """
 
 from __future__ import annotations
