@@ -37,7 +37,7 @@ class FieldConfig:
     """Neighbour search radius in voxel sizes."""
     n_samples: int = 8
     """Samples per ray, taken only inside occupied space."""
-    candidate_step_voxels: float = 1.0
+    candidate_step_voxels: float = 0.5
     """Spacing (in voxel sizes) of the candidate depths along a ray from which the occupied
     samples are chosen (the code: 400 candidates between near and far)."""
     feature_dim: int = 16
@@ -69,8 +69,8 @@ class TrainConfig:
     """Preset name (recorded in train.json)."""
     points: PointCloudConfig = PointCloudConfig()
     field: FieldConfig = FieldConfig()
-    steps: int = 1500
-    """Optimiser steps."""
+    steps: int = 600
+    """Optimiser steps (cpu: held-out PSNR plateaus by ~500 with the cosine decay)."""
     rays_per_step: int = 1024
     """Random rays per step, drawn uniformly over all training pixels."""
     lr_mlp: float = 5e-3

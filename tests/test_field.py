@@ -14,7 +14,9 @@ from jaxloc.neural_map import load_map, render_pixels, save_map
 
 from _map_fixtures import PLANE_Z, camera, plane_map
 
-_DEPTH_TOL_VOXELS = 2.0   # untrained field: depth within one search radius (2 voxels) of the plane
+_DEPTH_TOL_VOXELS = 2.5   # untrained field (opaque from its first sample, which lies up to one
+# radius = 2 voxels before the surface): depth within 2.5 voxels of the plane; the trained tiny map
+# in test_train.py is held to a tighter median error
 
 
 def _field_inputs(R=5, S=6, K=4, F=8, seed=0):

@@ -44,7 +44,7 @@ def test_training_improves_psnr_and_writes_map(resumed_run):
     assert untrained["steps"] == 0
     assert second["psnr_holdout"] > untrained["psnr_holdout"] + 0.1
     assert second["psnr_holdout"] > 22.0
-    assert second["depth_abs_err_holdout_median"] < 0.06
+    assert second["depth_abs_err_holdout_median"] < 0.03   # m, plane at 2 m, 6 cm voxels
     for key in ("psnr_holdout", "seconds", "steps", "num_points"):
         assert key in second
     assert second["num_points"] == nmap.num_points
