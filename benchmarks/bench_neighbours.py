@@ -12,6 +12,8 @@ the surfaces like real ray samples: a random surface point moved along the norma
   the 3 x 3 x 3 cells around the query gathered (27 M candidates) and fully sorted.
 * ``neighbour_queries_per_cpu_s``: the same per CPU-second of this process (time.process_time),
   a figure less inflated by other users of a shared machine.
+* ``neighbour_queries_per_s_2threads``: the same function called from two threads on the two
+  halves of the batch (XLA runs one query call on one core; this uses both).
 * ``neighbour_build_s``: host-side :func:`build_grid` time.
 * ``sample_rays_per_s``: :func:`jaxloc.neighbours.sample_rays` with 400 candidates and 24
   samples per ray from cameras inside the room.
@@ -19,7 +21,9 @@ the surfaces like real ray samples: a random surface point moved along the norma
 
 from __future__ import annotations
 
+import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -128,6 +132,18 @@ def run(quick: bool = False) -> dict:
     for _ in range(repeats):
         jax.block_until_ready(nb.query_neighbours(grid, q))
     cpu_s = (time.process_time() - cpu0) / repeats
+    # XLA runs this query on one core (top_k is a single-threaded call): two Python threads,
+    # each querying half of the batch, use both cores of the machine
+    halves = (q[: n_queries // 2], q[n_queries // 2:])
+    for half in halves:
+        jax.block_until_ready(nb.query_neighbours(grid, half))
+    with ThreadPoolExecutor(2) as pool:
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            list(pool.map(lambda x: jax.block_until_ready(nb.query_neighbours(grid, x)), halves))
+            runs.append(time.perf_counter() - t0)
+    threads_s = statistics.median(runs)
 
     naive = build_naive(xyz, radius)
     nq, nargs = make_naive_query(naive, 8)
@@ -153,6 +169,7 @@ def run(quick: bool = False) -> dict:
         "neighbour_queries_per_s": rate,
         "neighbour_compile_s": compile_s,
         "neighbour_queries_per_cpu_s": n_queries / cpu_s,
+        "neighbour_queries_per_s_2threads": n_queries / threads_s,
         "neighbour_build_s": build_s,
         "neighbour_naive_queries_per_s": naive_rate,
         "neighbour_speedup_vs_naive": rate / naive_rate,
