@@ -54,6 +54,7 @@ _SENTINEL_XYZ = 1e18  # metres; position of the padding point (its squared dista
 _EMPTY_KEY = np.iinfo(np.int32).min  # cell coordinate stored in empty hash slots
 _COORD_CLIP = 2.0**30  # query cell coordinates are clipped to +-2^30 (far from any stored cell)
 _MAX_CELLS_PER_AXIS = 2**28  # cloud extent / cell size must stay below this (int32 headroom)
+_MAX_DENSE_CELLS = 2**24  # bounding boxes up to this many cells also get a dense occupancy mask
 _HASH_PRIMES = (73856093, 19349663, 83492791)  # Teschner et al. 2003 spatial hash
 
 
@@ -78,7 +79,10 @@ class HashGrid:
         k: number of neighbours returned, static.
         occupied_keys: (To, 3) int32 hash table (same scheme) of the occupied cells only,
             smaller and so faster for :func:`sample_rays`.
+        occupied_dense: (nx ny nz,) bool dense occupancy over the bounding box when it has at
+            most ``_MAX_DENSE_CELLS`` cells (one gather per ray candidate), else (1,) unused.
         max_probe, occupied_probe: longest probe distance of any key in each table, static.
+        dense_dims: (nx, ny, nz) of ``occupied_dense``, or None (use ``occupied_keys``).
     """
 
     xyz: Float[Array, "p1 3"]
@@ -91,11 +95,13 @@ class HashGrid:
     candidates: Int[Array, "r1 l"]
     occupied: Bool[Array, "c1"]
     occupied_keys: Int[Array, "to 3"]
+    occupied_dense: Bool[Array, "v"]
     radius: float = struct.field(pytree_node=False)
     cell_size: float = struct.field(pytree_node=False)
     k: int = struct.field(pytree_node=False)
     max_probe: int = struct.field(pytree_node=False)
     occupied_probe: int = struct.field(pytree_node=False)
+    dense_dims: tuple[int, int, int] | None = struct.field(pytree_node=False, default=None)
 
     @property
     def num_points(self) -> int:
@@ -303,6 +309,14 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     table_keys, table_rows, max_probe = _insert(ucells, _table_size(n_cells))
     occ_cells = ucells[occupied[:-1]]
     occupied_keys, _, occupied_probe = _insert(occ_cells, _table_size(len(occ_cells)))
+    dims_box = own.max(0) + 1
+    if np.prod(dims_box.astype(np.float64)) <= _MAX_DENSE_CELLS:
+        dense_dims = tuple(int(d) for d in dims_box)
+        occupied_dense = np.zeros(dense_dims, bool)
+        occupied_dense[own[:, 0], own[:, 1], own[:, 2]] = True
+        occupied_dense = occupied_dense.reshape(-1)
+    else:
+        dense_dims, occupied_dense = None, np.zeros(1, bool)
     table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
     return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()), origin=jnp.asarray(origin, jnp.float32),
@@ -310,6 +324,7 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
                     cell_row=jnp.asarray(cell_row), cell_split=jnp.asarray(cell_split),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
                     occupied_keys=jnp.asarray(occupied_keys),
+                    occupied_dense=jnp.asarray(occupied_dense), dense_dims=dense_dims,
                     radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe),
                     occupied_probe=int(occupied_probe))
 
@@ -347,6 +362,11 @@ def _cell_ids(grid: HashGrid, x: Float[Array, "n 3"]
 def _is_occupied(grid: HashGrid, x: Float[Array, "n 3"]) -> Bool[Array, "n"]:
     """True where the cell of ``x`` contains at least one point."""
     cell, _, finite = _cells(grid, x)
+    if grid.dense_dims is not None:  # small bounding box: one gather in a dense mask
+        nx, ny, nz = grid.dense_dims
+        inside = finite & jnp.all((cell >= 0) & (cell < jnp.array([nx, ny, nz])), -1)
+        flat = jnp.where(inside, (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2], 0)
+        return grid.occupied_dense.at[flat].get(mode="promise_in_bounds") & inside
     return jnp.any(_probe(grid.occupied_keys, grid.occupied_probe, cell)[1], -1) & finite
 
 

@@ -171,6 +171,11 @@ def test_sample_rays_matches_reference():
     grid = build_grid(xyz, 0.05)
     t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), 0.1, 3.0, 16, 200)
     t, valid = np.asarray(t), np.asarray(valid)
+    assert grid.dense_dims is not None  # small box: dense occupancy mask; the hash agrees
+    t_h, v_h = sample_rays(grid.replace(dense_dims=None), jnp.asarray(origins),
+                           jnp.asarray(dirs), 0.1, 3.0, 16, 200)
+    np.testing.assert_array_equal(np.asarray(t_h), t)
+    np.testing.assert_array_equal(np.asarray(v_h), valid)
     t_ref, v_ref = reference_samples(grid, xyz, origins, dirs, 0.1, 3.0, 16, 200,
                                      np.full((len(origins), 200), 0.5))
     # a candidate exactly on a cell boundary may round differently in float32: allow 1 ray
