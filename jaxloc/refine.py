@@ -87,18 +87,21 @@ class RefineConfig:
     """Iteration cap of one solve on each blurred pyramid level."""
     coarse_pixel_fraction: float = 0.25
     """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
-    rtol: float = 1e-2
-    atol: float = 1e-3
+    rtol: float = 1e-3
+    atol: float = 1e-4
     """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad):
     optimistix stops once the last step is below atol + rtol |delta|; with Gauss-Newton's
-    quadratic convergence the error is then far below the step (measured: same error as 1e-4)."""
+    quadratic convergence the error is then far below the step (measured on the box: same error as 1e-5)."""
     robust_loss: str = "cauchy"
     """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
     robust_scale: float = 0.02
     """Robust loss scale k, in colour units (images in [0, 1])."""
-    robust_iterations: int = 2
-    """Re-weighting rounds (weights from the current residuals) after the first, unweighted
-    solve on the sharp image, when a robust loss is on (blurred levels are not re-weighted)."""
+    robust_iterations: int = 3
+    robust_adaptive: float = 1.5
+    """IRLS scale k_t = max(robust_scale, robust_adaptive * median_i |r_i|) from the current
+    residuals: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k."""
+    """Re-weighting rounds on the sharp image (weights from the current residuals) when a robust
+    loss is on; each blurred level gets one re-weighted solve."""
     rerenders: int = 1
     """R: render at the current pose and solve again, R times in all (paper: 1)."""
     pyramid_sigmas: tuple[float, ...] = (4.0,)
@@ -197,14 +200,25 @@ def _robust_rho(e2, config: RefineConfig):
     return e2
 
 
-def _robust_weight(e2, config: RefineConfig):
+def _robust_weight(e2, config: RefineConfig, k=None):
     """IRLS weight w = rho'(e^2) (so that sqrt(w) r gives the re-weighted residual)."""
-    k = config.robust_scale
+    k = config.robust_scale if k is None else k
     if config.robust_loss == "huber":
         return jnp.minimum(1.0, k / jnp.sqrt(e2 + 1e-20))
     if config.robust_loss == "cauchy":
         return 1.0 / (1.0 + e2 / (k * k))
     return jnp.ones_like(e2)
+
+
+def _irls_weight(delta, problem: WarpProblem, config: RefineConfig):
+    """Robust weights from the residuals at ``delta``, adaptive scale (RefineConfig)."""
+    r, valid = residual_and_mask(delta, problem)
+    e2 = jax.lax.stop_gradient(jnp.sum(r * r, -1))
+    k = config.robust_scale
+    if config.robust_adaptive > 0:
+        med = jnp.nanmedian(jnp.where(valid, jnp.sqrt(e2), jnp.nan))
+        k = jnp.maximum(k, config.robust_adaptive * jnp.where(jnp.isfinite(med), med, 0.0))
+    return _robust_weight(e2, config, k)
 
 
 # ----------------------------------------------------------------------------- solvers
@@ -335,20 +349,18 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
             base = problem0 if rnd == 0 else _render_problem(render_fn, query_rgb, camera, T, uv,
                                                              config)
             delta = zero
-            # coarse to fine: blurred levels on a subset of the pixels, plain least squares
-            for quads in coarse:
-                problem = WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
-                                      base.rgb_rendered[:n_coarse], base.weight[:n_coarse])
-                delta, ok_i, steps_i = _solve(problem, delta, config, config.coarse_max_steps)
-                ok, steps = ok & ok_i, steps + steps_i
-            # sharp image, all pixels: one plain solve, then re-weighted rounds (IRLS)
-            problem = base
-            for it in range(1 + (config.robust_iterations if robust else 0)):
-                if it > 0:
-                    r, _ = residual_and_mask(delta, base)
-                    w = _robust_weight(jax.lax.stop_gradient(jnp.sum(r * r, -1)), config)
-                    problem = base.replace(weight=base.weight * w)
-                delta, ok_i, steps_i = _solve(problem, delta, config, config.max_steps)
+            # coarse to fine: blurred levels on a subset of the pixels, then the sharp image;
+            # with a robust loss every solve is re-weighted from the current residuals (IRLS)
+            schedule = [(WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
+                                     base.rgb_rendered[:n_coarse], base.weight[:n_coarse]),
+                         config.coarse_max_steps) for quads in coarse]
+            schedule += [(base, config.max_steps)] * (config.robust_iterations if robust else 1)
+            for level_problem, max_steps in schedule:
+                problem = level_problem
+                if robust:
+                    problem = level_problem.replace(
+                        weight=level_problem.weight * _irls_weight(delta, level_problem, config))
+                delta, ok_i, steps_i = _solve(problem, delta, config, max_steps)
                 ok, steps = ok & ok_i, steps + steps_i
             T = T @ invert_pose(se3_exp(delta))
         T_final = T

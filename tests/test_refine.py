@@ -1,0 +1,143 @@
+"""Tests of the rendering-based refinement on an analytic textured scene."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxloc import textured_planes
+from jaxloc.errors import JaxlocError
+from jaxloc.geometry import Camera, pose_error, se3_exp
+from jaxloc.refine import (STATUS_REFINED, STATUS_TOO_FEW_VALID, RefineConfig, refine_batch,
+                           refine_pose)
+
+_RECOVER_T_M = 1e-3     # spec: a known perturbation is recovered to < 1 mm ...
+_RECOVER_R_DEG = 1e-2   # ... and < 0.01 deg
+_BATCH_TOL = 1e-5       # vmapped vs per-query pose entries
+
+CAMERA = Camera.create(120.0, 120.0, 79.5, 59.5, 160, 120)
+CONFIG = RefineConfig(num_pixels=2048, margin_px=8)
+
+
+def _perturb(T, t_m, r_deg, seed):
+    rng = np.random.default_rng(seed)
+    v, w = rng.normal(size=3), rng.normal(size=3)
+    xi = np.r_[v / np.linalg.norm(v) * t_m, w / np.linalg.norm(w) * np.radians(r_deg)]
+    return np.asarray(T, np.float64) @ np.asarray(se3_exp(jnp.asarray(xi, jnp.float32)), np.float64)
+
+
+@pytest.fixture(scope="module")
+def plane_case():
+    planes = textured_planes.textured_plane(z=2.0, half_size=2.0, texture_size=128)
+    T_gt = np.eye(4)
+    query, _ = textured_planes.render_image(planes, CAMERA, T_gt)
+    return textured_planes.render_fn(planes), query, T_gt
+
+
+def test_recovers_known_perturbation_on_textured_plane(plane_case):
+    render_fn, _, T_gt = plane_case
+    # 320x240: at 160x120 the bilinear-interpolation floor is ~0.5 mm / 0.012 deg on this plane
+    camera = Camera.create(240.0, 240.0, 159.5, 119.5, 320, 240)
+    query, _ = textured_planes.render_image(render_fn.args[0], camera, T_gt)
+    T_init = _perturb(T_gt, 0.03, 1.0, seed=0)
+    # clean query: plain least squares on more pixels (the robust loss trades a little accuracy)
+    cfg = dataclasses.replace(CONFIG, num_pixels=4096, robust_loss="none")
+    res = refine_pose(render_fn, query, camera, T_init, cfg, jax.random.PRNGKey(0))
+    t, r = pose_error(jnp.asarray(T_gt), res.T_world_cam)
+    assert res.status_names() == "refined"
+    assert float(t) < _RECOVER_T_M and float(r) < _RECOVER_R_DEG
+    assert float(res.cost_final) < float(res.cost_initial)
+
+
+def test_all_pixels_blank_falls_back_without_nan(plane_case):
+    _, query, T_gt = plane_case
+    blank = lambda camera, T, uv: (jnp.zeros((uv.shape[0], 3)), jnp.zeros(uv.shape[0]))
+    T_init = _perturb(T_gt, 0.03, 1.0, seed=1)
+    res = refine_pose(blank, query, CAMERA, T_init, CONFIG)
+    assert int(res.status) == STATUS_TOO_FEW_VALID
+    assert res.status_names() == "fallback: too few valid pixels"
+    np.testing.assert_allclose(np.asarray(res.T_world_cam), T_init, atol=1e-6)
+    for leaf in jax.tree_util.tree_leaves(res):
+        assert not np.any(np.isnan(np.asarray(leaf)))
+
+
+def test_vmapped_batch_equals_per_query(plane_case):
+    render_fn, query, T_gt = plane_case
+    T_inits = np.stack([_perturb(T_gt, 0.02, 0.5, seed=s) for s in (2, 3)])
+    key = jax.random.PRNGKey(7)
+    batch = refine_batch(render_fn, np.stack([query, query]), CAMERA, T_inits, CONFIG, key)
+    keys = jax.random.split(key, 2)
+    for b in range(2):
+        one = refine_pose(render_fn, query, CAMERA, T_inits[b], CONFIG, keys[b])
+        np.testing.assert_allclose(np.asarray(batch.T_world_cam[b]), np.asarray(one.T_world_cam),
+                                   atol=_BATCH_TOL)
+        assert int(batch.status[b]) == int(one.status)
+        assert int(batch.num_valid[b]) == int(one.num_valid)
+
+
+def test_robust_loss_downweights_an_occluder(plane_case):
+    render_fn, query, T_gt = plane_case
+    occluded = np.array(query)
+    occluded[30:70, 50:98] = np.array([1.0, 0.0, 1.0])  # a magenta box over 10 % of the image
+    T_init = _perturb(T_gt, 0.03, 1.0, seed=4)
+    errors = {}
+    for loss in ("none", "cauchy", "huber"):
+        cfg = dataclasses.replace(CONFIG, robust_loss=loss)
+        res = refine_pose(render_fn, occluded, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
+        errors[loss] = float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0])
+    assert errors["cauchy"] < 0.1 * errors["none"], errors
+    assert errors["cauchy"] < 1e-2, errors  # from a 3 cm start (plain LM: ~20 cm, dragged off)
+    assert errors["huber"] < errors["none"], errors
+
+
+def test_covariance_symmetric_psd_and_shrinks_with_more_pixels(plane_case):
+    render_fn, query, T_gt = plane_case
+    T_init = _perturb(T_gt, 0.02, 0.5, seed=5)
+    traces = []
+    for n in (512, 4096):  # 4096: shares the compilation of the recovery test
+        cfg = dataclasses.replace(CONFIG, num_pixels=n, robust_loss="none")
+        res = refine_pose(render_fn, query, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
+        cov = np.asarray(res.covariance, np.float64)
+        assert int(res.status) == STATUS_REFINED
+        np.testing.assert_allclose(cov, cov.T, rtol=1e-6, atol=1e-18)
+        assert np.linalg.eigvalsh(cov).min() > 0
+        traces.append(np.trace(cov))
+    assert traces[1] < 0.5 * traces[0]
+
+
+@pytest.mark.slow
+def test_backends_and_ablations_agree_on_the_plane(plane_case):
+    render_fn, query, T_gt = plane_case
+    T_init = _perturb(T_gt, 0.03, 1.0, seed=6)
+    errors = {}
+    for solver in ("lm", "jaxopt_lm", "gauss_newton", "adam", "photometric"):
+        cfg = dataclasses.replace(CONFIG, solver=solver, num_pixels=1024)
+        res = refine_pose(render_fn, query, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
+        errors[solver] = float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0])
+    assert max(errors.values()) < 5e-3, errors  # all improve on the 3 cm start
+    assert abs(errors["lm"] - errors["jaxopt_lm"]) < 5e-4, errors
+
+
+@pytest.mark.slow
+def test_no_depth_mask_flag_and_rerender_run(plane_case):
+    render_fn, query, T_gt = plane_case
+    T_init = _perturb(T_gt, 0.03, 1.0, seed=8)
+    for cfg in (dataclasses.replace(CONFIG, depth_mask=False),
+                dataclasses.replace(CONFIG, rerenders=2, sampling="gradient")):
+        res = refine_pose(render_fn, query, CAMERA, T_init, cfg)
+        assert int(res.status) == STATUS_REFINED
+        assert float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0]) < _RECOVER_T_M
+
+
+def test_bad_config_and_inputs_raise_one_line_errors(plane_case):
+    render_fn, query, _ = plane_case
+    with pytest.raises(JaxlocError, match="solver"):
+        RefineConfig(solver="sgd")
+    with pytest.raises(JaxlocError, match="robust_loss"):
+        RefineConfig(robust_loss="tukey")
+    with pytest.raises(JaxlocError, match="query image has shape"):
+        refine_pose(render_fn, query[:50], CAMERA, np.eye(4), CONFIG)
+    with pytest.raises(JaxlocError, match="initial pose"):
+        refine_pose(render_fn, query, CAMERA, np.eye(3), CONFIG)
