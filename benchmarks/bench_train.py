@@ -10,6 +10,12 @@
 
 The scene is a synthetic box room of dense points (``quick``: a small room, fewer repeats) so the
 benchmark needs no dataset on disk; point density, K and sample counts follow the preset.
+
+Without ``quick`` it also runs the whole default training (``train_map``, cpu preset) on the
+default synthetic scene (generated into the cache first if absent) and reports
+``train_seconds`` (build + steps + baking + held-out rendering), ``train_psnr_holdout`` (dB),
+``train_map_mb`` and ``train_seconds_to_28db`` (= train_seconds when the held-out PSNR reached
+28 dB, else inf).
 """
 
 from __future__ import annotations
@@ -113,9 +119,34 @@ def run(quick: bool = False) -> dict[str, float]:
         t0 = time.perf_counter()
         jax.block_until_ready(render(nmap, cam, jnp.eye(4), uv))
         rtimes.append(time.perf_counter() - t0)
-    return {"train_step_s": float(np.median(times)), "train_compile_s": float(compile_s),
-            "render_rays_per_s": float(n_rays / np.median(rtimes)),
-            "train_num_points": float(P)}
+    out = {"train_step_s": float(np.median(times)), "train_compile_s": float(compile_s),
+           "render_rays_per_s": float(n_rays / np.median(rtimes)),
+           "train_bench_points": float(P)}
+    if not quick:
+        out.update(_full_training())
+    return out
+
+
+def _full_training() -> dict[str, float]:
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from jaxloc.configs import cpu_preset
+    from jaxloc.data import load_scene
+    from jaxloc.features import get_extractor
+    from jaxloc.train import TRAIN_JSON, train_map
+
+    scene = load_scene("synthetic")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        train_map(scene, cpu_preset(), Path(tmp), get_extractor("sift"), progress=False)
+        seconds = time.perf_counter() - t0
+        report = json.loads((Path(tmp) / TRAIN_JSON).read_text())
+    psnr = float(report["psnr_holdout"])
+    return {"train_seconds": seconds, "train_psnr_holdout": psnr,
+            "train_map_mb": report["map_bytes"] / 1e6, "train_steps_per_s": report["steps_per_s"],
+            "train_seconds_to_28db": seconds if psnr >= 28.0 else float("inf")}
 
 
 if __name__ == "__main__":

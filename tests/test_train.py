@@ -106,3 +106,18 @@ def test_persistent_nan_aborts(tmp_path):
     with pytest.raises(JaxlocError, match="non-finite") as e:
         train_map(plane_scene(6), cfg, tmp_path, PatchExtractor(), progress=False)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.slow
+def test_cli_on_generated_replica_layout(tmp_path, capsys):
+    from jaxloc.data.synthetic import generate
+    from jaxloc.train import main
+
+    scene_dir = generate(tmp_path / "scene", seed=3, width=80, height=48, num_references=6,
+                         num_queries=1)
+    rc = main(["--dataset", "replica", "--data-dir", str(scene_dir), "--out",
+               str(tmp_path / "run"), "--steps", "3"])
+    assert rc == 0
+    report = json.loads((tmp_path / "run" / TRAIN_JSON).read_text())
+    assert report["steps"] == 3 and np.isfinite(report["psnr_holdout"])
+    assert "psnr_holdout" in capsys.readouterr().out
