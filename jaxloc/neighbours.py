@@ -35,7 +35,8 @@ Queries run in chunks of 4096 (``lax.map``) so intermediates stay in cache. Meas
 alternatives that lost on this CPU (benchmarks in the commit log): full ``argsort`` (~8x
 slower than ``top_k``), ``k`` rounds of masked min (~1.2-2x slower), a Batcher sorting network
 over the candidates (>10x slower and long compiles), storing candidate coordinates per cell
-(one contiguous row gather; no faster, 4x the memory).
+(one contiguous row gather; no faster, 4x the memory), splitting recursively to depth 2-3
+(L 96 -> 83 -> 75; no measurable gain, the extra descent gathers eat it).
 """
 
 from __future__ import annotations
