@@ -67,10 +67,13 @@ class RayData:
 
 def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
     """(training, held-out) reference indices: frame i is held out when
-    ``i % holdout_every == holdout_every // 2``; at least one frame always trains."""
+    ``i % holdout_every == holdout_every // 2``; a scene too short for that but with >= 3
+    frames holds out its middle frame; with 2 frames nothing is held out (psnr_holdout = nan)."""
     if holdout_every <= 1:
         return list(range(n)), []
     held = [i for i in range(n) if i % holdout_every == holdout_every // 2]
+    if not held and n >= 3:
+        held = [n // 2]
     if len(held) >= n:
         held = held[:-1]
     train = [i for i in range(n) if i not in set(held)]

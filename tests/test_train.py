@@ -66,6 +66,8 @@ def test_split_references():
     assert ho == [10, 30] and len(tr) == 38
     tr, ho = split_references(2, 20)
     assert ho == [] and tr == [0, 1]
+    tr, ho = split_references(6, 20)
+    assert ho == [3] and tr == [0, 1, 2, 4, 5]
 
 
 def test_presets():
