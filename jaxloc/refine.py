@@ -10,8 +10,9 @@ of :mod:`jaxloc.warp` (Eq. 10-11). The perturbation is on the left of the world-
 
 Where the paper runs 250-500 Adam steps on Eq. 10, we solve the squared form with
 Levenberg-Marquardt (``optimistix``; ``jaxopt`` as a second backend, Gauss-Newton as a third),
-optionally with a robust loss (iteratively re-weighted), a blurred query pyramid solved coarse to
-fine, and R re-renders. The refined pose is kept only if the cost went down on the pixels valid
+with a robust loss (Cauchy by default, iteratively re-weighted with an adaptive scale), a
+blurred query pyramid solved coarse to fine (default one level, sigma 4 px, on a quarter of the
+pixels), and optionally R re-renders. The refined pose is kept only if the cost went down on the pixels valid
 before and after and enough pixels stayed valid; otherwise the PnP pose is returned with a
 status code saying why. A 6x6 covariance of ``delta`` (same tangent convention, at the returned
 pose) comes from the Gauss-Newton normal matrix: ``Sigma = sigma^2 (J^T W J)^-1`` with
@@ -80,7 +81,7 @@ class RefineConfig:
     solver: str = "lm"
     """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
     "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
-    max_steps: int = 10
+    max_steps: int = 6
     """Iteration cap of one least-squares solve on the sharp image (per re-weighting round).
     Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
     coarse_max_steps: int = 6
@@ -91,17 +92,17 @@ class RefineConfig:
     atol: float = 1e-4
     """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad):
     optimistix stops once the last step is below atol + rtol |delta|; with Gauss-Newton's
-    quadratic convergence the error is then far below the step (measured on the box: same error as 1e-5)."""
+    quadratic convergence the error is then far below the step (box scene: same error as 1e-5)."""
     robust_loss: str = "cauchy"
     """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
     robust_scale: float = 0.02
     """Robust loss scale k, in colour units (images in [0, 1])."""
-    robust_iterations: int = 3
+    robust_iterations: int = 5
+    """Re-weighting rounds on the sharp image (weights from the current residuals) when a robust
+    loss is on; each blurred level gets one re-weighted solve."""
     robust_adaptive: float = 1.5
     """IRLS scale k_t = max(robust_scale, robust_adaptive * median_i |r_i|) from the current
     residuals: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k."""
-    """Re-weighting rounds on the sharp image (weights from the current residuals) when a robust
-    loss is on; each blurred level gets one re-weighted solve."""
     rerenders: int = 1
     """R: render at the current pose and solve again, R times in all (paper: 1)."""
     pyramid_sigmas: tuple[float, ...] = (4.0,)
