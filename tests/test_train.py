@@ -4,18 +4,15 @@ non-finite steps are skipped and persistent ones abort."""
 import dataclasses
 import json
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxloc.configs import FieldConfig, PointCloudConfig, TrainConfig, get_preset
-from jaxloc.data.types import Scene
 from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import load_map
 from jaxloc.train import CHECKPOINT_FILE, TRAIN_JSON, split_references, train_map
 
-from _map_fixtures import PLANE_Z, PatchExtractor, plane_scene
+from _map_fixtures import PatchExtractor, plane_scene
 
 TINY = TrainConfig(
     name="tiny",
