@@ -25,6 +25,12 @@ class PointCloudConfig:
     """Detected keypoints per reference frame back-projected as extra points (0 = none)."""
     max_depth: float = 20.0
     """Depth (m) above which depth pixels are treated as invalid."""
+    patch_half: int = 0
+    """> 0: each dense point keeps a (2h+1)^2 pixel patch of its source image (uint8) that the
+    field's base colour reads through a point-local affine map; 0 = first-order colour model
+    (``rgb + rgb_grad @ (x - p)``) only. Measured on the synthetic scene, h = 2: 30.5 dB when
+    read at the true surface but only 24.2 dB rendered (vs 24.0 for h = 0) because the
+    learned depth is not sharp enough, for +15 MB of map; hence off by default."""
 
 
 @dataclasses.dataclass(frozen=True)

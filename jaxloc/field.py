@@ -7,7 +7,8 @@ At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search
 * feature        h = sum_k w_k h_k
 * density        sigma = softplus(Dense(h) - 1) * sigma_scale   (the code's softplus(x - 1);
   ``sigma_scale`` = 1 / voxel size puts it in per-metre units of the cloud's resolution)
-* colour         c = sigmoid(logit(sum_k w_k c_k) + MLP_colour([h, PE(d)]))  (residual mode), or
+* colour         c = sigmoid(logit(sum_k w'_k c_k) + MLP_colour([h, PE(d)]))  (residual mode,
+                 w'_k = w_k times an optional per-neighbour ``colour_weight``), or
                  c = sigmoid(MLP_colour([h, PE(d)]))  (plain PointNeRF)
 
 A sample with no valid neighbour has sigma = 0 (and colour 0), so a ray that meets no point
@@ -47,7 +48,7 @@ class PointField(nn.Module):
     def __call__(self, x: Float[Array, "r s 3"], view_dir: Float[Array, "r 3"],
                  p: Float[Array, "r s k 3"], f: Float[Array, "r s k f"],
                  gamma: Float[Array, "r s k"], c_point: Float[Array, "r s k 3"],
-                 valid: Bool[Array, "r s k"]):
+                 valid: Bool[Array, "r s k"], colour_weight=None):
         cfg = self.config
         act = nn.leaky_relu
         rel = x[..., None, :] - p
@@ -67,7 +68,9 @@ class PointField(nn.Module):
         g = act(nn.Dense(cfg.width // 2)(g))
         if cfg.colour_residual:
             delta = nn.Dense(3, kernel_init=nn.initializers.zeros)(g)
-            base = jnp.clip(jnp.sum(wn[..., None] * c_point, -2), 1e-3, 1 - 1e-3)
+            wc = wn if colour_weight is None else wn * colour_weight
+            wc = wc / jnp.maximum(jnp.sum(wc, -1, keepdims=True), 1e-12)
+            base = jnp.clip(jnp.sum(wc[..., None] * c_point, -2), 1e-3, 1 - 1e-3)
             rgb = jax.nn.sigmoid(jnp.log(base) - jnp.log1p(-base) + delta)
         else:
             rgb = jax.nn.sigmoid(nn.Dense(3)(g))

@@ -50,6 +50,8 @@ class NeuralMap:
         features: (P_f, F) float32 scene-specific neural features of the field points.
         rgb: (P_f, 3) float32 learned point colours in [0, 1].
         rgb_grad: (P_f, 3, 3) float32 learned colour gradients (per metre, world axes).
+        patch: (P_f, n, n, 3) uint8 source-image patches (n = 2 patch_half + 1).
+        patch_A: (P_f, 2, 3) float32 patch coordinates per metre (see :func:`point_colours`).
         confidence: (P_f,) float32 learned confidence gamma in [0, 1].
         grid: neighbour grid over the P_f field points.
         field_params: flax parameters of :class:`jaxloc.field.PointField`.
@@ -65,6 +67,8 @@ class NeuralMap:
     features: Float[Array, "pf f"]
     rgb: Float[Array, "pf 3"]
     rgb_grad: Float[Array, "pf 3 3"]
+    patch: jax.Array
+    patch_A: Float[Array, "pf 2 3"]
     confidence: Float[Array, "pf"]
     grid: HashGrid
     field_params: dict
@@ -74,6 +78,7 @@ class NeuralMap:
     far: float = struct.field(pytree_node=False)
     n_candidates: int = struct.field(pytree_node=False)
     extractor: str = struct.field(pytree_node=False, default="sift")
+    patch_half: int = struct.field(pytree_node=False, default=0)
 
     @property
     def num_points(self) -> int:
@@ -99,15 +104,52 @@ def n_candidates_for(config: FieldConfig, voxel_size: float, near: float, far: f
     return int(np.ceil((far - near) / (config.candidate_step_voxels * voxel_size)))
 
 
+_PATCH_FALLOFF = 2.0  # colour weight exp(-2 e^2), e = pixels by which x falls outside a patch
+
+
+def point_colours(x, p, rgb, rgb_grad, patch=None, patch_A=None, half: int = 0):
+    """Colour of each neighbour point at the sample x, and its weight in the colour blend.
+
+    * ``half == 0``: first-order model ``rgb + rgb_grad @ (x - p)`` (clipped), weight 1;
+    * else the point's source-image patch read (bilinear) at ``(h, h) + patch_A @ (x - p)``,
+      clamped to the patch, with weight ``exp(-2 e^2)`` where e is how many pixels x falls
+      outside the patch (so the neighbours whose patch covers x dominate).
+
+    Shapes: x (r, s, 3); p, rgb (r, s, k, 3); rgb_grad (r, s, k, 3, 3); patch (r, s, k, n, n, 3)
+    uint8; patch_A (r, s, k, 2, 3). Returns colour (r, s, k, 3), weight (r, s, k).
+    """
+    rel = x[:, :, None, :] - p
+    if half == 0:
+        c = jnp.clip(rgb + jnp.einsum("rskcx,rskx->rskc", rgb_grad, rel), 0.0, 1.0)
+        return c, jnp.ones(c.shape[:-1], c.dtype)
+    n = 2 * half + 1
+    q = jnp.einsum("rskax,rskx->rska", patch_A, rel) + half          # (u, v) in the patch
+    e2 = jnp.sum(jnp.maximum(jnp.abs(q - half) - half, 0.0) ** 2, -1)
+    q = jnp.clip(q, 0.0, n - 1.0)
+    i0 = jnp.clip(jnp.floor(q), 0, n - 2).astype(jnp.int32)
+    f = q - i0
+    flat = patch.reshape(patch.shape[:3] + (n * n, 3))
+
+    def texel(du, dv):
+        j = (i0[..., 1] + dv) * n + (i0[..., 0] + du)
+        return jnp.take_along_axis(flat, j[..., None, None], axis=-2)[..., 0, :].astype(
+            jnp.float32)
+
+    fu, fv = f[..., :1], f[..., 1:]
+    c = ((texel(0, 0) * (1 - fu) + texel(1, 0) * fu) * (1 - fv)
+         + (texel(0, 1) * (1 - fu) + texel(1, 1) * fu) * fv) / 255.0
+    return c, jnp.exp(-_PATCH_FALLOFF * e2)
+
+
 def render_rays(field: PointField, field_params, grid: HashGrid,
                 point_attrs: Callable, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
                 near: float, far: float, n_samples: int, n_candidates: int, key=None,
-                step_len: float | None = None):
+                step_len: float | None = None, patch_half: int = 0):
     """Shared rendering core (training and :func:`render_pixels`).
 
     ``point_attrs(idx (r, s, k)) -> (features (r, s, k, F), gamma (r, s, k), rgb (r, s, k, 3),
-    rgb_grad (r, s, k, 3, 3))`` supplies per-point attributes; a point's colour at sample x is
-    ``rgb + rgb_grad @ (x - p)`` (first-order colour model, clipped to [0, 1]), (precomputed in a map, from the adaptation module while
+    rgb_grad (r, s, k, 3, 3), patch, patch_A)`` supplies per-point attributes; a point's colour
+    at sample x comes from :func:`point_colours` (``patch_half`` selects the model), (precomputed in a map, from the adaptation module while
     training). ``step_len`` (default (far - near) / n_candidates, the candidate spacing) is the
     interval of the last sample and the cap on every interval, so that a sample before a jump
     over empty space does not absorb the gap. Returns (rgb (r, 3), depth_t (r,) distance along
@@ -122,9 +164,10 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
     idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
     nvalid = nvalid & svalid[..., None]
     p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
-    f, gamma, c, g = point_attrs(idx)
-    c = jnp.clip(c + jnp.einsum("rskcx,rskx->rskc", g, x[:, :, None, :] - p), 0.0, 1.0)
-    sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid)
+    f, gamma, c, g, patch, patch_A = point_attrs(idx)
+    c, cw = point_colours(x, p, c, g, patch, patch_A, patch_half)
+    sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid,
+                             None if patch_half == 0 else cw)
     if step_len is None:
         step_len = (far - near) / n_candidates
     rgb_r, depth_t, _, acc = composite(sigma, rgb, t, svalid, last_delta=step_len,
@@ -144,11 +187,12 @@ def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 
     field = make_field(nmap.field_config, nmap.voxel_size)
 
     def attrs(idx):
-        return nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.rgb_grad[idx]
+        return (nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.rgb_grad[idx],
+                nmap.patch[idx], nmap.patch_A[idx])
 
     rgb, depth_t, acc = render_rays(field, nmap.field_params, nmap.grid, attrs, o, d,
                                     nmap.near, nmap.far, nmap.field_config.n_samples,
-                                    nmap.n_candidates)
+                                    nmap.n_candidates, patch_half=nmap.patch_half)
     return rgb, depth_t * z_per_t
 
 
@@ -192,6 +236,7 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
     meta = {"version": _MAP_VERSION, "field_config": _config_dict(nmap.field_config),
             "voxel_size": nmap.voxel_size, "near": nmap.near, "far": nmap.far,
             "n_candidates": nmap.n_candidates, "extractor": nmap.extractor,
+            "patch_half": nmap.patch_half,
             "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
     params = serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
@@ -203,6 +248,8 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         features=np.asarray(nmap.features, np.float16),
         rgb=np.asarray(nmap.rgb, np.float16),
         rgb_grad=np.asarray(nmap.rgb_grad, np.float16),
+        patch=np.asarray(nmap.patch, np.uint8),
+        patch_A=np.asarray(nmap.patch_A, np.float16),
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
         meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
@@ -225,7 +272,8 @@ def load_map(run_dir: Path) -> NeuralMap:
     try:
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in ("xyz_world", "descriptors", "scores", "is_keypoint",
-                                   "features", "rgb", "rgb_grad", "confidence", "field_params",
+                                   "features", "rgb", "rgb_grad", "patch", "patch_A", "confidence",
+                                   "field_params",
                                    "meta")}
         meta = json.loads(a["meta"].tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"].tobytes())
@@ -247,6 +295,8 @@ def load_map(run_dir: Path) -> NeuralMap:
         scores=jnp.asarray(a["scores"], jnp.float32), is_keypoint=jnp.asarray(a["is_keypoint"]),
         features=jnp.asarray(a["features"], jnp.float32), rgb=jnp.asarray(a["rgb"], jnp.float32),
         rgb_grad=jnp.asarray(a["rgb_grad"], jnp.float32),
+        patch=jnp.asarray(a["patch"]), patch_A=jnp.asarray(a["patch_A"], jnp.float32),
+        patch_half=int(meta.get("patch_half", 0)),
         confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
         field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,
         voxel_size=float(meta["voxel_size"]), near=float(meta["near"]), far=float(meta["far"]),

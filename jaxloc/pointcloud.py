@@ -35,6 +35,11 @@ class PointCloud:
         rgb_grad: (P, 3, 3) float32 d colour / d x_world around the point, least-squares fit on
             the source frame's pixels within about half a voxel (:func:`fit_colour_gradients`);
             the field colours a sample x near point p as ``rgb + rgb_grad @ (x - p)``.
+        patch: (P, 2h+1, 2h+1, 3) uint8 source-image pixels around ``uv_source`` (h =
+            ``patch_half``; all zero for keypoint points).
+        patch_A: (P, 2, 3) float32 d(u, v)/d x_world of the source camera at the point, so
+            that a sample x reads the patch at ``(h, h) + patch_A @ (x - p)`` (a point-local
+            affine texture map; :func:`extract_patches`).
         source: (P,) int32 index of the source frame (in the frame list the cloud was built from).
         uv_source: (P, 2) float32 pixel of the point in its source frame.
         is_keypoint: (P,) bool, True for back-projected detected keypoints.
@@ -45,6 +50,8 @@ class PointCloud:
     descriptors: np.ndarray
     rgb: np.ndarray
     rgb_grad: np.ndarray
+    patch: np.ndarray
+    patch_A: np.ndarray
     source: np.ndarray
     uv_source: np.ndarray
     is_keypoint: np.ndarray
@@ -195,6 +202,26 @@ def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
     return c.astype(np.float32), grad.astype(np.float32)
 
 
+def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
+                    xyz_world: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2h+1, 2h+1, 3) uint8 pixels around ``uv`` (bilinear, clamped at the border) and the
+    (M, 2, 3) Jacobian d(u, v)/d x_world of the pinhole projection at ``xyz_world``."""
+    offs = np.arange(-half, half + 1, dtype=np.float32)
+    dv, du = np.meshgrid(offs, offs, indexing="ij")
+    q = uv[:, None, None, :] + np.stack([du, dv], -1)[None]            # (M, n, n, 2)
+    n = 2 * half + 1
+    cols = sample_bilinear(rgb, q.reshape(-1, 2)).reshape(len(uv), n, n, 3)
+    patch = np.clip(np.rint(cols * 255), 0, 255).astype(np.uint8)
+    T_cw = np.linalg.inv(np.asarray(T_world_cam, np.float64))
+    pc = xyz_world.astype(np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = np.maximum(pc[:, 2], 1e-6)
+    fx, fy = float(camera.fx), float(camera.fy)
+    J = np.zeros((len(uv), 2, 3))
+    J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * pc[:, 0] / z**2
+    J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * pc[:, 1] / z**2
+    return patch, (J @ T_cw[:3, :3]).astype(np.float32)
+
+
 def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                       cameras: Sequence[Camera], T_world_cams: Sequence[np.ndarray],
                       extractor, config: PointCloudConfig, keypoints=None,
@@ -230,6 +257,9 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
 
     rgb = np.zeros((len(xyz), 3), np.float32)
     rgb_grad = np.zeros((len(xyz), 3, 3), np.float32)
+    h = int(config.patch_half)
+    patch = np.zeros((len(xyz), 2 * h + 1, 2 * h + 1, 3), np.uint8)
+    patch_A = np.zeros((len(xyz), 2, 3), np.float32)
     parts_desc = [None] * n
     kp_xyz, kp_desc, kp_rgb, kp_uv, kp_src = [], [], [], [], []
     for k in range(n):
@@ -239,6 +269,8 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
             parts_desc[k] = (sel, np.asarray(extractor.describe(img, uv[sel]), np.float32))
             rgb[sel], rgb_grad[sel] = fit_colour_gradients(img, depths[k], cameras[k],
                                                            T_world_cams[k], uv[sel], voxel)
+            patch[sel], patch_A[sel] = extract_patches(img, cameras[k], T_world_cams[k], uv[sel],
+                                                       xyz[sel], h)
         if config.keypoints_per_frame > 0:
             kps = keypoints[k] if keypoints is not None else extractor.detect(
                 img, config.keypoints_per_frame)
@@ -265,14 +297,16 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         xyz = np.concatenate([xyz] + kp_xyz)
         desc = np.concatenate([desc] + kp_desc)
         rgb = np.concatenate([rgb] + kp_rgb)
-        rgb_grad = np.concatenate([rgb_grad, np.zeros((len(xyz) - len(rgb_grad), 3, 3),
-                                                      np.float32)])
+        n_kp = len(xyz) - len(rgb_grad)
+        rgb_grad = np.concatenate([rgb_grad, np.zeros((n_kp, 3, 3), np.float32)])
+        patch = np.concatenate([patch, np.zeros((n_kp,) + patch.shape[1:], np.uint8)])
+        patch_A = np.concatenate([patch_A, np.zeros((n_kp, 2, 3), np.float32)])
         uv = np.concatenate([uv] + kp_uv)
         src = np.concatenate([src] + kp_src)
         is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
     return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
                       rgb=np.clip(rgb, 0, 1).astype(np.float32), rgb_grad=rgb_grad,
-                      source=src.astype(np.int32),
+                      patch=patch, patch_A=patch_A, source=src.astype(np.int32),
                       uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
 
 

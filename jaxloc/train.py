@@ -63,6 +63,8 @@ class RayData:
     xyz_unit: jax.Array      # (P, 3) float32 positions normalised to [-1, 1] (scene box)
     label_idx: jax.Array     # (L,) int32 training labels of the score
     label: jax.Array         # (L,) float32
+    patch: jax.Array         # (P_f, n, n, 3) uint8 source patches of the field points
+    patch_A: jax.Array       # (P_f, 2, 3) float32
 
 
 def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
@@ -105,6 +107,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: TrainConfig,
              near: float, far: float, n_candidates: int, step_len: float):
+    patch_half = data.patch.shape[1] // 2
     fc = cfg.field
     k_f, k_u, k_v, k_s, k_l = jax.random.split(key, 5)
     n_img, H, W = data.images.shape[:3]
@@ -127,10 +130,11 @@ def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: T
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
-                pts["colour_grad"][idx] * inv_voxel)
+                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
-                                    fc.n_samples, n_candidates, k_s, step_len=step_len)
+                                    fc.n_samples, n_candidates, k_s, step_len=step_len,
+                                    patch_half=patch_half)
     mse = jnp.mean((rgb - rgb_gt) ** 2)
     dvalid = depth_gt > 0
     depth_l1 = jnp.sum(jnp.where(dvalid, jnp.abs(depth_t / norm - depth_gt), 0.0)) / jnp.maximum(
@@ -277,7 +281,8 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         descriptors=jnp.asarray(cloud.descriptors, jnp.float16),
         xyz_unit=jnp.asarray((cloud.xyz_world - centre) / half, jnp.float32),
         label_idx=jnp.asarray(lab_idx[~label_hold], jnp.int32),
-        label=jnp.asarray(lab[~label_hold], jnp.float32))
+        label=jnp.asarray(lab[~label_hold], jnp.float32),
+        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]))
 
     # --- parameters
     key = jax.random.PRNGKey(config.seed)
@@ -397,6 +402,8 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
         rgb_grad=pts["colour_grad"] / voxel,
+        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
+        patch_half=int(cloud.patch.shape[1] // 2),
         confidence=jax.nn.sigmoid(pts["confidence"]), grid=grid,
         field_params=params["field"], field_config=config.field, voxel_size=float(voxel),
         near=float(near), far=float(far), n_candidates=int(n_cand), extractor=extractor_name)

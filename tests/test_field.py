@@ -118,3 +118,24 @@ def test_save_load_roundtrip_and_corrupt(tmp_path):
     assert "\n" not in str(e.value)
     with pytest.raises(JaxlocError, match="not found"):
         load_map(tmp_path / "nowhere")
+
+
+def test_point_colours_patch_closed_form():
+    from jaxloc.neural_map import point_colours
+
+    n, half = 5, 2
+    u, v = np.meshgrid(np.arange(n), np.arange(n))                 # patch[row v, col u]
+    patch = np.repeat((10 * u + 20 * v)[..., None], 3, -1).astype(np.uint8)
+    A = np.array([[100.0, 0, 0], [0, 100.0, 0]], np.float32)        # pixels per metre
+    p = np.zeros(3, np.float32)
+    rel = np.array([[0.01, -0.005, 0.0], [0.05, 0.0, 0.0], [0.0, 0.0, 0.3]], np.float32)
+    x = jnp.asarray(rel[:, None, :])                                 # (r=3, s=1, 3)
+    shp = (3, 1, 1)
+    c, w = point_colours(x, jnp.broadcast_to(p, shp + (3,)), jnp.zeros(shp + (3,)),
+                         jnp.zeros(shp + (3, 3)), jnp.broadcast_to(jnp.asarray(patch), shp + patch.shape),
+                         jnp.broadcast_to(jnp.asarray(A), shp + (2, 3)), half)
+    c, w = np.asarray(c)[:, 0, 0, 0] * 255, np.asarray(w)[:, 0, 0]
+    np.testing.assert_allclose(c[0], 10 * 3 + 20 * 1.5, atol=1e-3)  # q = (3, 1.5)
+    np.testing.assert_allclose(c[1], 10 * 4 + 20 * 2, atol=1e-3)    # clamped to the border
+    np.testing.assert_allclose(w, [1.0, np.exp(-2.0 * 9.0), 1.0], rtol=1e-5)
+    np.testing.assert_allclose(c[2], 10 * 2 + 20 * 2, atol=1e-3)    # along the view axis: centre

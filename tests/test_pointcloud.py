@@ -110,3 +110,28 @@ def test_empty_depth_is_one_line_error(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 truncated")
     with pytest.raises(JaxlocError, match="cannot read point cloud"):
         PointCloud.load(tmp_path / "bad.npz")
+
+
+def test_extract_patches_centre_and_jacobian():
+    from jaxloc.pointcloud import extract_patches
+
+    cam = Camera.create(50.0, 55.0, 15.5, 11.5, 32, 24)
+    T = np.asarray(se3_exp(np.array([0.1, 0.2, -0.3, 0.2, -0.1, 0.3])), np.float64)
+    rng = np.random.default_rng(0)
+    img = rng.uniform(size=(24, 32, 3)).astype(np.float32)
+    uv = np.array([[10.0, 8.0], [20.0, 12.0]], np.float32)
+    depth = np.full((24, 32), 1.5, np.float32)
+    xyz, uv_all = backproject(cam, T, depth)
+    sel = [int(np.nonzero((uv_all == u).all(1))[0][0]) for u in uv]
+    patch, A = extract_patches(img, cam, T, uv, xyz[sel], half=1)
+    np.testing.assert_allclose(patch[:, 1, 1] / 255.0, img[[8, 12], [10, 20]], atol=0.5 / 255)
+    np.testing.assert_allclose(patch[0, 0, 2] / 255.0, img[7, 11], atol=0.5 / 255)  # row -1, col +1
+    # A = d(u, v)/d x_world, against central finite differences of the projection
+    T_cw = np.linalg.inv(T)
+    def proj(x):
+        pc = x @ T_cw[:3, :3].T + T_cw[:3, 3]
+        return np.array([50.0 * pc[0] / pc[2] + 15.5, 55.0 * pc[1] / pc[2] + 11.5])
+    h = 1e-5
+    fd = np.stack([(proj(xyz[sel[0]] + h * e) - proj(xyz[sel[0]] - h * e)) / (2 * h)
+                   for e in np.eye(3)], -1)
+    np.testing.assert_allclose(A[0], fd, rtol=1e-4, atol=1e-3)
