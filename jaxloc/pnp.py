@@ -225,18 +225,23 @@ def _refine_lm(T_cam_world, uv, xyz, K, mask):
     return T if np.all(np.isfinite(T)) else T_cam_world
 
 
-def _polish(T_cam_world, uv, xyz, K, mask, rounds: int = _TRIM_ROUNDS):
+def _polish(T_cam_world, uv, xyz, K, mask, rounds: int = _TRIM_ROUNDS,
+            max_core_px: float = np.inf):
     """Trimmed LM polish on the inliers ``mask``.
 
     A 12 px threshold lets wrong matches that land near their projection by chance into the
     inlier set, and plain least squares on them biases the pose (mm-level on exact data). So
     each round fits only the inliers' core, ``r_i < max(3 sigma, floor)`` with the robust
-    noise estimate ``sigma = 1.4826 median_inliers(r_i)`` (MAD), then recomputes the residuals.
+    noise estimate ``sigma = 1.4826 median_inliers(r_i)`` (MAD), capped at ``max_core_px``,
+    then recomputes the residuals. The cap matters when many near-miss matches (a neighbouring
+    keypoint, a point across a depth edge) sit at 2-12 px: they inflate the MAD, and without
+    the cap the polish fits them (synthetic scene, 7 queries: median 1.0 cm uncapped, 0.8 cm
+    at 4 px, 0.4 cm at 2 px).
     """
     for _ in range(rounds):
         err, _ = reprojection_errors(T_cam_world, uv, xyz, K)
         sigma = 1.4826 * float(np.median(err[mask]))
-        core = mask & (err < max(_TRIM_SIGMAS * sigma, _TRIM_FLOOR_PX))
+        core = mask & (err < min(max(_TRIM_SIGMAS * sigma, _TRIM_FLOOR_PX), max_core_px))
         if core.sum() < _MIN_CORE:
             core = mask
         T_cam_world = _refine_lm(T_cam_world, uv, xyz, K, core)
@@ -256,7 +261,8 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
               iterations: int = 20000, threshold_px: float = 12.0, *,
               solver: str = DEFAULT_SOLVER, min_inliers: int = DEFAULT_MIN_INLIERS,
               min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
-              confidence: float = 0.9999, polish: bool = True, seed: int = 0) -> PnPResult:
+              confidence: float = 0.9999, polish: bool = True,
+              polish_threshold_px: float | None = None, seed: int = 0) -> PnPResult:
     """Camera pose from 2D-3D matches: RANSAC PnP + LM polish (Sec. 3.3, Eq. 8-9).
 
     Args:
@@ -272,6 +278,9 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             :data:`DEFAULT_MIN_INLIER_RATIO` for the measured justification).
         confidence: RANSAC success probability for early stopping.
         polish: run the LM polish + inlier re-selection.
+        polish_threshold_px: the polish fits only inliers with r_i below this (default
+            ``threshold_px / 6``, i.e. 2 px for the paper's 12 px): the wide RANSAC threshold
+            finds the consensus, the tight one keeps near-miss matches out of the final fit.
         seed: RANSAC random seed (same inputs + seed -> same result).
     Returns:
         :class:`PnPResult`. Correspondences with non-finite values are never inliers.
@@ -305,12 +314,13 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     T_cam_world, mask = found
     if not np.all(np.isfinite(T_cam_world)):
         return _failed(m, "degenerate: non-finite pose")
+    core_px = threshold_px / 6.0 if polish_threshold_px is None else float(polish_threshold_px)
     if polish and mask.sum() >= 4:
-        T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, mask)
+        T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, mask, max_core_px=core_px)
         err, _ = reprojection_errors(T_cam_world, uv_f, xyz_f, K)
         reselected = err < threshold_px
         if reselected.sum() >= 4 and not np.array_equal(reselected, mask):
-            T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, reselected)
+            T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, reselected, max_core_px=core_px)
     err, _ = reprojection_errors(T_cam_world, uv_f, xyz_f, K)
     mask = err < threshold_px
     n_in = int(mask.sum())
