@@ -76,6 +76,7 @@ def run(quick: bool = False) -> dict[str, float]:
               "points": {"colour": jnp.zeros((P, 3)), "colour_grad": jnp.zeros((P, 3, 3)),
                          "confidence": jnp.full((P,), 2.0)}}
     n_img, H, W = 8, 340, 600
+    n_patch = 2 * cfg.points.patch_half + 1
     T = np.tile(np.eye(4, dtype=np.float32), (n_img, 1, 1))
     T[:, :3, 3] = rng.uniform(-0.5, 0.5, (n_img, 3))
     data = RayData(
@@ -85,7 +86,7 @@ def run(quick: bool = False) -> dict[str, float]:
         T_world_cam=jnp.asarray(T), descriptors=jnp.asarray(desc, jnp.float16),
         xyz_unit=jnp.asarray(xyz / np.abs(xyz).max()), label_idx=jnp.arange(1000, dtype=jnp.int32),
         label=jnp.asarray(rng.uniform(size=1000), jnp.float32),
-        patch=jnp.asarray(rng.integers(0, 255, (P, 5, 5, 3), dtype=np.uint8)),
+        patch=jnp.asarray(rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8)),
         patch_A=jnp.asarray(rng.normal(size=(P, 2, 3)) * 100, jnp.float32))
     opt = make_optimiser(cfg)
     opt_state = opt.init(params)
@@ -109,7 +110,7 @@ def run(quick: bool = False) -> dict[str, float]:
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
         rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
-        patch=jnp.zeros((P, 5, 5, 3), jnp.uint8), patch_A=jnp.zeros((P, 2, 3)), patch_half=2,
+        patch=data.patch, patch_A=data.patch_A, patch_half=cfg.points.patch_half,
         confidence=jnp.ones(P), grid=grid, field_params=f_params,
         field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)
     cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
