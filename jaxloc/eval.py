@@ -33,8 +33,12 @@ STAGES = ("features", "matching", "pnp", "render", "refine")
 class EvalConfig:
     """Settings of the localisation run (defaults follow the paper where it gives them)."""
 
-    score_threshold: float = 0.7
-    """S_t: only map points with learned score >= S_t are matched (paper: 0.7)."""
+    score_threshold: float = 0.3
+    """S_t: only map points with learned score >= S_t are matched. The paper uses 0.7 for its
+    score; ours is a calibrated probability of a correct cross-view match (13 % of labels are
+    positive), and on the synthetic scene S_t = 0.3 keeps ~19 % of the points with recall
+    unchanged, while 0.7 keeps 3 % and loses half the queries
+    (``experiments/score_threshold.py``)."""
     max_keypoints: int = 1024
     """Query keypoints kept by the extractor."""
     ransac_iterations: int = 20000
