@@ -71,10 +71,12 @@ class RefineConfig:
     """N, pixels rendered at the initial pose (the paper's code: 250k on Replica)."""
     margin_px: int = 16
     """Pixels are sampled at least this far from the image border (paper code: 50 at 1200x680)."""
-    sampling: str = "gradient"
-    """"gradient" (integer pixels drawn with probability ~ query-image gradient magnitude, plus
-    a floor) or "uniform" (uniform inside the margin). Deterministic given the key. Measured on
-    the textured box: gradient 0.17 mm / 0.0036 deg vs uniform 0.40 mm / 0.0081 deg."""
+    sampling: str = "uniform"
+    """"uniform" (integer pixels, uniform inside the margin) or "gradient" (drawn with
+    probability ~ query-image gradient magnitude, plus a floor). Deterministic given the key.
+    Measured on the textured box: gradient 0.17 mm / 0.0036 deg vs uniform 0.40 mm / 0.0081 deg,
+    but gradient sampling piles pixels onto the edges of an occluder in the query (the occluder
+    test fails with it), so uniform is the default."""
     min_depth: float = 0.01
     """Blank-depth mask threshold (metres, camera z): N_v = {p_i | D(p_i) >= min_depth}."""
     depth_mask: bool = True
