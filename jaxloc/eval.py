@@ -123,12 +123,14 @@ class Localiser:
         record["status"] = "pnp only"
         if cfg.refine:
             t0 = time.perf_counter()
+            rendered = jax.block_until_ready(self._refine.render_reference(
+                self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key))
+            times["render"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
             out = self._refine.refine_pose(self.render_fn, rgb, frame.camera, T_pnp,
-                                           self.refine_config, self.key)
+                                           self.refine_config, self.key, rendered=rendered)
             T_ref = np.asarray(jax.block_until_ready(out.T_world_cam), dtype=np.float64)
-            dt = time.perf_counter() - t0
-            times.update(self._refine.stage_seconds(out, dt) if hasattr(self._refine, "stage_seconds")
-                         else {"render": 0.0, "refine": dt})
+            times["refine"] = time.perf_counter() - t0
             record["status"] = out.status_names()
             record["num_valid_pixels"] = int(out.num_valid)
             record["cost_initial"] = float(out.cost_initial)

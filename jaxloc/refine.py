@@ -328,15 +328,22 @@ def _covariance(problem: WarpProblem, T_new_init, num_valid):
 
 def _render_problem(render_fn, query_rgb, camera, T_world_cam, uv, config):
     rgb, depth = render_fn(camera, T_world_cam, uv)
+    return _problem_from(query_rgb, camera, uv, rgb, depth, config)
+
+
+def _problem_from(query_rgb, camera, uv, rgb, depth, config):
     rgb = rgb.astype(query_rgb.dtype)
     depth = depth.astype(query_rgb.dtype)
     keep = (depth >= config.min_depth) if config.depth_mask else jnp.ones_like(depth, bool)
     return make_problem(query_rgb, camera, uv, rgb, depth, keep.astype(query_rgb.dtype))
 
 
-def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig):
-    uv = sample_pixels(query_rgb, config, key)
-    problem0 = _render_problem(render_fn, query_rgb, camera, T_world_cam_init, uv, config)
+def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
+                rendered=None):
+    if rendered is None:
+        rendered = _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config)
+    uv, rgb_r, depth_r = rendered
+    problem0 = _problem_from(query_rgb, camera, uv, rgb_r, depth_r, config)
     zero = jnp.zeros(6, query_rgb.dtype)
     ok, steps = jnp.asarray(True), jnp.asarray(0, jnp.int32)
 
@@ -401,9 +408,21 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 
+def _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config):
+    """Step 1 of Sec. 3.3: sample N pixels and render the map there, once."""
+    uv = sample_pixels(query_rgb, config, key)
+    rgb, depth = render_fn(camera, T_world_cam_init, uv)
+    return uv, rgb, depth
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
-def _refine_jit(render_fn, query_rgb, camera, T_world_cam_init, key, config):
-    return _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config)
+def _render_reference_jit(render_fn, query_rgb, camera, T_world_cam_init, key, config):
+    return _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _refine_jit(render_fn, query_rgb, camera, T_world_cam_init, key, config, rendered=None):
+    return _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config, rendered)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -441,8 +460,19 @@ def _float_dtype():
     return jnp.result_type(float)
 
 
+def render_reference(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
+                     config: RefineConfig = RefineConfig(), key=None):
+    """The render-once step alone: ``(uv (N, 2), rgb (N, 3), depth_z (N,))`` at the initial
+    pose; pass it to :func:`refine_pose` as ``rendered`` to time rendering and solving apart."""
+    query_rgb = jnp.asarray(query_rgb, _float_dtype())
+    T = jnp.asarray(T_world_cam_init, _float_dtype())
+    _check_inputs(query_rgb, camera, T, False, config)
+    key = jax.random.PRNGKey(0) if key is None else key
+    return _render_reference_jit(_as_pytree_fn(render_fn), query_rgb, camera, T, key, config)
+
+
 def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
-                config: RefineConfig = RefineConfig(), key=None) -> RefineResult:
+                config: RefineConfig = RefineConfig(), key=None, rendered=None) -> RefineResult:
     """Refine one query pose (Sec. 3.3); jit-compiled once per (config, image size, render_fn).
 
     Args:
@@ -450,12 +480,14 @@ def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init
         query_rgb: (H, W, 3) float image in [0, 1] matching ``camera``.
         T_world_cam_init: (4, 4) initial (PnP) camera-to-world pose.
         key: PRNG key for the pixel sampling (default ``PRNGKey(0)``).
+        rendered: optional output of :func:`render_reference` for the same inputs (then the
+            map is not rendered again).
     """
     query_rgb = jnp.asarray(query_rgb, _float_dtype())
     T = jnp.asarray(T_world_cam_init, _float_dtype())
     _check_inputs(query_rgb, camera, T, False, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _refine_jit(_as_pytree_fn(render_fn), query_rgb, camera, T, key, config)
+    return _refine_jit(_as_pytree_fn(render_fn), query_rgb, camera, T, key, config, rendered)
 
 
 def refine_batch(render_fn: RenderFn, query_rgbs, camera: Camera, T_world_cam_inits,

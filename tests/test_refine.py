@@ -146,3 +146,18 @@ def test_bad_config_and_inputs_raise_one_line_errors(plane_case):
         refine_pose(render_fn, query[:50], CAMERA, np.eye(4), CONFIG)
     with pytest.raises(JaxlocError, match="initial pose"):
         refine_pose(render_fn, query, CAMERA, np.eye(3), CONFIG)
+
+
+def test_render_once_then_refine_equals_refine(plane_case):
+    """render_reference + refine_pose(rendered=...) is the same computation as refine_pose."""
+    from jaxloc.refine import render_reference
+
+    render_fn, query, T_gt = plane_case
+    T_init = _perturb(T_gt, 0.02, 0.5, seed=5)
+    key = jax.random.PRNGKey(3)
+    rendered = render_reference(render_fn, query, CAMERA, T_init, LIGHT, key)
+    assert rendered[0].shape == (LIGHT.num_pixels, 2) and rendered[1].shape == (LIGHT.num_pixels, 3)
+    a = refine_pose(render_fn, query, CAMERA, T_init, LIGHT, key)
+    b = refine_pose(render_fn, query, CAMERA, T_init, LIGHT, key, rendered=rendered)
+    np.testing.assert_allclose(np.asarray(a.T_world_cam), np.asarray(b.T_world_cam), atol=1e-6)
+    assert int(a.status) == int(b.status)
