@@ -139,24 +139,17 @@ def _ransac_opencv(uv, xyz, K, flag, iterations, threshold_px, confidence, seed)
     if not ok or inl is None:
         return None
     mask = np.zeros(len(uv), bool)
-    mask[inl.reshape(-1)] = True
+    mask[np.asarray(inl).reshape(-1)] = True
     return _pose_from_cv(rvec, tvec), mask
 
 
 def _ransac_usac(uv, xyz, K, method, iterations, threshold_px, confidence, seed):
     # The preset flags (cv2.USAC_MAGSAC: MAGSAC++ scoring + sigma-consensus LO;
-    # cv2.USAC_ACCURATE: MSAC + graph-cut LO). USAC seeds its own generator (state 0), so it
-    # is deterministic without the seed; cv2.setRNGSeed is still set for its polishers.
-    cv2.setRNGSeed(seed)
+    # cv2.USAC_ACCURATE: MSAC + graph-cut LO) go through the same cv2.solvePnPRansac call.
+    # USAC seeds its own generator (state 0), so it is deterministic without the seed;
+    # cv2.setRNGSeed is still set for its polishers.
     flag = {"magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE}[method]
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        xyz, uv, K, None, iterationsCount=iterations, reprojectionError=threshold_px,
-        confidence=confidence, flags=flag)
-    if not ok or inl is None:
-        return None
-    mask = np.zeros(len(uv), bool)
-    mask[np.asarray(inl).reshape(-1)] = True
-    return _pose_from_cv(rvec, tvec), mask
+    return _ransac_opencv(uv, xyz, K, flag, iterations, threshold_px, confidence, seed)
 
 
 def _camera_dims(K):
