@@ -53,6 +53,11 @@ class EvalConfig:
     """PnP-RANSAC inlier threshold in pixels (paper: 12)."""
     refine: bool = True
     """Run the rendering-based refinement after PnP."""
+    check_consistency: bool = True
+    """Keep a refined pose only if the PnP inliers still support it (likelihood-ratio test at
+    99 %, :func:`jaxloc.pnp.consistent_with_inliers`); else the PnP pose, status
+    "fallback: inconsistent with PnP inliers". The rendering-based refinement cannot beat
+    the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
 
@@ -142,6 +147,15 @@ class Localiser:
             T_ref = np.asarray(jax.block_until_ready(out.T_world_cam), dtype=np.float64)
             times["refine"] = time.perf_counter() - t0
             record["status"] = out.status_names()
+            if cfg.check_consistency and record["status"] == "refined":
+                inl = np.asarray(res.inliers)
+                ok, stat = self._pnp.consistent_with_inliers(
+                    T_ref, T_pnp, kps.uv[valid][inl], self.map_xyz[idx[valid]][inl], frame.camera,
+                    core_px=cfg.ransac_threshold_px / 6.0)
+                record["consistency_stat"] = stat
+                if not ok:
+                    T_ref = T_pnp
+                    record["status"] = "fallback: inconsistent with PnP inliers"
             record["num_valid_pixels"] = int(out.num_valid)
             record["cost_initial"] = float(out.cost_initial)
             record["cost_final"] = float(out.cost_final)
@@ -310,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerenders", type=int, default=d.rerenders, help="render + solve rounds")
     p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss)
     p.add_argument("--no-depth-mask", action="store_true", help="ablation: keep blank pixels")
+    p.add_argument("--no-consistency-check", action="store_true",
+                   help="keep every refined pose, even one the PnP inliers reject")
     p.add_argument("--max-queries", type=int, default=None, help="only the first N queries")
     return p
 
@@ -323,6 +339,7 @@ def _main(argv: Sequence[str] | None) -> int:
     nmap = obtain_map(args, scene, extractor)
     cfg = EvalConfig(score_threshold=args.score_threshold, max_keypoints=args.max_keypoints,
                      match_points=args.match_points,
+                     check_consistency=not args.no_consistency_check,
                      ransac_iterations=args.ransac_iterations,
                      ransac_threshold_px=args.ransac_threshold, refine=not args.no_refine)
     from jaxloc.refine import RefineConfig

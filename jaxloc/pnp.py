@@ -241,6 +241,45 @@ def _polish(T_cam_world, uv, xyz, K, mask, rounds: int = _TRIM_ROUNDS,
     return T_cam_world
 
 
+CONSISTENCY_CHI2_6DOF_99 = 16.81
+"""99 % quantile of the chi-square distribution with 6 degrees of freedom."""
+
+
+def consistent_with_inliers(T_world_cam_candidate: np.ndarray, T_world_cam_pnp: np.ndarray,
+                            uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
+                            chi2: float = CONSISTENCY_CHI2_6DOF_99,
+                            core_px: float | None = None) -> tuple[bool, float]:
+    """Likelihood-ratio test of a candidate pose against the PnP inliers' evidence.
+
+    With the PnP pose the least-squares fit of the M inlier reprojections, noise variance
+    ``s2 = SSE_pnp / (M - 6)``, a pose is compatible at the chosen confidence when
+    ``(SSE_candidate - SSE_pnp) / s2 <= chi2`` (6 degrees of freedom). A refined pose that
+    moves further than the 2D-3D evidence allows is rejected. ``core_px`` restricts the test
+    to the inliers within that error at the PnP pose (the set the polish fitted, see
+    :func:`solve_pnp`), so near-miss matches do not inflate ``s2``.
+
+    Returns (compatible, statistic).
+    """
+    uv = np.asarray(uv_pixels, np.float64)
+    xyz = np.asarray(xyz_world, np.float64)
+    m = len(uv)
+    if m < 7:
+        return True, 0.0  # too little evidence to object
+    K = camera.K()
+    e_pnp, _ = reprojection_errors(_invert(np.asarray(T_world_cam_pnp, np.float64)), uv, xyz, K)
+    e_new, _ = reprojection_errors(_invert(np.asarray(T_world_cam_candidate, np.float64)), uv, xyz, K)
+    if core_px is not None:
+        core = e_pnp < core_px
+        if core.sum() < 7:
+            return True, 0.0
+        e_pnp, e_new, m = e_pnp[core], e_new[core], int(core.sum())
+    sse_pnp = float(np.sum(np.minimum(e_pnp, 1e6) ** 2))
+    sse_new = float(np.sum(np.minimum(e_new, 1e6) ** 2))
+    s2 = max(sse_pnp / (m - 6), 1e-12)
+    stat = (sse_new - sse_pnp) / s2
+    return bool(stat <= chi2), float(stat)
+
+
 def _degenerate(xyz_inliers: np.ndarray) -> str | None:
     """Reason the inlier structure cannot fix a pose (all points (nearly) on one line)."""
     c = xyz_inliers - xyz_inliers.mean(0)

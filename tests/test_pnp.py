@@ -167,3 +167,25 @@ def test_bad_shapes_raise():
         solve_pnp(np.zeros((5, 3)), np.zeros((5, 3)), CAMERA)
     with pytest.raises(JaxlocError):
         solve_pnp(np.zeros((5, 2)), np.zeros((5, 3)), CAMERA, solver="nope")
+
+
+def test_consistency_test_accepts_noise_level_moves_and_rejects_large_ones():
+    """The likelihood-ratio test against the inliers: a pose within the PnP noise passes,
+    a pose moved by several noise-sigmas of the 2D-3D evidence fails."""
+    from jaxloc.geometry import Camera, se3_exp
+    from jaxloc.pnp import consistent_with_inliers, solve_pnp
+
+    rng = np.random.default_rng(7)
+    cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
+    T_world_cam = np.asarray(se3_exp(np.array([0.1, -0.2, 0.3, 0.05, -0.1, 0.02])), np.float64)
+    xyz_cam = np.c_[rng.uniform(-1.5, 1.5, 300), rng.uniform(-0.8, 0.8, 300), rng.uniform(1.5, 4, 300)]
+    xyz_world = xyz_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    uv = xyz_cam[:, :2] / xyz_cam[:, 2:] * 300.0 + [299.5, 169.5] + rng.normal(0, 0.5, (300, 2))
+    res = solve_pnp(uv, xyz_world, cam)
+    assert res.ok
+    ok, stat = consistent_with_inliers(T_world_cam, res.T_world_cam, uv, xyz_world, cam)
+    assert ok and stat >= 0  # the true pose is compatible with its own noisy evidence
+    moved = res.T_world_cam.copy()
+    moved[:3, 3] += [0.01, 0.0, 0.0]  # 1 cm at 1.5-4 m = ~1 px on every point, >> 0.5 px noise
+    ok, stat = consistent_with_inliers(moved, res.T_world_cam, uv, xyz_world, cam)
+    assert not ok and stat > 100
