@@ -28,16 +28,17 @@ def main(argv=None):
 
     scene, ex, nmap, _ = scene_and_map(seed=args.seed)
     scores = np.asarray(nmap.scores)
-    rows = ["| S_t | points matched | matching s / query | PnP recall 5cm/5deg | refined recall 5cm/5deg | refined median t (cm) |",
+    is_kp = np.asarray(nmap.is_keypoint)
+    rows = ["| S_t | keypoint points matched | matching s / query | PnP recall 5cm/5deg | refined recall 5cm/5deg | refined median t (cm) |",
             "|---|---|---|---|---|---|"]
     for st in args.thresholds:
-        kept = int((scores >= st).sum())
+        kept = int(((scores >= st) & is_kp).sum())
         if kept < 4:
             rows.append(f"| {st:.2f} | {kept} | - | - | - | - |")
             continue
         r = evaluate(scene, nmap, ex, Path(args.out) / f"st{st:.2f}", EvalConfig(score_threshold=st),
                      max_queries=args.max_queries)
-        rows.append(f"| {st:.2f} | {kept} ({kept / len(scores) * 100:.1f} %) | {r['s_per_query_stages']['matching']:.3f} "
+        rows.append(f"| {st:.2f} | {kept} ({kept / is_kp.sum() * 100:.1f} %) | {r['s_per_query_stages']['matching']:.3f} "
                     f"| {r['pnp_recall_5cm_5deg'] * 100:.1f} % | {r['recall_5cm_5deg'] * 100:.1f} % "
                     f"| {fmt_cm(r['median_t_m'])} |")
     write_result("score_threshold", f"Score threshold S_t: matching time and recall (synthetic seed {args.seed})",

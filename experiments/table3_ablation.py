@@ -15,13 +15,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import fmt_cm, fmt_deg, scene_and_map, write_result  # noqa: E402
 
+RAW = {"check_consistency": False}  # the optimisers' own result, without the PnP-inlier gate
 VARIANTS = (  # (label, EvalConfig overrides, RefineConfig overrides)
     ("w/o refinement (PnP only)", {"refine": False}, {}),
-    ("w/o blank depth mask", {}, {"depth_mask": False}),
-    ("photometric loss (iNeRF-style, Adam 250)", {}, {"solver": "photometric"}),
-    ("warping + Adam 250 (paper's optimiser)", {}, {"solver": "adam"}),
-    ("warping + LM (jaxopt)", {}, {"solver": "jaxopt_lm"}),
-    ("full: warping + LM (optimistix)", {}, {}),
+    ("w/o blank depth mask", RAW, {"depth_mask": False}),
+    ("photometric loss (iNeRF-style, Adam 250)", RAW, {"solver": "photometric"}),
+    ("warping + Adam 250 (paper's optimiser)", RAW, {"solver": "adam"}),
+    ("warping + LM (jaxopt)", RAW, {"solver": "jaxopt_lm"}),
+    ("warping + LM (optimistix)", RAW, {}),
+    ("full: warping + LM + PnP-inlier consistency gate (default)", {}, {}),
 )
 
 
