@@ -28,7 +28,7 @@ QUERY_KEYS = {"name", "t_err_m", "r_err_deg", "pnp_t_err_m", "pnp_r_err_deg", "i
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
-    generate(root / "scene", seed=3, width=240, height=136, num_references=48, num_queries=5,
+    generate(root / "scene", seed=3, width=320, height=180, num_references=64, num_queries=5,
              progress=False)
     scene = load_scene("replica", data_dir=root / "scene")
     ex = get_extractor("sift")
