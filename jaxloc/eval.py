@@ -122,9 +122,9 @@ class Localiser:
         idx, valid = np.asarray(idx), np.asarray(valid)
         times["matching"] = time.perf_counter() - t0
 
+        uv_m, xyz_m = kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]]
         t0 = time.perf_counter()
-        res = self._pnp.solve_pnp(kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]],
-                                  frame.camera, iterations=cfg.ransac_iterations,
+        res = self._pnp.solve_pnp(uv_m, xyz_m, frame.camera, iterations=cfg.ransac_iterations,
                                   threshold_px=cfg.ransac_threshold_px)
         times["pnp"] = time.perf_counter() - t0
         record = {"name": frame.name, "num_keypoints": int(len(kps.uv)),
@@ -150,7 +150,7 @@ class Localiser:
             if cfg.check_consistency and record["status"] == "refined":
                 inl = np.asarray(res.inliers)
                 ok, stat = self._pnp.consistent_with_inliers(
-                    T_ref, T_pnp, kps.uv[valid][inl], self.map_xyz[idx[valid]][inl], frame.camera,
+                    T_ref, T_pnp, uv_m[inl], xyz_m[inl], frame.camera,
                     core_px=cfg.ransac_threshold_px / 6.0)
                 record["consistency_stat"] = stat
                 if not ok:
