@@ -4,26 +4,12 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Callable
 
 
 def _block(x):
     import jax
 
     return jax.block_until_ready(x)
-
-
-def time_compiled(fn: Callable[[], object], repeats: int = 5) -> tuple[float, float]:
-    """(first-call seconds including compilation, median seconds of ``repeats`` later calls)."""
-    t0 = time.perf_counter()
-    _block(fn())
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        _block(fn())
-        runs.append(time.perf_counter() - t0)
-    return first, statistics.median(runs)
 
 
 def compile_and_time(jitted, *args, repeats: int = 5) -> tuple[float, float]:
