@@ -18,9 +18,8 @@ from pathlib import Path
 def run(quick: bool) -> dict:
     from jaxloc.configs import get_preset
     from jaxloc.data import load_scene
-    from jaxloc.eval import EvalConfig, cache_root, evaluate
+    from jaxloc.eval import EvalConfig, cached_map, evaluate
     from jaxloc.features import get_extractor
-    from jaxloc.neural_map import load_map
     from jaxloc.train import train_map
 
     ex = get_extractor("sift")
@@ -36,9 +35,7 @@ def run(quick: bool) -> dict:
                          tmp / "map", ex, progress=False)
     else:
         scene = load_scene("synthetic")
-        run_dir = cache_root() / "maps" / f"synthetic-{scene.name}-seed0-sift-cpu"
-        nmap = (load_map(run_dir) if (run_dir / "train.json").is_file()
-                else train_map(scene, get_preset("cpu"), run_dir, ex))
+        nmap, _ = cached_map("synthetic", scene, ex)
     setup_s = time.perf_counter() - t0
     r = evaluate(scene, nmap, ex, tmp / "eval", EvalConfig(), progress=False,
                  max_queries=None if not quick else 8)

@@ -27,18 +27,14 @@ def machine() -> str:
 
 def scene_and_map(dataset: str = "synthetic", seed: int = 0, data_dir=None, scene=None,
                   preset: str = "cpu", features: str = "sift", weights=None, **scene_options):
-    """(scene, extractor, map): the map is trained once into the cache and reused."""
-    from jaxloc.configs import get_preset
+    """(scene, extractor, map, run folder): the map is trained once into the cache and reused."""
     from jaxloc.data import load_scene
-    from jaxloc.eval import cache_root
+    from jaxloc.eval import cached_map
     from jaxloc.features import get_extractor
-    from jaxloc.neural_map import load_map
-    from jaxloc.train import train_map
 
     sc = load_scene(dataset, data_dir=data_dir, scene=scene, seed=seed, **scene_options)
     ex = get_extractor(features, weights)
-    run = cache_root() / "maps" / f"{dataset}-{sc.name}-seed{seed}-{features}-{preset}"
-    nmap = load_map(run) if (run / "train.json").is_file() else train_map(sc, get_preset(preset), run, ex)
+    nmap, run = cached_map(dataset, sc, ex, seed, features, preset)
     return sc, ex, nmap, run
 
 

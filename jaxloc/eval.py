@@ -176,19 +176,30 @@ def _errors(T_gt, T_est):
     return float(t), float(r)
 
 
-def obtain_map(args, scene, extractor):
-    """Load ``--map RUN``; else reuse (or train) the cached map for this scene."""
+def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "sift",
+               preset: str = "cpu"):
+    """(map, run folder): the cached map of this scene, trained into the cache on first use.
+
+    The one place that names the cache entry, shared by the CLI, experiments and benchmarks.
+    """
     from jaxloc import neural_map, train
     from jaxloc.configs import get_preset
 
-    if args.map:
-        return neural_map.load_map(Path(args.map))
-    run = cache_root() / "maps" / f"{args.dataset}-{scene.name}-seed{args.seed}-{args.features}-{args.preset}"
+    run = cache_root() / "maps" / f"{dataset}-{scene.name}-seed{seed}-{features}-{preset}"
     if (run / "train.json").is_file():
         print(f"reusing the cached map {run}")
-        return neural_map.load_map(run)
+        return neural_map.load_map(run), run
     print(f"no --map given: training one into {run} (reused next time)")
-    return train.train_map(scene, get_preset(args.preset), run, extractor)
+    return train.train_map(scene, get_preset(preset), run, extractor), run
+
+
+def obtain_map(args, scene, extractor):
+    """Load ``--map RUN``; else reuse (or train) the cached map for this scene."""
+    from jaxloc import neural_map
+
+    if args.map:
+        return neural_map.load_map(Path(args.map))
+    return cached_map(args.dataset, scene, extractor, args.seed, args.features, args.preset)[0]
 
 
 def render_image(nmap, camera, T_world_cam, scale: float = 0.5) -> np.ndarray:

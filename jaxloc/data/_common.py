@@ -107,7 +107,8 @@ def resolve_scene_dir(dataset: str, data_dir, scene: Optional[str],
                           "a scene folder)")
     root = Path(data_dir).expanduser()
     if not root.is_dir():
-        raise JaxlocError(f"{root}: data folder not found")
+        raise JaxlocError(f"{root}: data folder not found; point --data-dir at the dataset "
+                          "root or a scene folder")
     if scene is not None:
         cand = root / scene
         if cand.is_dir():
