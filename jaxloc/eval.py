@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Sequence
@@ -187,8 +188,13 @@ def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "s
 
     run = cache_root() / "maps" / f"{dataset}-{scene.name}-seed{seed}-{features}-{preset}"
     if (run / "train.json").is_file():
-        print(f"reusing the cached map {run}")
-        return neural_map.load_map(run), run
+        try:
+            nmap = neural_map.load_map(run)
+            print(f"reusing the cached map {run}")
+            return nmap, run
+        except JaxlocError as e:  # a cache is disposable: an old or broken entry is retrained
+            print(f"the cached map is unusable ({e}); retraining it")
+            shutil.rmtree(run)
     print(f"no --map given: training one into {run} (reused next time)")
     return train.train_map(scene, get_preset(preset), run, extractor), run
 

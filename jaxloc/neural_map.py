@@ -35,7 +35,7 @@ from jaxloc.geometry import Camera, pixel_rays
 from jaxloc.neighbours import HashGrid, build_grid, query_neighbours, sample_rays
 
 MAP_FILE = "map.npz"
-_MAP_VERSION = 1
+_MAP_VERSION = 2  # 2: per-point patches (patch, patch_A, patch_half)
 
 
 @struct.dataclass
@@ -261,6 +261,10 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
     return path
 
 
+class _StaleMap(Exception):
+    """A map file of another format version."""
+
+
 def load_map(run_dir: Path) -> NeuralMap:
     """Read ``run_dir/map.npz`` (or a path to the file); one-line error when missing/corrupt."""
     path = Path(run_dir)
@@ -271,12 +275,18 @@ def load_map(run_dir: Path) -> NeuralMap:
                           "--out RUN")
     try:
         with np.load(path, allow_pickle=False) as z:
+            version = json.loads(z["meta"].tobytes().decode()).get("version")
+            if version != _MAP_VERSION:
+                raise _StaleMap(version)
             a = {k: z[k] for k in ("xyz_world", "descriptors", "scores", "is_keypoint",
                                    "features", "rgb", "rgb_grad", "patch", "patch_A", "confidence",
                                    "field_params",
                                    "meta")}
         meta = json.loads(a["meta"].tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"].tobytes())
+    except _StaleMap as e:
+        raise JaxlocError(f"{path}: map version {e.args[0]} != {_MAP_VERSION} (written by an older "
+                          "jaxloc); retrain with python -m jaxloc.train") from None
     except (zipfile.BadZipFile, ValueError, KeyError, EOFError, OSError, UnicodeDecodeError,
             json.JSONDecodeError) as e:
         raise JaxlocError(f"{path}: map file is truncated or corrupt ({type(e).__name__}); "
@@ -284,8 +294,6 @@ def load_map(run_dir: Path) -> NeuralMap:
     except Exception as e:  # msgpack errors have their own types
         raise JaxlocError(f"{path}: map file is truncated or corrupt ({type(e).__name__}); "
                           "retrain with python -m jaxloc.train") from None
-    if meta.get("version") != _MAP_VERSION:
-        raise JaxlocError(f"{path}: map version {meta.get('version')} != {_MAP_VERSION}; retrain")
     cfg = FieldConfig(**meta["field_config"])
     xyz = a["xyz_world"].astype(np.float32)
     n_f = a["features"].shape[0]

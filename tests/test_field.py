@@ -1,6 +1,8 @@
 """Radiance field (PointNeRF aggregation) and map rendering: shapes, finiteness, closed-form
 plane depth, blank rays, pose gradients, save/load."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -111,6 +113,15 @@ def test_save_load_roundtrip_and_corrupt(tmp_path):
     b = render_pixels(back, camera(), _pose(0, 0), uv)
     np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-2)  # float16 storage
     np.testing.assert_allclose(np.asarray(back.scores), np.asarray(nmap.scores), atol=1e-3)
+    # a map of an older format version names the cause, not "corrupt"
+    with np.load(path) as z:
+        arrays = dict(z)
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    arrays["meta"] = np.frombuffer(json.dumps({**meta, "version": 1}).encode(), np.uint8)
+    stale = tmp_path / "stale.npz"
+    np.savez(stale, **arrays)
+    with pytest.raises(JaxlocError, match="older jaxloc"):
+        load_map(stale)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(JaxlocError, match="truncated or corrupt") as e:
