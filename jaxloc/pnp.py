@@ -280,6 +280,30 @@ def consistent_with_inliers(T_world_cam_candidate: np.ndarray, T_world_cam_pnp: 
     return bool(stat <= chi2), float(stat)
 
 
+def best_per_keypoint(err: np.ndarray, mask: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
+    """Keep, for each keypoint, only its masked candidate of smallest error (ties: first).
+
+    A query keypoint with several candidate map points (top-k matching) images one 3D point,
+    so it may support a pose with at most one correspondence.
+
+    Args:
+        err: (M,) reprojection errors r_i.
+        mask: (M,) bool, candidate inliers.
+        keypoint: (M,) int, query keypoint of each correspondence.
+    Returns:
+        (M,) bool, ``mask`` with every keypoint's other candidates cleared.
+    """
+    sel = np.flatnonzero(mask)
+    if len(sel) == 0:
+        return mask.copy()
+    order = sel[np.lexsort((sel, err[sel], keypoint[sel]))]  # by keypoint, then error, then index
+    first = np.ones(len(order), bool)
+    first[1:] = keypoint[order[1:]] != keypoint[order[:-1]]
+    out = np.zeros_like(mask)
+    out[order[first]] = True
+    return out
+
+
 def _degenerate(xyz_inliers: np.ndarray) -> str | None:
     """Reason the inlier structure cannot fix a pose (all points (nearly) on one line)."""
     c = xyz_inliers - xyz_inliers.mean(0)
@@ -294,7 +318,9 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
               solver: str = DEFAULT_SOLVER, min_inliers: int = DEFAULT_MIN_INLIERS,
               min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
               confidence: float = 0.9999, polish: bool = True,
-              polish_threshold_px: float | None = None, seed: int = 0) -> PnPResult:
+              polish_threshold_px: float | None = None, seed: int = 0,
+              keypoint: np.ndarray | None = None,
+              tight_threshold_px: float | None = None) -> PnPResult:
     """Camera pose from 2D-3D matches: RANSAC PnP + LM polish (Sec. 3.3, Eq. 8-9).
 
     Args:
@@ -314,6 +340,21 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             ``threshold_px / 6``, i.e. 2 px for the paper's 12 px): the wide RANSAC threshold
             finds the consensus, the tight one keeps near-miss matches out of the final fit.
         seed: RANSAC random seed (same inputs + seed -> same result).
+        keypoint: optional (M,) int, the query keypoint of each correspondence, for several
+            candidate map points per keypoint (top-k matching, :func:`jaxloc.match.match_topk`).
+            All candidates go to RANSAC; after it, and after every re-selection, each keypoint
+            keeps only its candidate of smallest reprojection error (:func:`best_per_keypoint`),
+            so a keypoint counts at most once in the polish, the inliers and the consensus
+            test, whose ``M`` is then the number of distinct keypoints. None = one each.
+        tight_threshold_px: optional second RANSAC at this tighter threshold (e.g. 4 px).
+            Both hypotheses are polished and the one with more keypoints inside the polish
+            core (``polish_threshold_px``, 2 px by default) is kept; its inliers are still
+            taken at ``threshold_px``. A wide threshold lets near-miss and wrong matches (a
+            twin of a repeated texture, a neighbouring keypoint) vote, so a wrong pose can
+            gather the larger 12 px consensus while the true pose has more matches that are
+            really exact (synthetic seed 0: 4 of 60 queries); on clean data both agree, and
+            where correct matches are noisier than the tight threshold its RANSAC finds the
+            smaller core and the wide one is kept. None = one RANSAC (the paper's).
     Returns:
         :class:`PnPResult`. Correspondences with non-finite values are never inliers.
     """
@@ -325,6 +366,12 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         raise JaxlocError(f"pnp: expected uv_pixels (M, 2) and xyz_world (M, 3), got {uv.shape} "
                           f"and {xyz.shape}; pass one 3D point per keypoint")
     m = uv.shape[0]
+    if keypoint is not None:
+        keypoint = np.asarray(keypoint)
+        if keypoint.shape != (m,) or not np.issubdtype(keypoint.dtype, np.integer):
+            raise JaxlocError(f"pnp: keypoint must be (M,) int with M = {m}, got "
+                              f"{keypoint.shape} {keypoint.dtype}; pass one keypoint id per "
+                              "correspondence")
     K = camera.K()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         return _failed(m, "camera intrinsics are not finite and positive")
@@ -335,31 +382,49 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         return _failed(m, f"{n_finite} finite correspondences of {m} ({why})")
     uv_f = np.ascontiguousarray(uv[finite])
     xyz_f = np.ascontiguousarray(xyz[finite])
-    try:
-        found = _run_ransac(solver, uv_f, xyz_f, K, int(iterations), float(threshold_px),
-                            float(confidence), int(seed))
-    except (cv2.error, RuntimeError, ValueError) as e:  # solvers reject some degenerate inputs
-        msg = (str(e).strip().splitlines() or [type(e).__name__])[-1][:120]
-        return _failed(m, f"solver error: {msg}")
-    if found is None:
-        return _failed(m, "no consensus (RANSAC found no model)")
-    T_cam_world, mask = found
-    if not np.all(np.isfinite(T_cam_world)):
-        return _failed(m, "degenerate: non-finite pose")
+    kp_f = None if keypoint is None else keypoint[finite]
     core_px = threshold_px / 6.0 if polish_threshold_px is None else float(polish_threshold_px)
-    if polish and mask.sum() >= 4:
-        T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, mask, max_core_px=core_px)
-        err, _ = reprojection_errors(T_cam_world, uv_f, xyz_f, K)
-        reselected = err < threshold_px
-        if reselected.sum() >= 4 and not np.array_equal(reselected, mask):
-            T_cam_world = _polish(T_cam_world, uv_f, xyz_f, K, reselected, max_core_px=core_px)
-    err, _ = reprojection_errors(T_cam_world, uv_f, xyz_f, K)
-    mask = err < threshold_px
+
+    def select(T, thr, mask_in=None):  # inliers of T at thr, one per keypoint
+        err, _ = reprojection_errors(T, uv_f, xyz_f, K)
+        sel = err < thr if mask_in is None else mask_in
+        return sel if kp_f is None else best_per_keypoint(err, sel, kp_f)
+
+    def hypothesis(thr):  # RANSAC at thr + polish -> (T_cam_world, None) or (None, why)
+        try:
+            found = _run_ransac(solver, uv_f, xyz_f, K, int(iterations), float(thr),
+                                float(confidence), int(seed))
+        except (cv2.error, RuntimeError, ValueError) as e:  # solvers reject degenerate inputs
+            msg = (str(e).strip().splitlines() or [type(e).__name__])[-1][:120]
+            return None, f"solver error: {msg}"
+        if found is None:
+            return None, "no consensus (RANSAC found no model)"
+        T, mask = found
+        if not np.all(np.isfinite(T)):
+            return None, "degenerate: non-finite pose"
+        mask = select(T, thr, mask)
+        if polish and mask.sum() >= 4:
+            T = _polish(T, uv_f, xyz_f, K, mask, max_core_px=core_px)
+            reselected = select(T, thr)
+            if reselected.sum() >= 4 and not np.array_equal(reselected, mask):
+                T = _polish(T, uv_f, xyz_f, K, reselected, max_core_px=core_px)
+        return T, None
+
+    T_cam_world, why = hypothesis(threshold_px)
+    if tight_threshold_px is not None and tight_threshold_px < threshold_px:
+        T_tight, _ = hypothesis(float(tight_threshold_px))
+        if T_tight is not None and (T_cam_world is None or select(T_tight, core_px).sum()
+                                    > select(T_cam_world, core_px).sum()):
+            T_cam_world = T_tight
+    if T_cam_world is None:
+        return _failed(m, why)
+    mask = select(T_cam_world, threshold_px)
     n_in = int(mask.sum())
     inliers = np.zeros(m, bool)
     inliers[np.flatnonzero(finite)[mask]] = True
     T_world_cam = orthonormalize(_invert(T_cam_world))
-    need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m)), 4)
+    m_kp = m if keypoint is None else len(np.unique(keypoint))
+    need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m_kp)), 4)
     if n_in < need:
         return PnPResult(T_world_cam, inliers, n_in,
                          f"failed: no consensus ({n_in} inliers of {m} < {need} needed)")
@@ -372,5 +437,5 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
 
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_MIN_INLIERS", "DEFAULT_MIN_INLIER_RATIO",
-           "PnPResult", "solve_pnp",
+           "PnPResult", "solve_pnp", "best_per_keypoint",
            "reprojection_errors"]
