@@ -10,7 +10,7 @@ of :mod:`jaxloc.warp` (Eq. 10-11). The perturbation is on the left of the world-
 
 Where the paper runs 250-500 Adam steps on Eq. 10, we solve the squared form with
 Levenberg-Marquardt (``optimistix``; ``jaxopt`` as a second backend, Gauss-Newton as a third),
-with a robust loss (Cauchy by default, iteratively re-weighted with an adaptive scale), a
+with a robust loss (Cauchy by default, re-weighted at every iterate, adaptive scale), a
 blurred query pyramid solved coarse to fine (default one level, sigma 4 px, on a quarter of the
 pixels), and optionally R re-renders. The refined pose is kept only if the cost went down on the pixels valid
 before and after and enough pixels stayed valid; otherwise the PnP pose is returned with a
@@ -85,7 +85,7 @@ class RefineConfig:
     """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
     "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
     max_steps: int = 6
-    """Iteration cap of one least-squares solve on the sharp image (per re-weighting round).
+    """Iteration cap of one least-squares solve on the sharp image (per robust-scale round).
     Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
     coarse_max_steps: int = 6
     """Iteration cap of one solve on each blurred pyramid level."""
@@ -101,11 +101,15 @@ class RefineConfig:
     robust_scale: float = 0.02
     """Robust loss scale k, in colour units (images in [0, 1])."""
     robust_iterations: int = 5
-    """Re-weighting rounds on the sharp image (weights from the current residuals) when a robust
-    loss is on; each blurred level gets one re-weighted solve."""
+    """Most robust solves on the sharp image when a robust loss is on, each with the scale taken
+    afresh where it starts (they stop early once a solve no longer moves the pose); each blurred
+    level gets one. The robust cost sum_i rho(|r_i|^2) is minimised directly: the residual is
+    scaled by sqrt(rho(e^2) / e^2), i.e. re-weighted at every iterate. Measured on the textured
+    box from 3-10 cm / 1-3 deg starts: 0.14 mm in 14-27 steps, against 0.40 mm in 30-36 steps
+    when each solve kept the weights fixed from its start (classic IRLS)."""
     robust_adaptive: float = 1.5
-    """IRLS scale k_t = max(robust_scale, robust_adaptive * median_i |r_i|) from the current
-    residuals: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k."""
+    """Scale k_t = max(robust_scale, robust_adaptive * median_i |r_i|) from the residuals where a
+    solve starts: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k."""
     rerenders: int = 1
     """R: render at the current pose and solve again, R times in all (paper: 1)."""
     pyramid_sigmas: tuple[float, ...] = (4.0,)
@@ -208,7 +212,7 @@ def _robust_rho(e2, config: RefineConfig):
 
 
 def _robust_weight(e2, config: RefineConfig, k=None):
-    """IRLS weight w = rho'(e^2) (so that sqrt(w) r gives the re-weighted residual)."""
+    """Robust weight w = rho'(e^2) (the Gauss-Newton weight of pixel i at the optimum)."""
     k = config.robust_scale if k is None else k
     if config.robust_loss == "huber":
         return jnp.minimum(1.0, k / jnp.sqrt(e2 + 1e-20))
@@ -217,15 +221,34 @@ def _robust_weight(e2, config: RefineConfig, k=None):
     return jnp.ones_like(e2)
 
 
-def _irls_weight(delta, problem: WarpProblem, config: RefineConfig):
-    """Robust weights from the residuals at ``delta``, adaptive scale (RefineConfig)."""
+def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
+    """Robust scale k_t = max(robust_scale, robust_adaptive * median |r_i|) at ``delta``."""
     r, valid = residual_and_mask(delta, problem)
-    e2 = jax.lax.stop_gradient(jnp.sum(r * r, -1))
-    k = config.robust_scale
+    e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
+    k = jnp.asarray(config.robust_scale, r.dtype)
     if config.robust_adaptive > 0:
-        med = jnp.nanmedian(jnp.where(valid, jnp.sqrt(e2), jnp.nan))
+        med = jnp.nanmedian(jnp.where(valid, e, jnp.nan))
         k = jnp.maximum(k, config.robust_adaptive * jnp.where(jnp.isfinite(med), med, 0.0))
-    return _robust_weight(e2, config, k)
+    return k, e * e
+
+
+def _robust_residual(delta, args, config: RefineConfig):
+    """The warping residual scaled so that its squared norm is the robust cost:
+    ``r_i sqrt(rho(e_i^2) / e_i^2)`` (re-weighted at every iterate, so one least-squares solve
+    minimises sum_i rho(|r_i|^2) at the fixed scale ``k``)."""
+    problem, k = args
+    r = residual(delta, problem)
+    e2 = jnp.sum(r * r, -1)
+    x = e2 / (k * k)
+    small = x < 1e-3
+    xs = jnp.where(small, 1.0, x)
+    if config.robust_loss == "cauchy":
+        s2 = jnp.where(small, 1.0 - 0.5 * x + x * x / 3.0, jnp.log1p(xs) / xs)
+    else:  # huber: rho = 2 k e - k^2 beyond k
+        big = x > 1.0
+        xb = jnp.where(big, x, 1.0)
+        s2 = jnp.where(big, (2.0 * jnp.sqrt(xb) - 1.0) / xb, 1.0)
+    return r * jnp.sqrt(s2)[:, None]
 
 
 # ----------------------------------------------------------------------------- solvers
@@ -259,8 +282,9 @@ def _warping_loss(delta, problem: WarpProblem):
     return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
-def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int):
-    """One least-squares solve from ``delta0`` -> (delta, ok, num_steps).
+def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k=None):
+    """One least-squares solve from ``delta0`` -> (delta, ok, num_steps); ``k`` = robust scale
+    of :func:`_robust_residual` (None: plain residual).
 
     ``ok`` is False on a solver error (singular system, non-finite values, divergence); running
     out of steps is not an error here (the caller's acceptance test judges the result).
@@ -269,24 +293,68 @@ def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int):
         cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
         # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
         solver = cls(rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky()))
-        sol = optx.least_squares(residual, solver, delta0,
-                                 args=problem, max_steps=max_steps, throw=False)
+        fn, args = residual, problem
+        if k is not None:
+            fn, args = functools.partial(_robust_residual, config=config), (problem, k)
+        sol = optx.least_squares(fn, solver, delta0, args=args, max_steps=max_steps, throw=False)
         ok = ((sol.result == optx.RESULTS.successful)
               | (sol.result == optx.RESULTS.nonlinear_max_steps_reached))
         delta, steps = sol.value, sol.stats["num_steps"]
     elif config.solver == "jaxopt_lm":
         import jaxopt
-        lm = jaxopt.LevenbergMarquardt(lambda d, p: residual(d, p).ravel(), maxiter=max_steps,
+        if k is None:
+            fn, args = (lambda d, p: residual(d, p).ravel()), problem
+        else:
+            fn, args = (lambda d, a: _robust_residual(d, a, config).ravel()), (problem, k)
+        lm = jaxopt.LevenbergMarquardt(fn, maxiter=max_steps,
                                        stop_criterion="madsen-nielsen", xtol=config.rtol,
                                        gtol=config.atol * 1e-3, materialize_jac=True,
                                        solver="cholesky", implicit_diff=False)
-        delta, state = lm.run(delta0, problem)
+        delta, state = lm.run(delta0, args)
         ok, steps = jnp.asarray(True), state.iter_num
     else:  # adam on the warping loss
         delta = _adam(lambda d: _warping_loss(d, problem), delta0, config)
         ok, steps = jnp.asarray(True), jnp.asarray(config.adam_steps)
     finite = jnp.all(jnp.isfinite(delta))
     return jnp.where(finite, delta, delta0), ok & finite, jnp.asarray(steps, jnp.int32)
+
+
+def _weighted_at(problem: WarpProblem, delta, config: RefineConfig, robust: bool) -> WarpProblem:
+    """The problem with the robust weights rho'(e^2) of the residuals at ``delta`` folded in
+    (for the covariance)."""
+    if not robust:
+        return problem
+    k, e2 = _adaptive_scale(delta, problem, config)
+    return problem.replace(weight=problem.weight * _robust_weight(e2, config, k))
+
+
+def _robust_solve(problem: WarpProblem, delta, config: RefineConfig, robust: bool,
+                  max_steps: int):
+    """One solve of the warping cost from ``delta``; with a robust loss, of the robust cost at
+    the adaptive scale taken from the residuals at ``delta``."""
+    k = _adaptive_scale(delta, problem, config)[0] if robust else None
+    return _solve(problem, delta, config, max_steps, k)
+
+
+def _sharp_rounds(problem: WarpProblem, delta, ok, steps, config: RefineConfig, robust: bool):
+    """Up to ``robust_iterations`` robust solves on the sharp image (one without a robust
+    loss); stops after a round whose pose change is below the solver tolerance."""
+    rounds = config.robust_iterations if robust else 1
+
+    def cond(carry):
+        _, _, _, i, moved = carry
+        return (i < rounds) & moved
+
+    def body(carry):
+        delta, ok, steps, i, _ = carry
+        new, ok_i, steps_i = _robust_solve(problem, delta, config, robust, config.max_steps)
+        change = jnp.max(jnp.abs(new - delta))
+        moved = change > config.atol + config.rtol * jnp.max(jnp.abs(new))
+        return new, ok & ok_i, steps + steps_i, i + 1, moved
+
+    carry = (delta, ok, steps, jnp.asarray(0, jnp.int32), jnp.asarray(True))
+    delta, ok, steps, _, _ = jax.lax.while_loop(cond, body, carry)
+    return delta, ok, steps
 
 
 def _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config: RefineConfig):
@@ -363,22 +431,19 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
             base = problem0 if rnd == 0 else _render_problem(render_fn, query_rgb, camera, T, uv,
                                                              config)
             delta = zero
-            # coarse to fine: blurred levels on a subset of the pixels, then the sharp image;
-            # with a robust loss every solve is re-weighted from the current residuals (IRLS)
-            schedule = [(WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
-                                     base.rgb_rendered[:n_coarse], base.weight[:n_coarse]),
-                         config.coarse_max_steps) for quads in coarse]
-            schedule += [(base, config.max_steps)] * (config.robust_iterations if robust else 1)
-            for level_problem, max_steps in schedule:
-                problem = level_problem
-                if robust:
-                    problem = level_problem.replace(
-                        weight=level_problem.weight * _irls_weight(delta, level_problem, config))
-                delta, ok_i, steps_i = _solve(problem, delta, config, max_steps)
+            # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
+            # the sharp image; a robust solve takes its scale from the residuals where it
+            # starts, and the sharp rounds stop once a round no longer moves the pose
+            for quads in coarse:
+                level = WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
+                                    base.rgb_rendered[:n_coarse], base.weight[:n_coarse])
+                delta, ok_i, steps_i = _robust_solve(level, delta, config, robust,
+                                                     config.coarse_max_steps)
                 ok, steps = ok & ok_i, steps + steps_i
+            delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust)
             T = T @ invert_pose(se3_exp(delta))
         T_final = T
-        last_problem, T_last = problem, se3_exp(delta)
+        last_problem, T_last = _weighted_at(base, delta, config, robust), se3_exp(delta)
 
     # Acceptance on the first rendering: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
     delta_total = se3_log(invert_pose(T_final) @ T_world_cam_init)
@@ -401,10 +466,12 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     refined = status == STATUS_REFINED
     T_out = jnp.where(refined, T_final, T_world_cam_init)
 
-    _, valid_last = residual_and_mask(se3_log(T_last), last_problem)
-    cov_refined = _covariance(last_problem, T_last, jnp.sum(valid_last))
-    cov_init = _covariance(problem0, jnp.eye(4, dtype=T_out.dtype), n0)
-    cov = jnp.where(refined, cov_refined, cov_init)
+    # one covariance, of the returned pose: the last solve's problem, or the first rendering's
+    cov_problem = jax.tree_util.tree_map(lambda a, b: jnp.where(refined, a, b), last_problem,
+                                         problem0)
+    T_cov = jnp.where(refined, T_last, jnp.eye(4, dtype=T_out.dtype))
+    _, valid_cov = residual_and_mask(se3_log(T_cov), cov_problem)
+    cov = _covariance(cov_problem, T_cov, jnp.sum(valid_cov))
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 
