@@ -1,14 +1,26 @@
 """Benchmark of the rendering-based refinement: LM vs the paper's Adam vs iNeRF-style photometric.
 
 All solvers refine the same queries from the same initial poses, in one run, so the ratios are
-meaningful on a shared machine. By default the map is an analytic textured box
-(:mod:`jaxloc.textured_planes`), whose render_fn costs about as much as a bilinear texture lookup:
-for a neural map, each render is far costlier, and the photometric baseline (250 renders plus
-their backward passes per query, against one render for LM) slows down by much more than LM.
+meaningful on a shared machine. The map is rendered once per query at the initial pose
+(``refine_render_s``, the pipeline's "render" stage); the warping solvers (LM, jaxopt LM, Adam)
+are then timed on that same rendering (``refine_<solver>_s``, the pipeline's "refine" stage),
+so ``lm_vs_adam_speedup`` compares the optimisers alone. The photometric baseline renders at
+every step, so ``lm_vs_photometric_speedup`` = photometric / (render + LM), whole query against
+whole query.
+
+Two scenes:
+
+* the analytic textured box (:mod:`jaxloc.textured_planes`, both modes: main keys), from starts
+  3-10 cm / 1-3 deg off (the paper's PnP error, harder than jaxloc's own PnP). Its render_fn
+  costs about a bilinear texture lookup, which flatters the photometric baseline;
+* full mode only, the default synthetic scene with its trained map (``scene_*`` keys; the map
+  is trained into the cache on first use, as the main job does), from the PnP poses of the
+  real pipeline (SIFT, matching, PnP-RANSAC) on its first queries: what the issue's targets
+  name. The photometric baseline, ~100 s per query there, runs on 2 of them.
 
 ``run(quick, render_fn=None, queries=None)``: pass a real ``render_fn`` (e.g.
 ``jax.tree_util.Partial(render_pixels, nmap)``) and ``queries = (query_rgbs (B,H,W,3), camera,
-T_world_cam_gt (B,4,4), T_world_cam_init (B,4,4))`` to measure on a real map.
+T_world_cam_gt (B,4,4), T_world_cam_init (B,4,4))`` to measure on another map.
 
 Usage: ``python -m benchmarks.bench_refine [--quick]`` prints the JSON.
 """
@@ -26,7 +38,7 @@ import numpy as np
 
 from jaxloc import textured_planes
 from jaxloc.geometry import Camera, pose_error, se3_exp
-from jaxloc.refine import RefineConfig, refine_batch, refine_pose
+from jaxloc.refine import RefineConfig, refine_batch, refine_pose, render_reference
 
 
 def _perturb(T_world_cam, t_m, r_deg, rng):
@@ -52,22 +64,38 @@ def analytic_queries(num_queries: int, seed: int = 0, t_range=(0.03, 0.10), r_ra
 
 
 def _time_per_query(render_fn, queries, config, repeats):
-    """(compile s, median run s per query, results of the last repeat)."""
+    """(compile s, median render s, median solve s per query, results of the last repeat).
+
+    The warping solvers get the rendering precomputed; the photometric one renders itself."""
     images, camera, _, T_init = queries
+    photometric = config.solver == "photometric"
+
+    def render(b):
+        return render_reference(render_fn, images[b], camera, T_init[b], config,
+                                jax.random.PRNGKey(b))
+
+    def solve(b, rendered):
+        return refine_pose(render_fn, images[b], camera, T_init[b], config,
+                           jax.random.PRNGKey(b), rendered=rendered)
+
     t0 = time.perf_counter()
-    jax.block_until_ready(refine_pose(render_fn, images[0], camera, T_init[0], config))
+    jax.block_until_ready(solve(0, None if photometric else jax.block_until_ready(render(0))))
     compile_s = time.perf_counter() - t0
-    times, results = [], []
+    render_times, times, results = [], [], []
     for _ in range(repeats):
         results = []
         for b in range(len(images)):
-            key = jax.random.PRNGKey(b)
+            rendered = None
+            if not photometric:
+                t0 = time.perf_counter()
+                rendered = jax.block_until_ready(render(b))
+                render_times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            res = jax.block_until_ready(refine_pose(render_fn, images[b], camera, T_init[b],
-                                                    config, key))
+            res = jax.block_until_ready(solve(b, rendered))
             times.append(time.perf_counter() - t0)
             results.append(res)
-    return compile_s, float(np.median(times)), results
+    render_s = float(np.median(render_times)) if render_times else float("nan")
+    return compile_s, render_s, float(np.median(times)), results
 
 
 def _errors(queries, results):
@@ -75,6 +103,59 @@ def _errors(queries, results):
     T = np.stack([np.asarray(r.T_world_cam, np.float64) for r in results])
     t, r = pose_error(jnp.asarray(T_gt), jnp.asarray(T))
     return float(np.median(np.asarray(t))), float(np.median(np.asarray(r)))
+
+
+def scene_queries(num_queries: int):
+    """The default synthetic scene's map render_fn and its first queries with PnP starts."""
+    from jaxloc.data import load_scene
+    from jaxloc.eval import EvalConfig, Localiser, cached_map
+    from jaxloc.features import get_extractor
+    from jaxloc.neural_map import render_pixels
+
+    scene = load_scene("synthetic")
+    extractor = get_extractor("sift")
+    nmap, _ = cached_map("synthetic", scene, extractor)
+    loc = Localiser(nmap, extractor, EvalConfig(refine=False))
+    images, T_gt, T_init = [], [], []
+    for frame in scene.queries:
+        if len(images) == num_queries:
+            break
+        _, T_pnp, _, _ = loc.localise(frame)
+        if T_pnp is None:
+            continue
+        images.append(frame.rgb())
+        T_gt.append(np.asarray(frame.T_world_cam, np.float64))
+        T_init.append(T_pnp)
+    camera = scene.queries[0].camera
+    queries = (np.stack(images), camera, np.stack(T_gt), np.stack(T_init))
+    return jax.tree_util.Partial(render_pixels, nmap), queries
+
+
+def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
+    _, _, T_gt, T_init = queries
+    t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
+    out = {f"{prefix}init_t_m": float(np.median(np.asarray(t0))),
+           f"{prefix}init_r_deg": float(np.median(np.asarray(r0)))}
+    for name, (config, subset) in variants.items():
+        q = queries if subset is None else tuple(
+            a[:subset] if isinstance(a, np.ndarray) else a for a in queries)
+        compile_s, render_s, run_s, results = _time_per_query(render_fn, q, config, repeats)
+        t_m, r_deg = _errors(q, results)
+        out[f"{prefix}{name}_s"] = run_s
+        out[f"{prefix}{name}_compile_s"] = compile_s
+        out[f"{prefix}{name}_t_m"] = t_m
+        out[f"{prefix}{name}_r_deg"] = r_deg
+        out[f"{prefix}{name}_refined_frac"] = float(np.mean([int(r.status) == 0 for r in results]))
+        if name == "lm":
+            out[f"{prefix}render_s"] = render_s
+            out[f"{prefix}lm_steps"] = float(np.median([int(r.num_steps) for r in results]))
+    lm = out[f"{prefix}lm_s"]
+    speed = prefix.replace("refine_", "")
+    out[f"{speed}lm_vs_adam_speedup"] = out[f"{prefix}adam_s"] / lm
+    out[f"{speed}lm_vs_photometric_speedup"] = (out[f"{prefix}photometric_s"]
+                                               / (out[f"{prefix}render_s"] + lm))
+    out[f"{speed}lm_t_reduction"] = out[f"{prefix}init_t_m"] / max(out[f"{prefix}lm_t_m"], 1e-12)
+    return out
 
 
 def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
@@ -85,45 +166,40 @@ def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
         render_fn = render_fn if render_fn is not None else render_fn_default
     elif render_fn is None:
         raise ValueError("bench_refine.run: pass the render_fn of the map the queries come from")
-    _, _, T_gt, T_init = queries
-    t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
-    out = {"refine_init_t_m": float(np.median(np.asarray(t0))),
-           "refine_init_r_deg": float(np.median(np.asarray(r0)))}
 
     base = RefineConfig(num_pixels=8192)
     variants = {
-        "lm": base,
-        "jaxopt_lm": dataclasses.replace(base, solver="jaxopt_lm"),
-        "adam": dataclasses.replace(base, solver="adam"),
-        "photometric": dataclasses.replace(base, solver="photometric"),
+        "lm": (base, None),
+        "jaxopt_lm": (dataclasses.replace(base, solver="jaxopt_lm"), None),
+        "adam": (dataclasses.replace(base, solver="adam"), None),
+        "photometric": (dataclasses.replace(base, solver="photometric"), None),
     }
     if not quick:
         variants.update({
-            "lm_huber": dataclasses.replace(base, robust_loss="huber"),
-            "lm_pyramid": dataclasses.replace(base, pyramid_sigmas=(4.0, 2.0)),
-            "lm_gradient_sampling": dataclasses.replace(base, sampling="gradient"),
-            "lm_rerender2": dataclasses.replace(base, rerenders=2),
-            "lm_no_depth_mask": dataclasses.replace(base, depth_mask=False),
+            "lm_huber": (dataclasses.replace(base, robust_loss="huber"), None),
+            "lm_pyramid": (dataclasses.replace(base, pyramid_sigmas=(4.0, 2.0)), None),
+            "lm_gradient_sampling": (dataclasses.replace(base, sampling="gradient"), None),
+            "lm_rerender2": (dataclasses.replace(base, rerenders=2), None),
+            "lm_no_depth_mask": (dataclasses.replace(base, depth_mask=False), None),
         })
-    for name, config in variants.items():
-        compile_s, run_s, results = _time_per_query(render_fn, queries, config, repeats)
-        t_m, r_deg = _errors(queries, results)
-        out[f"refine_{name}_s"] = run_s
-        out[f"refine_{name}_compile_s"] = compile_s
-        out[f"refine_{name}_t_m"] = t_m
-        out[f"refine_{name}_r_deg"] = r_deg
-        out[f"refine_{name}_refined_frac"] = float(np.mean([int(r.status) == 0 for r in results]))
+    out = _measure(render_fn, queries, variants, repeats, "refine_")
 
-    # batched throughput of LM (one compiled call for all queries)
-    images, camera, _, _ = queries
+    # batched throughput of LM (one compiled call for all queries, render included)
+    images, camera, _, T_init = queries
     jax.block_until_ready(refine_batch(render_fn, images, camera, T_init, base))
     t_start = time.perf_counter()
     jax.block_until_ready(refine_batch(render_fn, images, camera, T_init, base))
     out["refine_lm_batch_s_per_query"] = (time.perf_counter() - t_start) / len(images)
 
-    out["lm_vs_adam_speedup"] = out["refine_adam_s"] / out["refine_lm_s"]
-    out["lm_vs_photometric_speedup"] = out["refine_photometric_s"] / out["refine_lm_s"]
-    out["lm_t_reduction"] = out["refine_init_t_m"] / max(out["refine_lm_t_m"], 1e-12)
+    if not quick:
+        scene_fn, scene_q = scene_queries(8)
+        scene_variants = {
+            "lm": (base, None),
+            "jaxopt_lm": (dataclasses.replace(base, solver="jaxopt_lm"), None),
+            "adam": (dataclasses.replace(base, solver="adam"), None),
+            "photometric": (dataclasses.replace(base, solver="photometric"), 2),
+        }
+        out.update(_measure(scene_fn, scene_q, scene_variants, 1, "scene_refine_"))
     return out
 
 

@@ -60,6 +60,7 @@ STATUS_NAMES = ("refined", "fallback: too few valid pixels", "fallback: cost inc
 SOLVERS = ("lm", "gauss_newton", "jaxopt_lm", "adam", "photometric")
 ROBUST_LOSSES = ("none", "huber", "cauchy")
 SAMPLINGS = ("uniform", "gradient")
+_NORM = optx.rms_norm  # termination norm (see RefineConfig.rtol)
 _UNINFORMATIVE_VARIANCE = 1e6  # covariance diagonal reported when too few pixels constrain the pose
 
 
@@ -84,18 +85,22 @@ class RefineConfig:
     solver: str = "lm"
     """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
     "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
-    max_steps: int = 6
+    max_steps: int = 10
     """Iteration cap of one least-squares solve on the sharp image (per robust-scale round).
     Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
-    coarse_max_steps: int = 6
+    coarse_max_steps: int = 10
     """Iteration cap of one solve on each blurred pyramid level."""
     coarse_pixel_fraction: float = 0.25
     """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
-    rtol: float = 1e-3
-    atol: float = 1e-4
-    """Step / cost convergence tolerances of the least-squares solvers (tangent units m, rad):
-    optimistix stops once the last step is below atol + rtol |delta|; with Gauss-Newton's
-    quadratic convergence the error is then far below the step (box scene: same error as 1e-5)."""
+    rtol: float = 1e-2
+    atol: float = 1e-3
+    """Convergence tolerances of the least-squares solvers: optimistix stops once both the RMS
+    over the 6 tangent coordinates (m, rad) of step / (atol + rtol |delta|) and the RMS over
+    the residuals of change / (atol + rtol |r|) are below 1. With Gauss-Newton's quadratic
+    convergence the error is then far below the last step. Measured on the textured box (6
+    queries, 3-10 cm / 1-3 deg starts): 0.12 mm in 10-16 steps, against 0.13 mm in 12-26 with
+    1e-3 / 1e-4; optimistix's default max norm over the 24k residuals stopped a solve only
+    after 17-28 steps where 6 had converged."""
     robust_loss: str = "cauchy"
     """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
     robust_scale: float = 0.02
@@ -292,7 +297,8 @@ def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k
     if config.solver in ("lm", "gauss_newton"):
         cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
         # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
-        solver = cls(rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky()))
+        solver = cls(rtol=config.rtol, atol=config.atol, norm=_NORM,
+                     linear_solver=lx.Normal(lx.Cholesky()))
         fn, args = residual, problem
         if k is not None:
             fn, args = functools.partial(_robust_residual, config=config), (problem, k)
