@@ -60,6 +60,7 @@ STATUS_NAMES = ("refined", "fallback: too few valid pixels", "fallback: cost inc
 SOLVERS = ("lm", "gauss_newton", "jaxopt_lm", "adam", "photometric")
 ROBUST_LOSSES = ("none", "huber", "cauchy")
 SAMPLINGS = ("uniform", "gradient")
+_SCALE_SAMPLE = 1024  # pixels whose median residual sets the adaptive robust scale
 _NORM = optx.rms_norm  # termination norm (see RefineConfig.rtol)
 _UNINFORMATIVE_VARIANCE = 1e6  # covariance diagonal reported when too few pixels constrain the pose
 
@@ -232,7 +233,8 @@ def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
     e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
     k = jnp.asarray(config.robust_scale, r.dtype)
     if config.robust_adaptive > 0:
-        med = jnp.nanmedian(jnp.where(valid, e, jnp.nan))
+        sub = slice(0, _SCALE_SAMPLE)  # the pixels are a random draw: a subset suffices
+        med = jnp.nanmedian(jnp.where(valid[sub], e[sub], jnp.nan))
         k = jnp.maximum(k, config.robust_adaptive * jnp.where(jnp.isfinite(med), med, 0.0))
     return k, e * e
 
@@ -243,11 +245,10 @@ def _robust_residual(delta, args, config: RefineConfig):
     minimises sum_i rho(|r_i|^2) at the fixed scale ``k``)."""
     problem, k = args
     r = residual(delta, problem)
-    e2 = jnp.sum(r * r, -1)
-    x = e2 / (k * k)
+    x = jnp.sum(r * r, -1) / (k * k)
     small = x < 1e-3
     xs = jnp.where(small, 1.0, x)
-    if config.robust_loss == "cauchy":
+    if config.robust_loss == "cauchy":  # rho = k^2 log(1 + x)
         s2 = jnp.where(small, 1.0 - 0.5 * x + x * x / 3.0, jnp.log1p(xs) / xs)
     else:  # huber: rho = 2 k e - k^2 beyond k
         big = x > 1.0

@@ -161,3 +161,32 @@ def test_render_once_then_refine_equals_refine(plane_case):
     b = refine_pose(render_fn, query, CAMERA, T_init, LIGHT, key, rendered=rendered)
     np.testing.assert_allclose(np.asarray(a.T_world_cam), np.asarray(b.T_world_cam), atol=1e-6)
     assert int(a.status) == int(b.status)
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "huber"])
+def test_robust_residual_squared_norm_is_the_robust_cost(loss):
+    """One least-squares solve minimises sum rho(|r_i|^2): the scaled rows' squared norms equal
+    rho in closed form (Cauchy k^2 log(1 + e^2/k^2); Huber e^2 inside k, 2 k e - k^2 beyond),
+    across the small-residual series branch and large residuals."""
+    from jaxloc.refine import _robust_residual
+    from jaxloc.warp import WarpProblem, pack_quads
+
+    rng = np.random.default_rng(0)
+    k = 0.05
+    e = np.r_[1e-4, 1e-3, 0.01, 0.049, 0.051, 0.2, 1.0]           # residual norms
+    direction = rng.normal(size=(len(e), 3))
+    r = direction / np.linalg.norm(direction, axis=1, keepdims=True) * e[:, None]
+    # a constant query image of 0 and rendered colours -r give the residual rows r at delta = 0
+    camera = Camera.create(50.0, 50.0, 15.5, 15.5, 32, 32)
+    xyz = np.c_[np.zeros((len(e), 2)), np.ones(len(e))]            # all at the image centre
+    problem = WarpProblem(pack_quads(jnp.zeros((32, 32, 3))), camera, jnp.asarray(xyz, jnp.float32),
+                          jnp.asarray(-r, jnp.float32), jnp.ones(len(e), jnp.float32))
+    config = RefineConfig(robust_loss=loss)
+    out = np.asarray(_robust_residual(jnp.zeros(6), (problem, jnp.float32(k)), config), np.float64)
+    if loss == "cauchy":
+        rho = k * k * np.log1p(e**2 / k**2)
+    else:
+        rho = np.where(e <= k, e**2, 2 * k * e - k * k)
+    np.testing.assert_allclose(np.sum(out**2, -1), rho, rtol=2e-5)
+    np.testing.assert_allclose(out / np.linalg.norm(out, axis=1, keepdims=True),
+                               r / e[:, None], atol=1e-5)             # direction kept
