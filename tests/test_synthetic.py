@@ -266,3 +266,36 @@ def test_regenerating_removes_stale_frames(tmp_path):
     synthetic.generate(out, seed=0, **dict(TINY, num_references=3, num_queries=1))
     assert sorted(p.name for p in (out / "results").glob("frame*.jpg")) == [
         "frame000000.jpg", "frame000001.jpg", "frame000002.jpg"]
+
+
+def test_cache_of_another_generator_version_is_regenerated_with_its_maps(tmp_path, monkeypatch):
+    """A cached scene written by another generator version is rebuilt, and the maps trained
+    on it are dropped (they would silently describe another scene); a current one is reused."""
+    from jaxloc.data import _synthetic_cache
+
+    monkeypatch.setenv("JAXLOC_CACHE", str(tmp_path))
+    calls = []
+
+    def fake_generate(out, seed):
+        calls.append(seed)
+        Path(out).mkdir(parents=True)
+        (Path(out) / "scene.json").write_text(json.dumps(
+            {"generator_version": _synthetic_cache.GENERATOR_VERSION, "seed": seed}))
+        return out
+
+    monkeypatch.setattr(synthetic, "generate", fake_generate)
+    old = tmp_path / "synthetic-seed3"
+    old.mkdir()
+    (old / "scene.json").write_text(json.dumps({"generator_version": "0", "seed": 3}))
+    stale_map = tmp_path / "maps" / "synthetic-synthetic-seed3-seed3-sift-cpu"
+    other_map = tmp_path / "maps" / "synthetic-synthetic-seed4-seed4-sift-cpu"
+    for m in (stale_map, other_map):
+        m.mkdir(parents=True)
+        (m / "train.json").write_text("{}")
+
+    got = _synthetic_cache.synthetic_scene_dir(3)
+    assert calls == [3] and got == old
+    assert json.loads((got / "scene.json").read_text())["generator_version"] == \
+        _synthetic_cache.GENERATOR_VERSION
+    assert not stale_map.exists() and other_map.exists()
+    assert _synthetic_cache.synthetic_scene_dir(3) == old and calls == [3]  # now reused

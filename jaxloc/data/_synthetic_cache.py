@@ -10,6 +10,7 @@ stale ``.synthetic-seed*-tmp*`` folder may remain; it is never read and can be d
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -19,6 +20,12 @@ from typing import Optional
 from jaxloc.data.replica import load_replica
 from jaxloc.data.types import Scene
 from jaxloc.errors import JaxlocError
+
+
+GENERATOR_VERSION = "2"
+"""Bumped whenever the generator's output changes (2: the texture set and layout of the
+current generator; caches written as "1" may hold an older scene). A cached scene of another
+version is regenerated, and the cached maps of that seed are dropped with it."""
 
 
 def cache_root() -> Path:
@@ -31,7 +38,11 @@ def synthetic_scene_dir(seed: int = 0) -> Path:
     """The cached synthetic scene of ``seed``, generated (atomically) on first use."""
     final = cache_root() / f"synthetic-seed{int(seed)}"
     if final.is_dir():
-        return final
+        if _cached_version(final) == GENERATOR_VERSION:
+            return final
+        print(f"{final} was written by another generator version; regenerating it")
+        for stale in [final, *(cache_root() / "maps").glob(f"synthetic-*-seed{int(seed)}-*")]:
+            shutil.rmtree(stale, ignore_errors=True)
     from jaxloc.data import synthetic  # lazy: generation pulls in heavier dependencies
 
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -48,6 +59,13 @@ def synthetic_scene_dir(seed: int = 0) -> Path:
         raise
     shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def _cached_version(scene_dir: Path):
+    try:
+        return json.loads((scene_dir / "scene.json").read_text()).get("generator_version")
+    except (OSError, ValueError):
+        return None
 
 
 def load_synthetic(data_dir=None, scene: Optional[str] = None, seed: int = 0,

@@ -37,9 +37,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from jaxloc.data import _room
+from jaxloc.data._synthetic_cache import GENERATOR_VERSION
 from jaxloc.errors import JaxlocError
 
-GENERATOR_VERSION = "1"
 PNG_DEPTH_SCALE = 6553.5
 MAX_DEPTH_M = 65535 / PNG_DEPTH_SCALE
 # rotated-grid supersampling offsets (pixels) for colour; depth comes from the pixel centre
