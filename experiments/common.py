@@ -10,6 +10,35 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+_LOAD_AT_START = None
+_OUT = None
+
+
+def add_out_argument(parser, base: str) -> None:
+    """``--out``: where the per-query records go. Left out, every run gets a fresh folder under
+    ``base``: ``evaluate`` resumes from whatever records a folder already holds (without checking
+    which code or map produced them), so a fixed default folder silently republished old results."""
+    global _LOAD_AT_START
+    _LOAD_AT_START = load_average()
+    parser.add_argument("--out", default=None,
+                        help=f"output folder; an existing one is resumed (default: a fresh {base}/<UTC time>)")
+
+
+def out_root(args, base: str) -> Path:
+    global _OUT
+    if args.out is None:
+        args.out = f"{base}/{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    _OUT = args.out
+    return Path(args.out)
+
+
+def load_average() -> str:
+    import os
+
+    try:
+        return ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "unknown"
 
 
 def machine() -> str:
@@ -42,8 +71,12 @@ def write_result(name: str, title: str, table: str, notes: str = "") -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.md"
     cmd = "python " + " ".join(shlex.quote(a) for a in sys.argv)
+    load = f"load average (1, 5, 15 min) {_LOAD_AT_START} at the start, {load_average()} at the end"
     path.write_text(f"# {title}\n\n{table}\n{notes}\n\nProduced by `{cmd}` on {machine()}, "
-                    f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n")
+                    f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n\n"
+                    f"The machine was shared with other jobs while this ran ({load}); "
+                    f"the s / query columns are wall-clock under that load.\n"
+                    + (f"Per-query records: `{_OUT}`.\n" if _OUT else ""))
     print(path.read_text())
     return path
 

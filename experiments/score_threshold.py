@@ -12,7 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import fmt_cm, scene_and_map, write_result  # noqa: E402
+from common import add_out_argument, fmt_cm, out_root, scene_and_map, write_result  # noqa: E402
 
 
 def main(argv=None):
@@ -20,8 +20,9 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.3, 0.5, 0.7, 0.8, 0.9])
     p.add_argument("--max-queries", type=int, default=30)
-    p.add_argument("--out", default="runs/experiments/score")
+    add_out_argument(p, "runs/experiments/score")
     args = p.parse_args(argv)
+    out = out_root(args, "runs/experiments/score")
     import numpy as np
 
     from jaxloc.eval import EvalConfig, evaluate
@@ -36,7 +37,7 @@ def main(argv=None):
         if kept < 4:
             rows.append(f"| {st:.2f} | {kept} | - | - | - | - |")
             continue
-        r = evaluate(scene, nmap, ex, Path(args.out) / f"st{st:.2f}", EvalConfig(score_threshold=st),
+        r = evaluate(scene, nmap, ex, out / f"st{st:.2f}", EvalConfig(score_threshold=st),
                      max_queries=args.max_queries)
         rows.append(f"| {st:.2f} | {kept} ({kept / is_kp.sum() * 100:.1f} %) | {r['s_per_query_stages']['matching']:.3f} "
                     f"| {r['pnp_recall_5cm_5deg'] * 100:.1f} % | {r['recall_5cm_5deg'] * 100:.1f} % "

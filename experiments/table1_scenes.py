@@ -11,15 +11,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import fmt_cm, fmt_deg, scene_and_map, write_result  # noqa: E402
+from common import add_out_argument, fmt_cm, fmt_deg, out_root, scene_and_map, write_result  # noqa: E402
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--max-queries", type=int, default=None)
-    p.add_argument("--out", default="runs/experiments/table1")
+    add_out_argument(p, "runs/experiments/table1")
     args = p.parse_args(argv)
+    out = out_root(args, "runs/experiments/table1")
     from jaxloc.eval import EvalConfig, evaluate
 
     rows = ["| scene | PnP only (cm / deg) | refined (cm / deg) | recall 5cm/5deg | s / query | PSNR held-out (dB) |",
@@ -28,7 +29,7 @@ def main(argv=None):
 
     for seed in args.seeds:
         scene, ex, nmap, run = scene_and_map(seed=seed)
-        r = evaluate(scene, nmap, ex, Path(args.out) / f"seed{seed}", EvalConfig(),
+        r = evaluate(scene, nmap, ex, out / f"seed{seed}", EvalConfig(),
                      max_queries=args.max_queries)
         psnr = json.loads((run / "train.json").read_text())["psnr_holdout"]
         rows.append(f"| synthetic seed {seed} | {fmt_cm(r['pnp_median_t_m'])} / {fmt_deg(r['pnp_median_r_deg'])} "

@@ -13,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import fmt_cm, fmt_deg, scene_and_map, write_result  # noqa: E402
+from common import add_out_argument, fmt_cm, fmt_deg, out_root, scene_and_map, write_result  # noqa: E402
 
 RAW = {"check_consistency": False}  # the optimisers' own result, without the PnP-inlier gate
 VARIANTS = (  # (label, EvalConfig overrides, RefineConfig overrides)
@@ -31,8 +31,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-queries", type=int, default=20)
-    p.add_argument("--out", default="runs/experiments/table3")
+    add_out_argument(p, "runs/experiments/table3")
     args = p.parse_args(argv)
+    out = out_root(args, "runs/experiments/table3")
     from jaxloc.eval import EvalConfig, evaluate
     from jaxloc.refine import RefineConfig
 
@@ -40,7 +41,7 @@ def main(argv=None):
     rows = ["| variant | median t (cm) | median R (deg) | recall 5cm/5deg | s / image (refine stage) | s / image (all) |",
             "|---|---|---|---|---|---|"]
     for i, (label, ecfg, rcfg) in enumerate(VARIANTS):
-        r = evaluate(scene, nmap, ex, Path(args.out) / f"v{i}", EvalConfig(**ecfg),
+        r = evaluate(scene, nmap, ex, out / f"v{i}", EvalConfig(**ecfg),
                      refine_config=RefineConfig(**rcfg), max_queries=args.max_queries)
         st = r["s_per_query_stages"]
         rows.append(f"| {label} | {fmt_cm(r['median_t_m'])} | {fmt_deg(r['median_r_deg'])} "
