@@ -27,6 +27,11 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "refine_lm_s": ("<=", 0.1, "#5"),
     "lm_vs_adam_speedup": (">=", 10.0, "#5"),
     "lm_vs_photometric_speedup": (">=", 100.0, "#5"),
+    # full mode: the default synthetic scene's map, from the real pipeline's PnP poses
+    "scene_refine_lm_s": ("<=", 0.1, "#5"),
+    "scene_lm_vs_adam_speedup": (">=", 10.0, "#5"),
+    "scene_lm_vs_photometric_speedup": (">=", 100.0, "#5"),
+    "scene_lm_t_reduction": (">=", 3.0, "#5"),
 }
 
 
