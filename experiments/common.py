@@ -12,14 +12,31 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 _LOAD_AT_START = None
 _OUT = None
+_REV_AT_START = None
+
+
+def code_revision() -> str:
+    """``git describe`` of the checkout, with "+ uncommitted changes" when jaxloc/ differs from it."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "jaxloc"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + (" + uncommitted changes in jaxloc/" if dirty else "")
 
 
 def add_out_argument(parser, base: str) -> None:
     """``--out``: where the per-query records go. Left out, every run gets a fresh folder under
     ``base``: ``evaluate`` resumes from whatever records a folder already holds (without checking
     which code or map produced them), so a fixed default folder silently republished old results."""
-    global _LOAD_AT_START
+    global _LOAD_AT_START, _REV_AT_START
     _LOAD_AT_START = load_average()
+    _REV_AT_START = code_revision()
     parser.add_argument("--out", default=None,
                         help=f"output folder; an existing one is resumed (default: a fresh {base}/<UTC time>)")
 
@@ -73,7 +90,8 @@ def write_result(name: str, title: str, table: str, notes: str = "") -> Path:
     cmd = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     load = f"load average (1, 5, 15 min) {_LOAD_AT_START} at the start, {load_average()} at the end"
     path.write_text(f"# {title}\n\n{table}\n{notes}\n\nProduced by `{cmd}` on {machine()}, "
-                    f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n\n"
+                    f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, code at {_REV_AT_START} "
+                    f"(start of the run; {code_revision()} at the end).\n\n"
                     f"The machine was shared with other jobs while this ran ({load}); "
                     f"the s / query columns are wall-clock under that load.\n"
                     + (f"Per-query records: `{_OUT}`.\n" if _OUT else ""))
