@@ -226,6 +226,49 @@ def render_image(nmap, camera, T_world_cam, scale: float = 0.5) -> np.ndarray:
     return rgb.reshape(cam.height, cam.width, 3)
 
 
+RUN_JSON = "run.json"  # in DIR/queries: what produced the per-query records there
+
+
+def _run_identity(scene, nmap, extractor, config: EvalConfig, refine_config) -> dict:
+    """What the per-query records depend on: the scene, the map (a digest of a subsample of
+    its arrays), the features and both configurations."""
+    import hashlib
+
+    digest = hashlib.sha1()
+    for a in (nmap.xyz_world, nmap.scores, nmap.features):
+        a = np.asarray(a)
+        digest.update(str(a.shape).encode())
+        digest.update(np.ascontiguousarray(a[:: max(1, len(a) // 4096)]).tobytes())
+    return json.loads(json.dumps({
+        "scene": str(scene.root), "scene_name": scene.name, "map_digest": digest.hexdigest(),
+        "features": type(extractor).__name__, "eval_config": dataclasses.asdict(config),
+        "refine_config": dataclasses.asdict(refine_config)}, default=str))
+
+
+def _check_resumable(qdir: Path, identity: dict) -> None:
+    """Resume only records made by the same scene, map and configuration (else one-line error);
+    a fresh folder gets the identity written."""
+    path = qdir / RUN_JSON
+    has_records = any(qdir.glob("[0-9]*.json"))
+    if path.is_file():
+        try:
+            previous = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            previous = None
+    else:
+        previous = None if has_records else identity
+    if previous != identity:
+        if previous is None:
+            what = "no record of what produced them"
+        else:
+            keys = sorted(k for k in identity if previous.get(k) != identity[k])
+            what = "another " + ", ".join(keys).replace("_", " ")
+        raise JaxlocError(f"{qdir.parent}: holds query results from a different run ({what}); "
+                          f"pass a new --out, or delete {qdir} to start over")
+    if not path.is_file():
+        _write_json(path, identity)
+
+
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
              max_queries: int | None = None, progress: bool = True) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs."""
@@ -240,6 +283,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if not queries:
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
     loc = Localiser(nmap, extractor, config, refine_config)
+    _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
     records, poses = {}, {}
     for i, frame in enumerate(queries):
         p = qdir / f"{i:05d}.json"

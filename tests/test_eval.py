@@ -72,6 +72,11 @@ def test_resume_recomputes_only_missing_queries(tiny_run):
     changed = {k for k in after if after[k] != before[k]}
     assert changed == {"00002.json"}
     assert again["num_queries"] == results["num_queries"]
+    # records of another configuration (or map) are never mixed in: one-line error instead
+    with pytest.raises(jeval.JaxlocError, match="different run .another eval config.") as e:
+        jeval.evaluate(scene, nmap, ex, out, jeval.EvalConfig(score_threshold=0.0, max_keypoints=512),
+                       progress=False)
+    assert "\n" not in str(e.value) and "new --out" in str(e.value)
 
 
 @pytest.mark.slow
