@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from jaxloc.data import DATASETS, load_scene
+from jaxloc.data._synthetic_cache import GENERATOR_VERSION
 from jaxloc.data.cambridge import DEFAULT_FOCAL_PER_WIDTH
 from jaxloc.data.sevenscenes import (COLOR_CAMERA, DEPTH_CAMERA, _camera, register_depth)
 from jaxloc.errors import JaxlocError
@@ -509,6 +510,7 @@ def _fake_generator(monkeypatch, fail=False):
         _write_nice_slam(out_dir / "query", 2, w=60, h=34, offset=50)
         (out_dir / "cam_params.txt").write_text(
             "H 340\nW 600\nfx 300\nfy 300\ncx 299.5\ncy 169.5\npng_depth_scale 6553.5\n")
+        (out_dir / "scene.json").write_text(json.dumps({"generator_version": GENERATOR_VERSION}))
         if fail:
             raise KeyboardInterrupt  # killed half-way
         return out_dir
