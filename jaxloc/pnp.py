@@ -280,30 +280,6 @@ def consistent_with_inliers(T_world_cam_candidate: np.ndarray, T_world_cam_pnp: 
     return bool(stat <= chi2), float(stat)
 
 
-def best_per_keypoint(err: np.ndarray, mask: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
-    """Keep, for each keypoint, only its masked candidate of smallest error (ties: first).
-
-    A query keypoint with several candidate map points (top-k matching) images one 3D point,
-    so it may support a pose with at most one correspondence.
-
-    Args:
-        err: (M,) reprojection errors r_i.
-        mask: (M,) bool, candidate inliers.
-        keypoint: (M,) int, query keypoint of each correspondence.
-    Returns:
-        (M,) bool, ``mask`` with every keypoint's other candidates cleared.
-    """
-    sel = np.flatnonzero(mask)
-    if len(sel) == 0:
-        return mask.copy()
-    order = sel[np.lexsort((sel, err[sel], keypoint[sel]))]  # by keypoint, then error, then index
-    first = np.ones(len(order), bool)
-    first[1:] = keypoint[order[1:]] != keypoint[order[:-1]]
-    out = np.zeros_like(mask)
-    out[order[first]] = True
-    return out
-
-
 def _degenerate(xyz_inliers: np.ndarray) -> str | None:
     """Reason the inlier structure cannot fix a pose (all points (nearly) on one line)."""
     c = xyz_inliers - xyz_inliers.mean(0)
@@ -319,7 +295,6 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
               min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
               confidence: float = 0.9999, polish: bool = True,
               polish_threshold_px: float | None = None, seed: int = 0,
-              keypoint: np.ndarray | None = None,
               tight_threshold_px: float | None = None) -> PnPResult:
     """Camera pose from 2D-3D matches: RANSAC PnP + LM polish (Sec. 3.3, Eq. 8-9).
 
@@ -340,12 +315,6 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             ``threshold_px / 6``, i.e. 2 px for the paper's 12 px): the wide RANSAC threshold
             finds the consensus, the tight one keeps near-miss matches out of the final fit.
         seed: RANSAC random seed (same inputs + seed -> same result).
-        keypoint: optional (M,) int, the query keypoint of each correspondence, for several
-            candidate map points per keypoint (top-k matching, :func:`jaxloc.match.match_topk`).
-            All candidates go to RANSAC; after it, and after every re-selection, each keypoint
-            keeps only its candidate of smallest reprojection error (:func:`best_per_keypoint`),
-            so a keypoint counts at most once in the polish, the inliers and the consensus
-            test, whose ``M`` is then the number of distinct keypoints. None = one each.
         tight_threshold_px: optional second RANSAC at this tighter threshold (e.g. 4 px).
             Both hypotheses are polished and the one with more keypoints inside the polish
             core (``polish_threshold_px``, 2 px by default) is kept; its inliers are still
@@ -366,12 +335,6 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         raise JaxlocError(f"pnp: expected uv_pixels (M, 2) and xyz_world (M, 3), got {uv.shape} "
                           f"and {xyz.shape}; pass one 3D point per keypoint")
     m = uv.shape[0]
-    if keypoint is not None:
-        keypoint = np.asarray(keypoint)
-        if keypoint.shape != (m,) or not np.issubdtype(keypoint.dtype, np.integer):
-            raise JaxlocError(f"pnp: keypoint must be (M,) int with M = {m}, got "
-                              f"{keypoint.shape} {keypoint.dtype}; pass one keypoint id per "
-                              "correspondence")
     K = camera.K()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         return _failed(m, "camera intrinsics are not finite and positive")
@@ -382,13 +345,11 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         return _failed(m, f"{n_finite} finite correspondences of {m} ({why})")
     uv_f = np.ascontiguousarray(uv[finite])
     xyz_f = np.ascontiguousarray(xyz[finite])
-    kp_f = None if keypoint is None else keypoint[finite]
     core_px = threshold_px / 6.0 if polish_threshold_px is None else float(polish_threshold_px)
 
-    def select(T, thr, mask_in=None):  # inliers of T at thr, one per keypoint
+    def select(T, thr):  # inliers of T at thr
         err, _ = reprojection_errors(T, uv_f, xyz_f, K)
-        sel = err < thr if mask_in is None else mask_in
-        return sel if kp_f is None else best_per_keypoint(err, sel, kp_f)
+        return err < thr
 
     def hypothesis(thr):  # RANSAC at thr + polish -> (T_cam_world, None) or (None, why)
         try:
@@ -402,7 +363,6 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         T, mask = found
         if not np.all(np.isfinite(T)):
             return None, "degenerate: non-finite pose"
-        mask = select(T, thr, mask)
         if polish and mask.sum() >= 4:
             T = _polish(T, uv_f, xyz_f, K, mask, max_core_px=core_px)
             reselected = select(T, thr)
@@ -423,8 +383,7 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     inliers = np.zeros(m, bool)
     inliers[np.flatnonzero(finite)[mask]] = True
     T_world_cam = orthonormalize(_invert(T_cam_world))
-    m_kp = m if keypoint is None else len(np.unique(keypoint))
-    need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m_kp)), 4)
+    need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m)), 4)
     if n_in < need:
         return PnPResult(T_world_cam, inliers, n_in,
                          f"failed: no consensus ({n_in} inliers of {m} < {need} needed)")
@@ -437,5 +396,5 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
 
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_MIN_INLIERS", "DEFAULT_MIN_INLIER_RATIO",
-           "PnPResult", "solve_pnp", "best_per_keypoint",
+           "PnPResult", "solve_pnp",
            "reprojection_errors"]

@@ -191,57 +191,6 @@ def test_consistency_test_accepts_noise_level_moves_and_rejects_large_ones():
     assert not ok and stat > 100
 
 
-def test_best_per_keypoint_matches_brute_force():
-    from jaxloc.pnp import best_per_keypoint
-
-    rng = np.random.default_rng(11)
-    for _ in range(20):
-        m = int(rng.integers(0, 60))
-        kp = rng.integers(0, 15, m)
-        err = rng.choice([0.5, 1.0, 2.0, 7.0], m)  # repeated values: ties go to the first
-        mask = rng.uniform(size=m) < 0.7
-        ref = np.zeros(m, bool)
-        for k in np.unique(kp[mask]):
-            cand = np.flatnonzero(mask & (kp == k))
-            ref[cand[np.argmin(err[cand])]] = True  # np.argmin: first of the smallest
-        np.testing.assert_array_equal(best_per_keypoint(err, mask, kp), ref)
-
-
-def _twin_scene(seed, n_rep=300, n_unique=100, twin_first=0.8):
-    """Repeated structure: each of n_rep keypoints sees a point that also exists at
-    +2 m in x (a copy); for ``twin_first`` of them the copy is the nearest descriptor. n_unique
-    keypoints see non-repeated points (one candidate)."""
-    rng = np.random.default_rng(seed)
-    T_world_cam = _pose(rng)
-    n = n_rep + n_unique
-    uv = rng.uniform([0, 0], [599, 339], (n, 2))
-    z = rng.uniform(2.0, 5.0, n)
-    xyz_cam = np.stack([(uv[:, 0] - 299.5) / 300 * z, (uv[:, 1] - 169.5) / 300 * z, z], 1)
-    xyz = xyz_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-    twin = xyz[:n_rep] + [2.0, 0.0, 0.0]
-    nearest = xyz.copy()
-    flip = rng.uniform(size=n_rep) < twin_first
-    nearest[:n_rep][flip] = twin[flip]
-    # top-2 candidates: (nearest, other) for repeated keypoints, one for unique ones
-    second = np.where(flip[:, None], xyz[:n_rep], twin)
-    kp = np.r_[np.arange(n), np.arange(n_rep)]
-    return uv, nearest, np.r_[nearest, second], kp, T_world_cam
-
-
-def test_twin_nearest_matches_fail_and_top2_candidates_recover():
-    """Nearest matches: most go to the copy, so the copy's pose (2 m off) wins. All candidates
-    per keypoint, each keypoint counted once: the true pose has every keypoint."""
-    uv, nearest, xyz_all, kp, T_gt = _twin_scene(12)
-    res_nn = solve_pnp(uv, nearest, CAMERA)
-    assert float(pose_error(T_gt, res_nn.T_world_cam)[0]) > 1.0  # the failure mode
-    res = solve_pnp(uv[kp], xyz_all, CAMERA, keypoint=kp)
-    assert res.ok, res.status
-    t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
-    assert t_err < _EXACT_M and r_err < _EXACT_DEG
-    assert res.num_inliers == 400  # every keypoint, once (not 400 + its twins)
-    assert np.bincount(kp[res.inliers]).max() == 1
-
-
 def test_tight_threshold_prefers_the_pose_with_exact_matches():
     """A wrong pose (30 cm off) with 250 near-miss matches (2-6 px) wins the 12 px consensus
     over the true pose's 100 exact ones; the tight second RANSAC finds the true pose, which has
@@ -271,8 +220,3 @@ def test_tight_threshold_prefers_the_pose_with_exact_matches():
     a, b = solve_pnp(uv, xyz, CAMERA), solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
     assert float(pose_error(a.T_world_cam, b.T_world_cam)[0]) < 1e-3
 
-
-def test_keypoint_ids_are_checked():
-    uv, xyz, _, _ = _matches(0, m=20)
-    with pytest.raises(JaxlocError):
-        solve_pnp(uv, xyz, CAMERA, keypoint=np.zeros(3, int))
