@@ -32,8 +32,9 @@ def code_revision() -> str:
 
 def add_out_argument(parser, base: str) -> None:
     """``--out``: where the per-query records go. Left out, every run gets a fresh folder under
-    ``base``: ``evaluate`` resumes from whatever records a folder already holds (without checking
-    which code or map produced them), so a fixed default folder silently republished old results."""
+    ``base``: ``evaluate`` resumes a folder's records when scene, map and configs match, but
+    it cannot tell which code version made them, so a fixed default folder would republish
+    results of older code."""
     global _LOAD_AT_START, _REV_AT_START
     _LOAD_AT_START = load_average()
     _REV_AT_START = code_revision()

@@ -115,11 +115,12 @@ class TrainConfig:
 def cpu_preset() -> TrainConfig:
     """The default, sized for a 2-core CPU.
 
-    Measured on the default synthetic scene (600x340, 200 references), whole run: 2 min 51 s
-    wall-clock on the shared 2-core CPU at moderate load (39 s point cloud + labels, 600 steps at
-    5.3 steps/s; 4.5 min under heavy load), 266k points, 85 MB map, held-out PSNR 24.0 dB -- short of 28 dB: with exact geometry, inverse-distance blending of
-    first-order point colours at this density (2.5 cm voxels, imposed by the 200k dense-point
-    cap that keeps the descriptor-carrying map under 100 MB) tops out at ~24.5 dB on that scene
+    Measured on the default synthetic scene (600x340, 200 references, generator version 2),
+    full benchmark on the idle 2-core CPU: 148 s for the whole run (600 steps), 280k points,
+    89 MB map, held-out PSNR 21.4 dB (24.0 dB on the version-1 scene) -- short of 28 dB: with
+    exact geometry, inverse-distance blending of first-order point colours at this density
+    (2.5 cm voxels, imposed by the 200k dense-point cap that keeps the descriptor-carrying map
+    under 100 MB) tops out at ~24.5 dB on the version-1 scene
     (25.7 dB at 1.25 cm), while warping a neighbouring reference image gives ~33 dB.
     """
     return TrainConfig()

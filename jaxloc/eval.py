@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from jaxloc.cli import add_scene_args, main_guard, scene_from_args
+from jaxloc.data._synthetic_cache import map_cache_dir
 from jaxloc.errors import JaxlocError
 
 STAGES = ("features", "matching", "pnp", "render", "refine")
@@ -38,8 +38,8 @@ class EvalConfig:
     """S_t: only map points with learned score S >= S_t are matched (the paper: 0.7 for its
     score). Ours is a calibrated probability of a correct cross-view match; on the synthetic
     scene (seed 0, 30 queries, keypoint points) every S_t > 0 cost recall: PnP recall at
-    5 cm / 5 deg 90 % at S_t = 0, 77 % at 0.1, 60 % at 0.3 -- so the default matches every
-    keypoint point (0.16 s) and S_t is the speed knob (``experiments/score_threshold.py``)."""
+    5 cm / 5 deg 96.7 % at S_t = 0, 80 % at 0.1, 76.7 % at 0.3 -- so the default matches every
+    keypoint point (0.17 s) and S_t is the speed knob (``experiments/score_threshold.py``)."""
     match_points: str = "keypoints"
     """Which map points are matched: "keypoints" (the back-projected reference keypoints, whose
     descriptors were computed where the detector fired, as the query's are) or "all" (also the
@@ -67,10 +67,6 @@ class EvalConfig:
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
-
-
-def cache_root() -> Path:
-    return Path(os.environ.get("JAXLOC_CACHE", Path.home() / ".cache" / "jaxloc"))
 
 
 def _json_default(o):
@@ -193,7 +189,7 @@ def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "s
     from jaxloc import neural_map, train
     from jaxloc.configs import get_preset
 
-    run = cache_root() / "maps" / f"{dataset}-{scene.name}-seed{seed}-{features}-{preset}"
+    run = map_cache_dir(dataset, scene.name, seed, features, preset)
     if (run / "train.json").is_file():
         try:
             nmap = neural_map.load_map(run)

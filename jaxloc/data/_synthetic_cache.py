@@ -34,6 +34,12 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "jaxloc"
 
 
+def map_cache_dir(dataset: str, scene_name: str, seed, features: str, preset: str) -> Path:
+    """Cache folder of a map trained on a cached scene (the one place that names it; ``"*"``
+    parts make a glob pattern)."""
+    return cache_root() / "maps" / f"{dataset}-{scene_name}-seed{seed}-{features}-{preset}"
+
+
 def synthetic_scene_dir(seed: int = 0) -> Path:
     """The cached synthetic scene of ``seed``, generated (atomically) on first use."""
     final = cache_root() / f"synthetic-seed{int(seed)}"
@@ -41,7 +47,8 @@ def synthetic_scene_dir(seed: int = 0) -> Path:
         if _cached_version(final) == GENERATOR_VERSION:
             return final
         print(f"{final} was written by another generator version; regenerating it")
-        for stale in [final, *(cache_root() / "maps").glob(f"synthetic-*-seed{int(seed)}-*")]:
+        maps = map_cache_dir("synthetic", "*", int(seed), "*", "*")
+        for stale in [final, *maps.parent.glob(maps.name)]:
             shutil.rmtree(stale, ignore_errors=True)
     from jaxloc.data import synthetic  # lazy: generation pulls in heavier dependencies
 
