@@ -48,7 +48,8 @@ def run(quick: bool = False) -> dict[str, float]:
     from jaxloc.configs import cpu_preset
     from jaxloc.geometry import Camera
     from jaxloc.neighbours import build_grid
-    from jaxloc.neural_map import NeuralMap, make_field, n_candidates_for, render_pixels
+    from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
+                                   render_pixels)
     from jaxloc.train import RayData, make_optimiser, make_train_step
 
     cfg = cpu_preset()
@@ -67,10 +68,7 @@ def run(quick: bool = False) -> dict[str, float]:
     field = make_field(fc, voxel)
     adapt = Adaptation(feature_dim=fc.feature_dim, width=fc.adapt_width)
     S, K = fc.n_samples, fc.k
-    f_params = field.init(jax.random.PRNGKey(0), jnp.zeros((1, S, 3)), jnp.zeros((1, 3)),
-                          jnp.zeros((1, S, K, 3)), jnp.zeros((1, S, K, fc.feature_dim)),
-                          jnp.ones((1, S, K)), jnp.full((1, S, K, 3), 0.5),
-                          jnp.ones((1, S, K), bool))
+    f_params = init_field_params(field, jax.random.PRNGKey(0))
     a_params = adapt.init(jax.random.PRNGKey(1), jnp.zeros((1, D)), jnp.zeros((1, 3)))
     params = {"field": f_params, "adapt": a_params,
               "points": {"colour": jnp.zeros((P, 3)), "colour_grad": jnp.zeros((P, 3, 3)),
@@ -87,7 +85,8 @@ def run(quick: bool = False) -> dict[str, float]:
         xyz_unit=jnp.asarray(xyz / np.abs(xyz).max()), label_idx=jnp.arange(1000, dtype=jnp.int32),
         label=jnp.asarray(rng.uniform(size=1000), jnp.float32),
         patch=jnp.asarray(rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8)),
-        patch_A=jnp.asarray(rng.normal(size=(P, 2, 3)) * 100, jnp.float32))
+        patch_A=jnp.asarray(rng.normal(size=(P, 2, 3)) * 100, jnp.float32),
+        normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32))
     opt = make_optimiser(cfg)
     opt_state = opt.init(params)
     step = make_train_step(cfg, field, adapt, opt, near, far, n_cand, step_len)
@@ -110,7 +109,7 @@ def run(quick: bool = False) -> dict[str, float]:
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
         rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
-        patch=data.patch, patch_A=data.patch_A, patch_half=cfg.points.patch_half,
+        patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_half=cfg.points.patch_half,
         confidence=jnp.ones(P), grid=grid, field_params=f_params,
         field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)
     cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)

@@ -118,7 +118,8 @@ def score_threshold_sweep(nmap, queries: Sequence, extractor, thresholds=(0.0, 0
                           threshold_px: float = 12.0) -> list[dict]:
     """Matching time and PnP recall at (5 cm, 5 deg) against the score threshold S_t.
 
-    For each S_t the map is filtered to the points with S >= S_t (:func:`jaxloc.match
+    For each S_t the map's keypoint points (the matchable ones) are filtered to those with
+    S >= S_t (:func:`jaxloc.match
     .prepare_map` with ``map_mask``), every query's keypoints are matched (one-way argmax cosine,
     Eq. 7) and the pose solved with :func:`jaxloc.pnp.solve_pnp` (no refinement).
 
@@ -141,7 +142,7 @@ def score_threshold_sweep(nmap, queries: Sequence, extractor, thresholds=(0.0, 0
     kps = [extractor.detect(f.rgb(), max_keypoints) for f in queries]
     rows = []
     for th in thresholds:
-        mask = scores >= th
+        mask = (scores >= th) & np.asarray(nmap.is_keypoint)   # the matchable points
         if not mask.any():
             rows.append({"threshold": float(th), "num_points": 0, "match_ms_median": float("nan"),
                          "recall_5cm_5deg": 0.0, "median_t_m": float("nan"),

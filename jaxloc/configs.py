@@ -17,7 +17,7 @@ class PointCloudConfig:
 
     voxel_size: float = 0.02
     """Edge (m) of the voxels the dense back-projected depth points are downsampled to."""
-    max_dense_points: int = 200_000
+    max_dense_points: int = 320_000
     """Upper bound on dense points: the voxel grows by 1.25x until the cloud fits."""
     pixel_stride: int = 2
     """Back-project every n-th pixel of each depth map (before voxel downsampling)."""
@@ -25,12 +25,11 @@ class PointCloudConfig:
     """Detected keypoints per reference frame back-projected as extra points (0 = none)."""
     max_depth: float = 20.0
     """Depth (m) above which depth pixels are treated as invalid."""
-    patch_half: int = 0
+    patch_half: int = 3
     """> 0: each dense point keeps a (2h+1)^2 pixel patch of its source image (uint8) that the
-    field's base colour reads through a point-local affine map; 0 = first-order colour model
-    (``rgb + rgb_grad @ (x - p)``) only. Measured on the synthetic scene, h = 2: 30.5 dB when
-    read at the true surface but only 24.2 dB rendered (vs 24.0 for h = 0) because the
-    learned depth is not sharp enough, for +15 MB of map; hence off by default."""
+    field's base colour reads where the ray meets the point's tangent plane (a point-local
+    affine texture map, :func:`jaxloc.neural_map.point_colours`); 0 = first-order colour model
+    (``rgb + rgb_grad @ (x - p)``) only."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,9 +42,12 @@ class FieldConfig:
     """Neighbour search radius in voxel sizes."""
     n_samples: int = 8
     """Samples per ray, taken only inside occupied space."""
-    candidate_step_voxels: float = 0.5
+    candidate_step_voxels: float = 1.0
     """Spacing (in voxel sizes) of the candidate depths along a ray from which the occupied
-    samples are chosen (the code: 400 candidates between near and far)."""
+    samples are chosen (the code: 400 candidates between near and far). One voxel leaves
+    samples for a second surface behind a foreground edge (at 0.5 the 8 samples were all
+    spent in the band around the first surface, so edges were fattened); depth and colour come
+    from where the ray meets the points' planes, so they do not need denser samples."""
     feature_dim: int = 16
     """Scene-specific neural feature size produced by the adaptation module."""
     width: int = 64
@@ -75,8 +77,9 @@ class TrainConfig:
     """Preset name (recorded in train.json)."""
     points: PointCloudConfig = PointCloudConfig()
     field: FieldConfig = FieldConfig()
-    steps: int = 600
-    """Optimiser steps (cpu: held-out PSNR plateaus by ~500 with the cosine decay)."""
+    steps: int = 1000
+    """Optimiser steps (cpu, default scene: held-out 27.4 dB at 600, 27.9 at 1000, 27.9 at
+    1400 with the cosine decay)."""
     rays_per_step: int = 1024
     """Random rays per step, drawn uniformly over all training pixels."""
     lr_mlp: float = 5e-3
@@ -115,13 +118,11 @@ class TrainConfig:
 def cpu_preset() -> TrainConfig:
     """The default, sized for a 2-core CPU.
 
-    Measured on the default synthetic scene (600x340, 200 references, generator version 2),
-    full benchmark on the idle 2-core CPU: 148 s for the whole run (600 steps), 280k points,
-    89 MB map, held-out PSNR 21.4 dB (24.0 dB on the version-1 scene) -- short of 28 dB: with
-    exact geometry, inverse-distance blending of first-order point colours at this density
-    (2.5 cm voxels, imposed by the 200k dense-point cap that keeps the descriptor-carrying map
-    under 100 MB) tops out at ~24.5 dB on the version-1 scene
-    (25.7 dB at 1.25 cm), while warping a neighbouring reference image gives ~33 dB.
+    Measured on the default synthetic scene (600x340, 200 references, generator version 2) on
+    the idle 2-core CPU: 2 cm voxels (297k field points, 94k keypoint points), 7x7 patches,
+    1000 steps; held-out PSNR 27.9 dB, 79 MB map, ~3.5 min for the whole run. Before the
+    patches were read where the ray meets each point's tangent plane (and edges stopped being
+    fattened) the first-order point colours at 2.5 cm gave 21.4 dB.
     """
     return TrainConfig()
 

@@ -40,12 +40,6 @@ class EvalConfig:
     scene (seed 0, 30 queries, keypoint points) every S_t > 0 cost recall: PnP recall at
     5 cm / 5 deg 96.7 % at S_t = 0, 80 % at 0.1, 76.7 % at 0.3 -- so the default matches every
     keypoint point (0.17 s) and S_t is the speed knob (``experiments/score_threshold.py``)."""
-    match_points: str = "keypoints"
-    """Which map points are matched: "keypoints" (the back-projected reference keypoints, whose
-    descriptors were computed where the detector fired, as the query's are) or "all" (also the
-    dense field points, whose descriptors are looked up at arbitrary pixels: with SIFT these
-    give near-miss matches a few cm off that bias PnP; R2D2's dense map may make them useful).
-    The score filter S >= S_t applies in both cases."""
     max_keypoints: int = 1024
     """Query keypoints kept by the extractor."""
     ransac_iterations: int = 20000
@@ -95,10 +89,7 @@ class Localiser:
         self._match, self._pnp, self._refine = match, pnp, refine
         scores = np.asarray(nmap.scores)
         keep = match.filter_by_score(scores, config.score_threshold)
-        if config.match_points == "keypoints":
-            keep = keep[np.asarray(nmap.is_keypoint)[keep]]
-        elif config.match_points != "all":
-            raise JaxlocError(f"match_points={config.match_points!r}; use 'keypoints' or 'all'")
+        keep = keep[np.asarray(nmap.is_keypoint)[keep]]  # the map's matchable points
         if len(keep) < 4:
             raise JaxlocError(f"only {len(keep)} map points have score >= {config.score_threshold}; "
                               "lower --score-threshold")
@@ -372,8 +363,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help="R2D2 checkpoint (.pt or .npz) for --features r2d2")
     p.add_argument("--preset", default="cpu", help="training preset when a map must be trained")
     p.add_argument("--score-threshold", type=float, default=EvalConfig.score_threshold, help="S_t")
-    p.add_argument("--match-points", choices=("keypoints", "all"), default=EvalConfig.match_points,
-                   help="map points matched: the reference keypoints, or all points")
     p.add_argument("--max-keypoints", type=int, default=EvalConfig.max_keypoints)
     p.add_argument("--ransac-iterations", type=int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=float, default=EvalConfig.ransac_threshold_px)
@@ -406,7 +395,6 @@ def _main(argv: Sequence[str] | None) -> int:
     extractor = get_extractor(args.features, args.weights)
     nmap = obtain_map(args, scene, extractor)
     cfg = EvalConfig(score_threshold=args.score_threshold, max_keypoints=args.max_keypoints,
-                     match_points=args.match_points,
                      check_consistency=not args.no_consistency_check,
                      ransac_iterations=args.ransac_iterations,
                      ransac_threshold_px=args.ransac_threshold,

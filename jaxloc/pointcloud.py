@@ -40,6 +40,9 @@ class PointCloud:
         patch_A: (P, 2, 3) float32 d(u, v)/d x_world of the source camera at the point, so
             that a sample x reads the patch at ``(h, h) + patch_A @ (x - p)`` (a point-local
             affine texture map; :func:`extract_patches`).
+        normal: (P, 3) float32 unit surface normal at the point (world, facing its source
+            camera), plane fit of the same-surface depth pixels around it (:func:`fit_normals`);
+            the field reads a point's patch where the ray crosses the point's tangent plane.
         source: (P,) int32 index of the source frame (in the frame list the cloud was built from).
         uv_source: (P, 2) float32 pixel of the point in its source frame.
         is_keypoint: (P,) bool, True for back-projected detected keypoints.
@@ -52,6 +55,7 @@ class PointCloud:
     rgb_grad: np.ndarray
     patch: np.ndarray
     patch_A: np.ndarray
+    normal: np.ndarray
     source: np.ndarray
     uv_source: np.ndarray
     is_keypoint: np.ndarray
@@ -202,6 +206,39 @@ def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
     return c.astype(np.float32), grad.astype(np.float32)
 
 
+def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
+                voxel_size: float) -> np.ndarray:
+    """(M, 3) unit world normals at the pixels ``uv``: smallest principal axis of the
+    back-projected same-surface pixels of the 5x5 grid (spacing ~ a quarter voxel's footprint)
+    around each pixel, oriented towards the camera; the reversed viewing ray where fewer than 3
+    such pixels exist (depth edges)."""
+    H, W = depth.shape
+    fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
+    ui = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
+    zi = depth[vi, ui].astype(np.float64)
+    zi = np.where(zi > 0, zi, 1.0)
+    step = np.clip(np.round(0.25 * voxel_size * fx / zi), 1, 8).astype(np.int64)
+    offs = np.arange(-_GRAD_HALF, _GRAD_HALF + 1)
+    du, dv = [a.ravel() for a in np.meshgrid(offs, offs)]
+    uj = np.clip(ui[:, None] + du[None] * step[:, None], 0, W - 1)
+    vj = np.clip(vi[:, None] + dv[None] * step[:, None], 0, H - 1)
+    zj = depth[vj, uj].astype(np.float64)
+    w = ((zj > 0) & (np.abs(zj - zi[:, None]) <= _GRAD_SAME_SURFACE * zi[:, None])).astype(float)
+    xj = np.stack([(uj - cx) / fx * zj, (vj - cy) / fy * zj, zj], -1)     # (M, 25, 3) camera
+    mean = np.einsum("mj,mja->ma", w, xj) / np.maximum(w.sum(1), 1.0)[:, None]
+    rel = xj - mean[:, None]
+    cov = np.einsum("mj,mja,mjb->mab", w, rel, rel)
+    n_cam = np.linalg.eigh(cov)[1][:, :, 0]                                # smallest eigenvalue
+    ray = np.stack([(ui - cx) / fx, (vi - cy) / fy, np.ones(len(ui))], -1)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    n_cam = np.where(np.sum(n_cam * ray, -1, keepdims=True) > 0, -n_cam, n_cam)
+    n_cam = np.where((w.sum(1) < 3)[:, None], -ray, n_cam)
+    R = np.asarray(T_world_cam, np.float64)[:3, :3]
+    n = n_cam @ R.T
+    return (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32)
+
+
 def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
                     xyz_world: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2h+1, 2h+1, 3) uint8 pixels around ``uv`` (bilinear, clamped at the border) and the
@@ -260,6 +297,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     h = int(config.patch_half)
     patch = np.zeros((len(xyz), 2 * h + 1, 2 * h + 1, 3), np.uint8)
     patch_A = np.zeros((len(xyz), 2, 3), np.float32)
+    normal = np.zeros((len(xyz), 3), np.float32)
     parts_desc = [None] * n
     kp_xyz, kp_desc, kp_rgb, kp_uv, kp_src = [], [], [], [], []
     for k in range(n):
@@ -271,6 +309,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                                                            T_world_cams[k], uv[sel], voxel)
             patch[sel], patch_A[sel] = extract_patches(img, cameras[k], T_world_cams[k], uv[sel],
                                                        xyz[sel], h)
+            normal[sel] = fit_normals(depths[k], cameras[k], T_world_cams[k], uv[sel], voxel)
         if config.keypoints_per_frame > 0:
             kps = keypoints[k] if keypoints is not None else extractor.detect(
                 img, config.keypoints_per_frame)
@@ -301,12 +340,13 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         rgb_grad = np.concatenate([rgb_grad, np.zeros((n_kp, 3, 3), np.float32)])
         patch = np.concatenate([patch, np.zeros((n_kp,) + patch.shape[1:], np.uint8)])
         patch_A = np.concatenate([patch_A, np.zeros((n_kp, 2, 3), np.float32)])
+        normal = np.concatenate([normal, np.zeros((n_kp, 3), np.float32)])
         uv = np.concatenate([uv] + kp_uv)
         src = np.concatenate([src] + kp_src)
         is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
     return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
                       rgb=np.clip(rgb, 0, 1).astype(np.float32), rgb_grad=rgb_grad,
-                      patch=patch, patch_A=patch_A, source=src.astype(np.int32),
+                      patch=patch, patch_A=patch_A, normal=normal, source=src.astype(np.int32),
                       uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
 
 

@@ -87,7 +87,7 @@ def composite_weights(sigma: Float[Array, "r s"], delta: Float[Array, "r s"]
 
 def composite(sigma: Float[Array, "r s"], rgb: Float[Array, "r s 3"], t: Float[Array, "r s"],
               valid: Bool[Array, "r s"], *, last_delta: float | None = None,
-              max_delta: float | None = None
+              max_delta: float | None = None, t_depth: Float[Array, "r s"] | None = None
               ) -> tuple[Float[Array, "r 3"], Float[Array, "r"], Float[Array, "r s"],
                          Float[Array, "r"]]:
     """Alpha-composite colour (Eq. 1) and depth (Eq. 2) along each ray.
@@ -98,6 +98,8 @@ def composite(sigma: Float[Array, "r s"], rgb: Float[Array, "r s 3"], t: Float[A
         t: (R, S) sample distances along the ray, increasing over the valid samples.
         valid: (R, S) bool; invalid samples contribute nothing (weight 0, zero gradient).
         last_delta, max_delta: interval policy, see :func:`sample_deltas`.
+        t_depth: (R, S) distances that Eq. 2 averages instead of ``t`` (e.g. each sample's
+            estimate of where its ray meets the surface); the intervals still come from ``t``.
 
     Returns:
         rgb: (R, 3) composited colour ``sum_k w_k c_k`` (no background).
@@ -113,6 +115,8 @@ def composite(sigma: Float[Array, "r s"], rgb: Float[Array, "r s 3"], t: Float[A
     delta = sample_deltas(t, valid, last_delta, max_delta)
     weights = composite_weights(sigma, delta)
     out_rgb = jnp.einsum("rs,rsc->rc", weights, rgb)
+    if t_depth is not None:
+        t = jnp.where(valid, t_depth, 0.0).astype(jnp.float32)
     depth_t = jnp.sum(weights * t, -1)
     acc = jnp.sum(weights, -1)
     return out_rgb, depth_t, weights, acc

@@ -39,7 +39,7 @@ from jaxloc.adapt import Adaptation, bce_with_logits, matchability_labels, roc_a
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.neighbours import HashGrid, build_grid
-from jaxloc.neural_map import (NeuralMap, make_field, n_candidates_for, render_pixels_chunked,
+from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for, render_pixels_chunked,
                                render_rays, save_map)
 from jaxloc.pointcloud import PointCloud, build_point_cloud
 
@@ -65,6 +65,7 @@ class RayData:
     label: jax.Array         # (L,) float32
     patch: jax.Array         # (P_f, n, n, 3) uint8 source patches of the field points
     patch_A: jax.Array       # (P_f, 2, 3) float32
+    normal: jax.Array        # (P_f, 3) float32 unit normals
 
 
 def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
@@ -130,7 +131,8 @@ def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: T
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
-                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx])
+                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx],
+                data.normal[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len,
@@ -282,16 +284,15 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         xyz_unit=jnp.asarray((cloud.xyz_world - centre) / half, jnp.float32),
         label_idx=jnp.asarray(lab_idx[~label_hold], jnp.int32),
         label=jnp.asarray(lab[~label_hold], jnp.float32),
-        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]))
+        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
+        normal=jnp.asarray(cloud.normal[:n_dense]))
 
     # --- parameters
     key = jax.random.PRNGKey(config.seed)
     k_field, k_adapt = jax.random.split(key)
     D = cloud.descriptors.shape[1]
     S, K = fc.n_samples, fc.k
-    f_params = field.init(k_field, jnp.zeros((1, S, 3)), jnp.zeros((1, 3)), jnp.zeros((1, S, K, 3)),
-                          jnp.zeros((1, S, K, fc.feature_dim)), jnp.ones((1, S, K)),
-                          jnp.full((1, S, K, 3), 0.5), jnp.ones((1, S, K), bool))
+    f_params = init_field_params(field, k_field)
     a_params = adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3)))
     rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)
     params = {"field": f_params, "adapt": a_params,
@@ -398,12 +399,13 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
     feats, logits = np.concatenate(feats), np.concatenate(logits)
     pts = params["points"]
     return NeuralMap(
-        xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors),
+        xyz_world=jnp.asarray(cloud.xyz_world),
+        descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
         rgb_grad=pts["colour_grad"] / voxel,
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
-        patch_half=int(cloud.patch.shape[1] // 2),
+        normal=jnp.asarray(cloud.normal[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
         confidence=jax.nn.sigmoid(pts["confidence"]), grid=grid,
         field_params=params["field"], field_config=config.field, voxel_size=float(voxel),
         near=float(near), far=float(far), n_candidates=int(n_cand), extractor=extractor_name)

@@ -94,7 +94,7 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
 
     from jaxloc.configs import FieldConfig
     from jaxloc.neighbours import build_grid
-    from jaxloc.neural_map import NeuralMap, make_field, n_candidates_for
+    from jaxloc.neural_map import NeuralMap, init_field_params, make_field, n_candidates_for
 
     g = np.arange(-half, half + 1e-9, voxel)
     x, y = np.meshgrid(g, g)
@@ -102,10 +102,7 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
     cfg = FieldConfig(width=16, feature_dim=8, near=0.5, far=4.0)
     field = make_field(cfg, voxel)
     S, K = cfg.n_samples, cfg.k
-    params = field.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, 3)), jnp.zeros((1, 3)),
-                        jnp.zeros((1, S, K, 3)), jnp.zeros((1, S, K, cfg.feature_dim)),
-                        jnp.ones((1, S, K)), jnp.full((1, S, K, 3), 0.5),
-                        jnp.ones((1, S, K), bool))
+    params = init_field_params(field, jax.random.PRNGKey(seed))
     P = len(xyz)
     rng = np.random.default_rng(seed)
     desc = rng.normal(size=(P, 4)).astype(np.float32)
@@ -117,6 +114,7 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
         features=jnp.asarray(rng.normal(size=(P, cfg.feature_dim)) * 0.1, jnp.float32),
         rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])), rgb_grad=jnp.zeros((P, 3, 3)),
         patch=jnp.zeros((P, 1, 1, 3), jnp.uint8), patch_A=jnp.zeros((P, 2, 3)),
+        normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
         confidence=jnp.ones(P, jnp.float32),
         grid=build_grid(xyz, radius, K), field_params=params, field_config=cfg,
         voxel_size=voxel, near=cfg.near, far=cfg.far,

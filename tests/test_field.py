@@ -106,8 +106,14 @@ def test_render_pixels_gradient_wrt_pose_finite():
 
 def test_save_load_roundtrip_and_corrupt(tmp_path):
     nmap = plane_map(voxel=0.02, half=0.2)
+    kp = np.arange(nmap.num_points) % 3 == 0
+    nmap = nmap.replace(is_keypoint=jnp.asarray(kp))
     path = save_map(nmap, tmp_path)
     back = load_map(tmp_path)
+    # only the keypoint points' descriptors are kept (int8: within 1e-2 of the unit rows)
+    np.testing.assert_allclose(np.asarray(back.descriptors)[kp], np.asarray(nmap.descriptors)[kp],
+                               atol=1e-2)
+    np.testing.assert_array_equal(np.asarray(back.descriptors)[~kp], 0.0)
     uv = jnp.asarray([[23.5, 17.5], [21.0, 16.0]], jnp.float32)
     a = render_pixels(nmap, camera(), _pose(0, 0), uv)
     b = render_pixels(back, camera(), _pose(0, 0), uv)
@@ -150,3 +156,63 @@ def test_point_colours_patch_closed_form():
     np.testing.assert_allclose(c[1], 10 * 4 + 20 * 2, atol=1e-3)    # clamped to the border
     np.testing.assert_allclose(w, [1.0, np.exp(-2.0 * 9.0), 1.0], rtol=1e-5)
     np.testing.assert_allclose(c[2], 10 * 2 + 20 * 2, atol=1e-3)    # along the view axis: centre
+
+
+def test_descriptor_quantisation_error_bound():
+    from jaxloc.neural_map import dequantise_descriptors, quantise_descriptors
+
+    rng = np.random.default_rng(0)
+    d = np.abs(rng.normal(size=(500, 128))).astype(np.float32) ** 2   # SIFT-like, peaky rows
+    d[0] = 0.0                                                         # an empty row stays empty
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    d = d / np.where(n > 0, n, 1)
+    z = quantise_descriptors(d)
+    assert z["descriptors_q"].dtype == np.int8 and z["descriptors_scale"].dtype == np.float16
+    back = dequantise_descriptors(z["descriptors_q"], z["descriptors_scale"])
+    np.testing.assert_array_equal(back[0], 0.0)
+    other = rng.normal(size=(128,)).astype(np.float32)
+    other /= np.linalg.norm(other)
+    bound = np.sqrt(128) * np.abs(d).max(1) / 127
+    dcos = np.abs(back @ other - d @ other)
+    assert np.all(dcos[1:] <= bound[1:] + 1e-4)
+    assert np.median(np.abs(np.sum(back * d, 1)[1:] - 1)) < 1e-4   # rows barely turn
+
+
+def test_plane_shift_meets_the_tangent_plane():
+    from jaxloc.neural_map import plane_shift
+
+    rng = np.random.default_rng(3)
+    rel = rng.normal(size=(4, 2, 3, 3)).astype(np.float32) * 0.02     # x - p
+    n = rng.normal(size=(4, 2, 3, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    d = rng.normal(size=(4, 3)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    n[0, 0, 0] = np.cross(d[0], [0.0, 0.0, 1.0])                       # a plane along the ray
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    s, facing = plane_shift(jnp.asarray(rel), jnp.asarray(n), jnp.asarray(d))
+    s, facing = np.asarray(s), np.asarray(facing)
+    dn = np.einsum("rc,rskc->rsk", d, n)
+    on_plane = np.einsum("rskc,rskc->rsk", rel + s[..., None] * d[:, None, None], n)
+    np.testing.assert_array_equal(facing, np.abs(dn) >= 0.1)
+    assert not facing[0, 0, 0] and np.isfinite(s).all()
+    ok = np.abs(dn) >= 1e-3
+    np.testing.assert_allclose(on_plane[ok], 0.0, atol=1e-5)
+    clipped, _ = plane_shift(jnp.asarray(rel), jnp.asarray(n), jnp.asarray(d), 0.01)
+    np.testing.assert_allclose(np.asarray(clipped), np.clip(s, -0.01, 0.01), atol=1e-7)
+
+
+def test_render_plane_depth_exact_and_no_fattening_beyond_its_edge():
+    # plane |x|, |y| <= 0.3 at z = 2; a camera at (0.5, 0, 0): pixels that hit the plane render
+    # its depth to within the untrained field's leftover transmittance (< 1 %: the depth is
+    # where each ray meets the points' planes, not where its samples lie), the rays that pass
+    # 1.8-1.9 voxels beside its edge (x = 0.318, 0.319 at z = 2: inside the 2-voxel search
+    # radius of the edge points, so only the coverage term keeps them empty) render almost blank
+    nmap = plane_map(voxel=0.01, half=0.3)
+    cam = camera()
+    x_at_plane = np.array([0.25, 0.28, 0.318, 0.319]) - 0.5
+    uv = np.stack([float(cam.cx) + float(cam.fx) * x_at_plane / PLANE_Z,
+                   np.full(4, float(cam.cy))], -1).astype(np.float32)
+    _, depth = jax.jit(render_pixels)(nmap, cam, _pose(0.5, 0.0), jnp.asarray(uv))
+    depth = np.asarray(depth)
+    np.testing.assert_allclose(depth[:2], PLANE_Z, rtol=1e-2)
+    np.testing.assert_array_less(depth[2:], 0.15 * PLANE_Z)

@@ -135,3 +135,29 @@ def test_extract_patches_centre_and_jacobian():
     fd = np.stack([(proj(xyz[sel[0]] + h * e) - proj(xyz[sel[0]] - h * e)) / (2 * h)
                    for e in np.eye(3)], -1)
     np.testing.assert_allclose(A[0], fd, rtol=1e-4, atol=1e-3)
+
+
+def test_fit_normals_tilted_plane_and_depth_edge():
+    from jaxloc.pointcloud import fit_normals
+
+    cam = Camera.create(60.0, 60.0, 23.5, 17.5, 48, 36)
+    T = np.asarray(se3_exp(np.array([0.2, -0.1, 0.3, 0.1, 0.2, -0.15])), np.float64)
+    # plane n_cam . X = -1.8 in the camera frame (n_cam faces the camera at the origin):
+    # z(u, v) = -1.8 / (n_cam . K^-1 [u, v, 1])
+    n_cam = np.array([0.3, -0.2, -1.0])
+    n_cam /= np.linalg.norm(n_cam)
+    v, u = np.mgrid[0:36, 0:48].astype(np.float64)
+    ray = np.stack([(u - 23.5) / 60.0, (v - 17.5) / 60.0, np.ones_like(u)], -1)
+    depth = (-1.8 / (ray @ n_cam)).astype(np.float32)
+    assert np.all(depth > 0)
+    uv = np.array([[10.0, 8.0], [30.0, 20.0], [40.0, 30.0]], np.float32)
+    n = fit_normals(depth, cam, T, uv, voxel_size=0.05)
+    want = n_cam @ T[:3, :3].T
+    want = want / np.linalg.norm(want)
+    np.testing.assert_allclose(n, np.tile(want, (3, 1)), atol=1e-4)   # faces the camera
+    # an isolated valid pixel (no same-surface neighbours): the reversed viewing ray
+    lone = np.zeros_like(depth)
+    lone[8, 10] = 2.0
+    n1 = fit_normals(lone, cam, T, uv[:1], voxel_size=0.05)
+    r = np.array([(10 - 23.5) / 60.0, (8 - 17.5) / 60.0, 1.0])
+    np.testing.assert_allclose(n1[0], -(r / np.linalg.norm(r)) @ T[:3, :3].T, atol=1e-5)
