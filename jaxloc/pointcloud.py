@@ -157,18 +157,12 @@ _GRAD_SAME_SURFACE = 0.05   # neighbour pixels whose depth differs by > 5 % are 
 _GRAD_RIDGE = 0.05     # ridge, in units of (voxel / 2)^2 per sample
 
 
-def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
-                         T_world_cam: np.ndarray, uv: np.ndarray, voxel_size: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """First-order colour model around each point, fitted on its source frame.
+def _surface_neighbourhood(depth: np.ndarray, camera: Camera, uv: np.ndarray, voxel_size: float):
+    """The 5x5 pixel grid around each pixel (spacing ~ a quarter voxel's footprint) and which
+    of its pixels lie on the same surface (valid depth within 5 %).
 
-    For the point at pixel ``uv_i`` (depth z_i) the pixels ``uv_i + s (a, b)``,
-    a, b in [-2, 2], with s ~ half a voxel's footprint / 2, that lie on the same surface are
-    back-projected to x_j; ``(c_i, G_i) = argmin sum_j |c_i + G_i (x_j - x_i) - c_j|^2 +
-    ridge |G_i|^2`` (ridge against degenerate, e.g. planar, neighbourhoods).
-
-    Returns:
-        rgb (M, 3) fitted colours c_i, grad (M, 3, 3) G_i (world units, per metre).
+    Returns (ui, vi, zi) (M,) centre pixels and depths, (uj, vj, zj) (M, 25) grid pixels and
+    depths, ok (M, 25) bool, and the camera-frame back-projections xi (M, 3), xj (M, 25, 3).
     """
     H, W = depth.shape
     fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
@@ -183,9 +177,26 @@ def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
     vj = np.clip(vi[:, None] + dv[None] * step[:, None], 0, H - 1)
     zj = depth[vj, uj].astype(np.float64)
     ok = (zj > 0) & (np.abs(zj - zi[:, None]) <= _GRAD_SAME_SURFACE * zi[:, None])
-    R = np.asarray(T_world_cam, np.float64)[:3, :3]
     xj = np.stack([(uj - cx) / fx * zj, (vj - cy) / fy * zj, zj], -1)
     xi = np.stack([(ui - cx) / fx * zi, (vi - cy) / fy * zi, zi], -1)
+    return ui, vi, zi, uj, vj, zj, ok, xi, xj
+
+
+def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
+                         T_world_cam: np.ndarray, uv: np.ndarray, voxel_size: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """First-order colour model around each point, fitted on its source frame.
+
+    For the point at pixel ``uv_i`` (depth z_i) the pixels ``uv_i + s (a, b)``,
+    a, b in [-2, 2], with s ~ half a voxel's footprint / 2, that lie on the same surface are
+    back-projected to x_j; ``(c_i, G_i) = argmin sum_j |c_i + G_i (x_j - x_i) - c_j|^2 +
+    ridge |G_i|^2`` (ridge against degenerate, e.g. planar, neighbourhoods).
+
+    Returns:
+        rgb (M, 3) fitted colours c_i, grad (M, 3, 3) G_i (world units, per metre).
+    """
+    ui, vi, _, uj, vj, _, ok, xi, xj = _surface_neighbourhood(depth, camera, uv, voxel_size)
+    R = np.asarray(T_world_cam, np.float64)[:3, :3]
     rel = (xj - xi[:, None]) @ R.T                                     # (M, 25, 3) world
     img = rgb.astype(np.float64)
     cj = img[vj, uj]                                                   # (M, 25, 3)
@@ -212,20 +223,9 @@ def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: 
     back-projected same-surface pixels of the 5x5 grid (spacing ~ a quarter voxel's footprint)
     around each pixel, oriented towards the camera; the reversed viewing ray where fewer than 3
     such pixels exist (depth edges)."""
-    H, W = depth.shape
+    ui, vi, _, _, _, _, ok, _, xj = _surface_neighbourhood(depth, camera, uv, voxel_size)
     fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
-    ui = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, W - 1)
-    vi = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, H - 1)
-    zi = depth[vi, ui].astype(np.float64)
-    zi = np.where(zi > 0, zi, 1.0)
-    step = np.clip(np.round(0.25 * voxel_size * fx / zi), 1, 8).astype(np.int64)
-    offs = np.arange(-_GRAD_HALF, _GRAD_HALF + 1)
-    du, dv = [a.ravel() for a in np.meshgrid(offs, offs)]
-    uj = np.clip(ui[:, None] + du[None] * step[:, None], 0, W - 1)
-    vj = np.clip(vi[:, None] + dv[None] * step[:, None], 0, H - 1)
-    zj = depth[vj, uj].astype(np.float64)
-    w = ((zj > 0) & (np.abs(zj - zi[:, None]) <= _GRAD_SAME_SURFACE * zi[:, None])).astype(float)
-    xj = np.stack([(uj - cx) / fx * zj, (vj - cy) / fy * zj, zj], -1)     # (M, 25, 3) camera
+    w = ok.astype(np.float64)
     mean = np.einsum("mj,mja->ma", w, xj) / np.maximum(w.sum(1), 1.0)[:, None]
     rel = xj - mean[:, None]
     cov = np.einsum("mj,mja,mjb->mab", w, rel, rel)
