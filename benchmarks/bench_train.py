@@ -86,7 +86,8 @@ def run(quick: bool = False) -> dict[str, float]:
         label=jnp.asarray(rng.uniform(size=1000), jnp.float32),
         patch=jnp.asarray(rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8)),
         patch_A=jnp.asarray(rng.normal(size=(P, 2, 3)) * 100, jnp.float32),
-        normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32))
+        normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
+        patch_mask=jnp.full((P, -(-n_patch ** 2 // 32)), 0xFFFFFFFF, jnp.uint32))
     opt = make_optimiser(cfg)
     opt_state = opt.init(params)
     step = make_train_step(cfg, field, adapt, opt, near, far, n_cand, step_len)
@@ -109,7 +110,7 @@ def run(quick: bool = False) -> dict[str, float]:
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
         rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
-        patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_half=cfg.points.patch_half,
+        patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_mask=data.patch_mask, patch_half=cfg.points.patch_half,
         confidence=jnp.ones(P), grid=grid, field_params=f_params,
         field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)
     cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)

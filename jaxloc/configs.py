@@ -78,8 +78,8 @@ class TrainConfig:
     points: PointCloudConfig = PointCloudConfig()
     field: FieldConfig = FieldConfig()
     steps: int = 1000
-    """Optimiser steps (cpu, default scene: held-out 27.4 dB at 600, 27.9 at 1000, 27.9 at
-    1400 with the cosine decay)."""
+    """Optimiser steps (cpu, default scene, before the patch masks: held-out 27.4 dB at 600,
+    27.9 at 1000, 27.9 at 1400 with the cosine decay)."""
     rays_per_step: int = 1024
     """Random rays per step, drawn uniformly over all training pixels."""
     lr_mlp: float = 5e-3
@@ -119,10 +119,11 @@ def cpu_preset() -> TrainConfig:
     """The default, sized for a 2-core CPU.
 
     Measured on the default synthetic scene (600x340, 200 references, generator version 2) on
-    the idle 2-core CPU: 2 cm voxels (297k field points, 94k keypoint points), 7x7 patches,
-    1000 steps; held-out PSNR 27.9 dB, 79 MB map, ~3.5 min for the whole run. Before the
-    patches were read where the ray meets each point's tangent plane (and edges stopped being
-    fattened) the first-order point colours at 2.5 cm gave 21.4 dB.
+    the idle 2-core CPU: 2 cm voxels (297k field points, 94k keypoint points), 7x7 patches with
+    own-surface masks, 1000 steps; held-out PSNR 28.1 dB, 81.5 MB map, 206 s for the whole run.
+    Before the patches were read where the ray meets each point's tangent plane (and edges
+    stopped being fattened) the first-order point colours at 2.5 cm gave 21.4 dB. What is left
+    is mostly at object edges: ~2 % of the held-out pixels carry ~30 % of the squared error.
     """
     return TrainConfig()
 

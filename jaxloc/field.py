@@ -9,10 +9,12 @@ At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search
 * feature        h = sum_k w_k h_k
 * density        sigma = softplus(Dense(h) - 1) * sigma_scale   (the code's softplus(x - 1);
   ``sigma_scale`` = 1 / voxel size puts it in per-metre units of the cloud's resolution),
-                 times, with normals, the coverage sigmoid(s (a0 - min_k a_k)), a_k = distance
-                 (voxels) from p_k to where the ray meets p_k's tangent plane, a0 and s learned
-                 (1 voxel and 6 per voxel at start): a ray that passes beside an edge misses
-                 every footprint and stays empty, so objects are not fattened by the radius
+                 times, with normals, the coverage max_k sigmoid(s (a0 - a_k)) o_k, a_k =
+                 distance (voxels) from p_k to where the ray meets p_k's tangent plane, a0 and s
+                 learned (1 voxel and 6 per voxel at start), o_k = ``own``: the share of the
+                 texel read there that p_k's source image saw on p_k's surface (1 outside the
+                 patch): a ray that passes beside an edge misses every footprint and stays
+                 empty, so objects are not fattened by the radius
 * colour         c = sigmoid(logit(sum_k w'_k c_k) + MLP_colour([h, PE(d)]))  (residual mode,
                  w'_k = w_k, or the caller's per-neighbour ``colour_weight`` when given), or
                  c = sigmoid(MLP_colour([h, PE(d)]))  (plain PointNeRF)
@@ -70,7 +72,8 @@ class PointField(nn.Module):
                  gamma: Float[Array, "r s k"], c_point: Float[Array, "r s k 3"],
                  valid: Bool[Array, "r s k"], colour_weight=None,
                  normal: Float[Array, "r s k 3"] | None = None,
-                 shift: Float[Array, "r s k"] | None = None):
+                 shift: Float[Array, "r s k"] | None = None,
+                 own: Float[Array, "r s k"] | None = None):
         cfg = self.config
         act = nn.leaky_relu
         rel = (x[..., None, :] - p) / self.radius
@@ -94,9 +97,11 @@ class PointField(nn.Module):
             a0 = self.param("coverage_radius", nn.initializers.constant(_COVERAGE_RADIUS), ())
             slope = jnp.exp(self.param("coverage_log_slope",
                                        nn.initializers.constant(np.log(_COVERAGE_SLOPE)), ()))
-            a_min = jnp.min(jnp.where(valid, along[..., 0], jnp.inf), -1)
-            a_min = jnp.where(any_valid, a_min, 0.0) * self.radius * self.sigma_scale  # voxels
-            sigma = sigma * jax.nn.sigmoid(slope * (a0 - a_min))
+            a_vox = along[..., 0] * self.radius * self.sigma_scale
+            cover = jax.nn.sigmoid(slope * (a0 - a_vox))
+            if own is not None:  # the source image saw another surface at that texel
+                cover = cover * own
+            sigma = sigma * jnp.max(jnp.where(valid, cover, 0.0), -1)
         sigma = jnp.where(any_valid, sigma, 0.0)
         d = jnp.broadcast_to(view_dir[:, None, :], x.shape)
         g = jnp.concatenate([agg, positional_encoding(d, cfg.dir_freqs)], -1)

@@ -35,7 +35,7 @@ from jaxloc.geometry import Camera, pixel_rays
 from jaxloc.neighbours import HashGrid, build_grid, query_neighbours, sample_rays
 
 MAP_FILE = "map.npz"
-_MAP_VERSION = 3  # 2: per-point patches; 3: normals, int8 descriptors of the keypoint points only
+_MAP_VERSION = 3  # 2: per-point patches; 3: normals, patch masks, int8 keypoint descriptors
 
 
 @struct.dataclass
@@ -54,6 +54,7 @@ class NeuralMap:
         rgb_grad: (P_f, 3, 3) float32 learned colour gradients (per metre, world axes).
         patch: (P_f, n, n, 3) uint8 source-image patches (n = 2 patch_half + 1).
         patch_A: (P_f, 2, 3) float32 patch coordinates per metre (see :func:`point_colours`).
+        patch_mask: (P_f, w) uint32 bits of the patch texels on the point's own surface.
         normal: (P_f, 3) float32 unit surface normals (the patches' tangent planes).
         confidence: (P_f,) float32 learned confidence gamma in [0, 1].
         grid: neighbour grid over the P_f field points.
@@ -72,6 +73,7 @@ class NeuralMap:
     rgb_grad: Float[Array, "pf 3 3"]
     patch: jax.Array
     patch_A: Float[Array, "pf 2 3"]
+    patch_mask: jax.Array
     normal: Float[Array, "pf 3"]
     confidence: Float[Array, "pf"]
     grid: HashGrid
@@ -110,7 +112,8 @@ def init_field_params(field: PointField, key) -> dict:
     return field.init(key, jnp.zeros((1, S, 3)), jnp.zeros((1, 3)), jnp.zeros((1, S, K, 3)),
                       jnp.zeros((1, S, K, cfg.feature_dim)), jnp.ones((1, S, K)),
                       jnp.full((1, S, K, 3), 0.5), jnp.ones((1, S, K), bool),
-                      normal=jnp.zeros((1, S, K, 3)), shift=jnp.zeros((1, S, K)))
+                      normal=jnp.zeros((1, S, K, 3)), shift=jnp.zeros((1, S, K)),
+                      own=jnp.ones((1, S, K)))
 
 
 def n_candidates_for(config: FieldConfig, voxel_size: float, near: float, far: float) -> int:
@@ -119,6 +122,7 @@ def n_candidates_for(config: FieldConfig, voxel_size: float, near: float, far: f
 
 
 _PATCH_FALLOFF = 2.0  # colour weight exp(-2 e^2), e = pixels by which x falls outside a patch
+_MIN_OWN = 0.02      # colour weight floor of a texel read entirely off the point's surface
 _MIN_COS = 0.1        # rays more grazing than this to a point's plane read the patch at x itself
 
 
@@ -140,7 +144,7 @@ def plane_shift(rel, normal, dirs, max_shift: float | None = None):
 
 
 def point_colours(x, p, rgb, rgb_grad, patch=None, patch_A=None, half: int = 0, shift=None,
-                  dirs=None):
+                  dirs=None, patch_mask=None):
     """Colour of each neighbour point at the sample x, and its weight in the colour blend.
 
     * ``half == 0``: first-order model ``rgb + rgb_grad @ (x - p)`` (clipped), weight 1;
@@ -150,16 +154,21 @@ def point_colours(x, p, rgb, rgb_grad, patch=None, patch_A=None, half: int = 0, 
       ``shift`` is None; otherwise ``y = x + d shift`` is where the sample's ray (direction
       ``dirs``) crosses the point's tangent plane (:func:`plane_shift`), so a sample reads the
       texel its ray actually meets whatever its depth along the ray: the colour no longer
-      depends on how sharp the learned density is.
+      depends on how sharp the learned density is. With ``patch_mask`` (bits of the texels on
+      the point's own surface, :func:`jaxloc.pointcloud.extract_patches`) the texels of other
+      surfaces are (bilinearly) left out of the blend, and ``own`` reports them.
 
     Shapes: x (r, s, 3); p, rgb (r, s, k, 3); rgb_grad (r, s, k, 3, 3); patch (r, s, k, n, n, 3)
-    uint8; patch_A (r, s, k, 2, 3); shift (r, s, k); dirs (r, 3) unit. Returns colour
-    (r, s, k, 3), weight (r, s, k).
+    uint8; patch_A (r, s, k, 2, 3); shift (r, s, k); dirs (r, 3) unit; patch_mask (r, s, k, w)
+    uint32. Returns colour (r, s, k, 3), weight (r, s, k), own (r, s, k) in [0, 1]: how much of
+    the texel read lies on the point's own surface (1 outside the patch: no evidence; reading
+    the border texel there instead measured 27.1 dB against 28.0: holes on slanted surfaces).
     """
     rel = x[:, :, None, :] - p
     if half == 0:
         c = jnp.clip(rgb + jnp.einsum("rskcx,rskx->rskc", rgb_grad, rel), 0.0, 1.0)
-        return c, jnp.ones(c.shape[:-1], c.dtype)
+        ones = jnp.ones(c.shape[:-1], c.dtype)
+        return c, ones, ones
     if shift is not None:
         rel = rel + shift[..., None] * dirs[:, None, None, :]
     n = 2 * half + 1
@@ -178,7 +187,20 @@ def point_colours(x, p, rgb, rgb_grad, patch=None, patch_A=None, half: int = 0, 
     fu, fv = f[..., :1], f[..., 1:]
     c = ((texel(0, 0) * (1 - fu) + texel(1, 0) * fu) * (1 - fv)
          + (texel(0, 1) * (1 - fu) + texel(1, 1) * fu) * fv) / 255.0
-    return c, jnp.exp(-_PATCH_FALLOFF * e2)
+    weight = jnp.exp(-_PATCH_FALLOFF * e2)
+    own = jnp.ones_like(weight)
+    if patch_mask is not None:
+        def bit(du, dv):
+            j = (i0[..., 1] + dv) * n + (i0[..., 0] + du)
+            word = jnp.take_along_axis(patch_mask, (j // 32)[..., None], axis=-1)[..., 0]
+            return ((word >> (j % 32).astype(jnp.uint32)) & 1).astype(jnp.float32)
+
+        fu, fv = fu[..., 0], fv[..., 0]
+        own = ((bit(0, 0) * (1 - fu) + bit(1, 0) * fu) * (1 - fv)
+               + (bit(0, 1) * (1 - fu) + bit(1, 1) * fu) * fv)
+        own = jnp.where(e2 > 0, 1.0, own)
+        weight = weight * jnp.maximum(own, _MIN_OWN)
+    return c, weight, own
 
 
 def render_rays(field: PointField, field_params, grid: HashGrid,
@@ -188,7 +210,7 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
     """Shared rendering core (training and :func:`render_pixels`).
 
     ``point_attrs(idx (r, s, k)) -> (features (r, s, k, F), gamma (r, s, k), rgb (r, s, k, 3),
-    rgb_grad (r, s, k, 3, 3), patch, patch_A, normal)`` supplies per-point attributes; a point's colour
+    rgb_grad (r, s, k, 3, 3), patch, patch_A, normal, patch_mask)`` supplies per-point attributes; a point's colour
     at sample x comes from :func:`point_colours` (``patch_half`` selects the model), (precomputed in a map, from the adaptation module while
     training). ``step_len`` (default (far - near) / n_candidates, the candidate spacing) is the
     interval of the last sample and the cap on every interval, so that a sample before a jump
@@ -204,15 +226,17 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
     idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
     nvalid = nvalid & svalid[..., None]
     p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
-    f, gamma, c, g, patch, patch_A, normal = point_attrs(idx)
+    f, gamma, c, g, patch, patch_A, normal, patch_mask = point_attrs(idx)
     shift, facing = plane_shift(x[:, :, None, :] - p, normal, dirs, max_shift=field.radius)
     surf_shift = jnp.where(facing, shift, 0.0)
-    c, cw = point_colours(x, p, c, g, patch, patch_A, patch_half, surf_shift, dirs)
+    c, cw, own = point_colours(x, p, c, g, patch, patch_A, patch_half, surf_shift, dirs,
+                               patch_mask)
     if patch_half > 0:  # blend by the distance from each point to where its texel is read
         hit = x[:, :, None, :] - p + surf_shift[..., None] * dirs[:, None, None, :]
         cw = cw * idw_weights(jnp.zeros_like(x), -hit, gamma, nvalid)
     sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid,
-                             None if patch_half == 0 else cw, normal=normal, shift=shift)
+                             None if patch_half == 0 else cw, normal=normal, shift=shift,
+                             own=own)
     if step_len is None:
         step_len = (far - near) / n_candidates
     # depth (Eq. 2) at the surface the sample's neighbours define: t + the blended plane shift
@@ -236,7 +260,7 @@ def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 
 
     def attrs(idx):
         return (nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.rgb_grad[idx],
-                nmap.patch[idx], nmap.patch_A[idx], nmap.normal[idx])
+                nmap.patch[idx], nmap.patch_A[idx], nmap.normal[idx], nmap.patch_mask[idx])
 
     rgb, depth_t, acc = render_rays(field, nmap.field_params, nmap.grid, attrs, o, d,
                                     nmap.near, nmap.far, nmap.field_config.n_samples,
@@ -303,6 +327,7 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         patch=np.asarray(nmap.patch, np.uint8),
         patch_A=np.asarray(nmap.patch_A, np.float16),
         normal=np.asarray(nmap.normal, np.float16),
+        patch_mask=np.asarray(nmap.patch_mask, np.uint32),
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
         meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
@@ -352,7 +377,8 @@ def load_map(run_dir: Path) -> NeuralMap:
                 raise _StaleMap(version)
             a = {k: z[k] for k in ("xyz_world", "descriptors_q", "descriptors_scale", "scores",
                                    "is_keypoint", "features", "rgb", "rgb_grad", "patch", "patch_A",
-                                   "normal", "confidence", "field_params", "meta")}
+                                   "normal", "patch_mask", "confidence", "field_params",
+                                   "meta")}
         meta = json.loads(a["meta"].tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"].tobytes())
         is_kp = a["is_keypoint"].astype(bool)
@@ -379,7 +405,7 @@ def load_map(run_dir: Path) -> NeuralMap:
         features=jnp.asarray(a["features"], jnp.float32), rgb=jnp.asarray(a["rgb"], jnp.float32),
         rgb_grad=jnp.asarray(rgb_grad, jnp.float32),
         patch=jnp.asarray(a["patch"]), patch_A=jnp.asarray(a["patch_A"], jnp.float32),
-        normal=jnp.asarray(a["normal"], jnp.float32),
+        normal=jnp.asarray(a["normal"], jnp.float32), patch_mask=jnp.asarray(a["patch_mask"]),
         patch_half=int(meta.get("patch_half", 0)),
         confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
         field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,

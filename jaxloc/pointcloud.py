@@ -40,6 +40,9 @@ class PointCloud:
         patch_A: (P, 2, 3) float32 d(u, v)/d x_world of the source camera at the point, so
             that a sample x reads the patch at ``(h, h) + patch_A @ (x - p)`` (a point-local
             affine texture map; :func:`extract_patches`).
+        patch_mask: (P, ceil(n^2 / 32)) uint32 bits: which texels of the patch lie on the
+            point's own surface (:func:`extract_patches`); the field neither colours from nor
+            covers with the others, so edges stay where the source image saw them.
         normal: (P, 3) float32 unit surface normal at the point (world, facing its source
             camera), plane fit of the same-surface depth pixels around it (:func:`fit_normals`);
             the field reads a point's patch where the ray crosses the point's tangent plane.
@@ -55,6 +58,7 @@ class PointCloud:
     rgb_grad: np.ndarray
     patch: np.ndarray
     patch_A: np.ndarray
+    patch_mask: np.ndarray
     normal: np.ndarray
     source: np.ndarray
     uv_source: np.ndarray
@@ -240,9 +244,16 @@ def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: 
 
 
 def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
-                    xyz_world: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 2h+1, 2h+1, 3) uint8 pixels around ``uv`` (bilinear, clamped at the border) and the
-    (M, 2, 3) Jacobian d(u, v)/d x_world of the pinhole projection at ``xyz_world``."""
+                    xyz_world: np.ndarray, half: int, depth: np.ndarray | None = None,
+                    normal: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M, 2h+1, 2h+1, 3) uint8 pixels around ``uv`` (bilinear, clamped at the border), the
+    (M, 2, 3) Jacobian d(u, v)/d x_world of the pinhole projection at ``xyz_world``, and the
+    (M, ceil(n^2 / 32)) uint32 bit mask of the texels on the point's own surface (bit
+    ``row * n + col``: the depth at the texel's nearest pixel is valid and within 5 % of the
+    point's tangent plane there (world ``normal``; of the point's own depth without one); all
+    set when ``depth`` is None) -- where a patch crosses an object's edge, the texels beyond it
+    belong to another surface."""
     offs = np.arange(-half, half + 1, dtype=np.float32)
     dv, du = np.meshgrid(offs, offs, indexing="ij")
     q = uv[:, None, None, :] + np.stack([du, dv], -1)[None]            # (M, n, n, 2)
@@ -256,7 +267,33 @@ def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv
     J = np.zeros((len(uv), 2, 3))
     J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * pc[:, 0] / z**2
     J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * pc[:, 1] / z**2
-    return patch, (J @ T_cw[:3, :3]).astype(np.float32)
+    same = np.ones((len(uv), n * n), bool)
+    if depth is not None:
+        H, W = depth.shape
+        qi = np.rint(q.reshape(len(uv), n * n, 2)).astype(np.int64)
+        zt = depth[np.clip(qi[..., 1], 0, H - 1), np.clip(qi[..., 0], 0, W - 1)]
+        inside = (qi[..., 0] >= 0) & (qi[..., 0] < W) & (qi[..., 1] >= 0) & (qi[..., 1] < H)
+        z_ref = np.broadcast_to(z[:, None], zt.shape)
+        if normal is not None:  # depth of the tangent plane along each texel's ray
+            n_cam = normal.astype(np.float64) @ T_cw[:3, :3].T
+            ray = np.stack([(qi[..., 0] - float(camera.cx)) / fx,
+                            (qi[..., 1] - float(camera.cy)) / fy, np.ones(zt.shape)], -1)
+            den = np.einsum("mc,mjc->mj", n_cam, ray)
+            z_pl = np.sum(n_cam * pc, -1)[:, None] / np.where(np.abs(den) > 1e-6, den, 1e-6)
+            z_ref = np.where((z_pl > 0) & (z_pl < 2 * z[:, None]), z_pl, z_ref)
+        same = inside & (zt > 0) & (np.abs(zt - z_ref) <= _GRAD_SAME_SURFACE * z[:, None])
+    return patch, (J @ T_cw[:3, :3]).astype(np.float32), pack_bits(same)
+
+
+def pack_bits(bits: np.ndarray) -> np.ndarray:
+    """(M, B) bool -> (M, ceil(B / 32)) uint32, bit j of row m in word j // 32, bit j % 32."""
+    m, b = bits.shape
+    n_words = max(1, -(-b // 32))
+    padded = np.zeros((m, n_words * 32), np.uint64)
+    padded[:, :b] = bits
+    weights = (np.uint64(1) << np.arange(32, dtype=np.uint64))
+    words = (padded.reshape(m, n_words, 32) * weights).sum(-1)
+    return words.astype(np.uint32)
 
 
 def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
@@ -298,6 +335,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     patch = np.zeros((len(xyz), 2 * h + 1, 2 * h + 1, 3), np.uint8)
     patch_A = np.zeros((len(xyz), 2, 3), np.float32)
     normal = np.zeros((len(xyz), 3), np.float32)
+    patch_mask = np.zeros((len(xyz), max(1, -(-(2 * h + 1) ** 2 // 32))), np.uint32)
     parts_desc = [None] * n
     kp_xyz, kp_desc, kp_rgb, kp_uv, kp_src = [], [], [], [], []
     for k in range(n):
@@ -307,9 +345,9 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
             parts_desc[k] = (sel, np.asarray(extractor.describe(img, uv[sel]), np.float32))
             rgb[sel], rgb_grad[sel] = fit_colour_gradients(img, depths[k], cameras[k],
                                                            T_world_cams[k], uv[sel], voxel)
-            patch[sel], patch_A[sel] = extract_patches(img, cameras[k], T_world_cams[k], uv[sel],
-                                                       xyz[sel], h)
             normal[sel] = fit_normals(depths[k], cameras[k], T_world_cams[k], uv[sel], voxel)
+            patch[sel], patch_A[sel], patch_mask[sel] = extract_patches(
+                img, cameras[k], T_world_cams[k], uv[sel], xyz[sel], h, depths[k], normal[sel])
         if config.keypoints_per_frame > 0:
             kps = keypoints[k] if keypoints is not None else extractor.detect(
                 img, config.keypoints_per_frame)
@@ -341,12 +379,14 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         patch = np.concatenate([patch, np.zeros((n_kp,) + patch.shape[1:], np.uint8)])
         patch_A = np.concatenate([patch_A, np.zeros((n_kp, 2, 3), np.float32)])
         normal = np.concatenate([normal, np.zeros((n_kp, 3), np.float32)])
+        patch_mask = np.concatenate([patch_mask, np.zeros((n_kp,) + patch_mask.shape[1:],
+                                                          np.uint32)])
         uv = np.concatenate([uv] + kp_uv)
         src = np.concatenate([src] + kp_src)
         is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
     return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
                       rgb=np.clip(rgb, 0, 1).astype(np.float32), rgb_grad=rgb_grad,
-                      patch=patch, patch_A=patch_A, normal=normal, source=src.astype(np.int32),
+                      patch=patch, patch_A=patch_A, patch_mask=patch_mask, normal=normal, source=src.astype(np.int32),
                       uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
 
 

@@ -66,6 +66,7 @@ class RayData:
     patch: jax.Array         # (P_f, n, n, 3) uint8 source patches of the field points
     patch_A: jax.Array       # (P_f, 2, 3) float32
     normal: jax.Array        # (P_f, 3) float32 unit normals
+    patch_mask: jax.Array    # (P_f, w) uint32 own-surface texel bits
 
 
 def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
@@ -132,7 +133,7 @@ def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: T
                               data.xyz_unit[idx])
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
                 pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx],
-                data.normal[idx])
+                data.normal[idx], data.patch_mask[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len,
@@ -285,7 +286,8 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         label_idx=jnp.asarray(lab_idx[~label_hold], jnp.int32),
         label=jnp.asarray(lab[~label_hold], jnp.float32),
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
-        normal=jnp.asarray(cloud.normal[:n_dense]))
+        normal=jnp.asarray(cloud.normal[:n_dense]),
+        patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]))
 
     # --- parameters
     key = jax.random.PRNGKey(config.seed)
@@ -405,7 +407,8 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
         rgb_grad=pts["colour_grad"] / voxel,
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
-        normal=jnp.asarray(cloud.normal[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
+        normal=jnp.asarray(cloud.normal[:n_dense]),
+        patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
         confidence=jax.nn.sigmoid(pts["confidence"]), grid=grid,
         field_params=params["field"], field_config=config.field, voxel_size=float(voxel),
         near=float(near), far=float(far), n_candidates=int(n_cand), extractor=extractor_name)

@@ -115,6 +115,7 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
         rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])), rgb_grad=jnp.zeros((P, 3, 3)),
         patch=jnp.zeros((P, 1, 1, 3), jnp.uint8), patch_A=jnp.zeros((P, 2, 3)),
         normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
+        patch_mask=jnp.ones((P, 1), jnp.uint32),
         confidence=jnp.ones(P, jnp.float32),
         grid=build_grid(xyz, radius, K), field_params=params, field_config=cfg,
         voxel_size=voxel, near=cfg.near, far=cfg.far,

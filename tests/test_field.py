@@ -148,7 +148,7 @@ def test_point_colours_patch_closed_form():
     rel = np.array([[0.01, -0.005, 0.0], [0.05, 0.0, 0.0], [0.0, 0.0, 0.3]], np.float32)
     x = jnp.asarray(rel[:, None, :])                                 # (r=3, s=1, 3)
     shp = (3, 1, 1)
-    c, w = point_colours(x, jnp.broadcast_to(p, shp + (3,)), jnp.zeros(shp + (3,)),
+    c, w, own = point_colours(x, jnp.broadcast_to(p, shp + (3,)), jnp.zeros(shp + (3,)),
                          jnp.zeros(shp + (3, 3)), jnp.broadcast_to(jnp.asarray(patch), shp + patch.shape),
                          jnp.broadcast_to(jnp.asarray(A), shp + (2, 3)), half)
     c, w = np.asarray(c)[:, 0, 0, 0] * 255, np.asarray(w)[:, 0, 0]
@@ -156,6 +156,20 @@ def test_point_colours_patch_closed_form():
     np.testing.assert_allclose(c[1], 10 * 4 + 20 * 2, atol=1e-3)    # clamped to the border
     np.testing.assert_allclose(w, [1.0, np.exp(-2.0 * 9.0), 1.0], rtol=1e-5)
     np.testing.assert_allclose(c[2], 10 * 2 + 20 * 2, atol=1e-3)    # along the view axis: centre
+    np.testing.assert_array_equal(np.asarray(own), 1.0)              # no mask: all own surface
+    # a mask that keeps only the texels of columns u <= 2 (another surface beyond): the read at
+    # q = (3, 1.5) lies wholly beyond (own 0, weight floored), the centre is own, and the read
+    # clamped outside the patch has no evidence (1)
+    from jaxloc.pointcloud import pack_bits
+    keep = (u <= 2).reshape(1, -1)
+    mask = jnp.asarray(pack_bits(keep))
+    _, w2, own2 = point_colours(x, jnp.broadcast_to(p, shp + (3,)), jnp.zeros(shp + (3,)),
+                                jnp.zeros(shp + (3, 3)),
+                                jnp.broadcast_to(jnp.asarray(patch), shp + patch.shape),
+                                jnp.broadcast_to(jnp.asarray(A), shp + (2, 3)), half,
+                                patch_mask=jnp.broadcast_to(mask, shp + mask.shape[1:]))
+    np.testing.assert_allclose(np.asarray(own2)[:, 0, 0], [0.0, 1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(w2)[:, 0, 0], [0.02, np.exp(-18.0), 1.0], rtol=1e-5)
 
 
 def test_descriptor_quantisation_error_bound():

@@ -123,7 +123,8 @@ def test_extract_patches_centre_and_jacobian():
     depth = np.full((24, 32), 1.5, np.float32)
     xyz, uv_all = backproject(cam, T, depth)
     sel = [int(np.nonzero((uv_all == u).all(1))[0][0]) for u in uv]
-    patch, A = extract_patches(img, cam, T, uv, xyz[sel], half=1)
+    patch, A, mask = extract_patches(img, cam, T, uv, xyz[sel], half=1)
+    np.testing.assert_array_equal(mask, 2**9 - 1)                      # no depth: all 9 set
     np.testing.assert_allclose(patch[:, 1, 1] / 255.0, img[[8, 12], [10, 20]], atol=0.5 / 255)
     np.testing.assert_allclose(patch[0, 0, 2] / 255.0, img[7, 11], atol=0.5 / 255)  # row -1, col +1
     # A = d(u, v)/d x_world, against central finite differences of the projection
@@ -161,3 +162,31 @@ def test_fit_normals_tilted_plane_and_depth_edge():
     n1 = fit_normals(lone, cam, T, uv[:1], voxel_size=0.05)
     r = np.array([(10 - 23.5) / 60.0, (8 - 17.5) / 60.0, 1.0])
     np.testing.assert_allclose(n1[0], -(r / np.linalg.norm(r)) @ T[:3, :3].T, atol=1e-5)
+
+
+def test_patch_mask_marks_the_texels_beyond_a_depth_edge_not_a_slanted_plane():
+    from jaxloc.pointcloud import extract_patches, fit_normals
+
+    cam = Camera.create(60.0, 60.0, 23.5, 17.5, 48, 36)
+    T = np.eye(4)
+    v, u = np.mgrid[0:36, 0:48].astype(np.float64)
+    # a plane slanted 70 deg to the view: its depth changes by ~8 % across a 7-pixel patch
+    ray = np.stack([(u - 23.5) / 60.0, (v - 17.5) / 60.0, np.ones_like(u)], -1)
+    n_cam = np.array([np.sin(np.radians(70)), 0.0, -np.cos(np.radians(70))])
+    slanted = (-1.0 / (ray @ n_cam)).astype(np.float32)
+    uv = np.array([[24.0, 18.0]], np.float32)
+    xyz, uv_all = backproject(cam, T, slanted)
+    sel = [int(np.nonzero((uv_all == uv[0]).all(1))[0][0])]
+    img = np.zeros((36, 48, 3), np.float32)
+    nrm = fit_normals(slanted, cam, T, uv, voxel_size=0.05)
+    _, _, mask = extract_patches(img, cam, T, uv, xyz[sel], 3, slanted, nrm)
+    np.testing.assert_array_equal(mask, [[2**32 - 1, 2**17 - 1]])    # all 49 texels own surface
+    # a fronto-parallel plane at 2 m whose columns u >= 26 are a wall at 3 m behind an edge
+    edge = np.full((36, 48), 2.0, np.float32)
+    edge[:, 26:] = 3.0
+    xyz, uv_all = backproject(cam, T, edge)
+    sel = [int(np.nonzero((uv_all == uv[0]).all(1))[0][0])]
+    nrm = fit_normals(edge, cam, T, uv, voxel_size=0.05)
+    _, _, mask = extract_patches(img, cam, T, uv, xyz[sel], 3, edge, nrm)
+    bits = np.array([(int(mask[0, j // 32]) >> (j % 32)) & 1 for j in range(49)]).reshape(7, 7)
+    np.testing.assert_array_equal(bits, np.tile((np.arange(7) - 3 + 24 < 26), (7, 1)))
