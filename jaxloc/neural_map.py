@@ -1,17 +1,20 @@
 """The trained map: :class:`NeuralMap` pytree, :func:`render_pixels`, :func:`save_map` / :func:`load_map`.
 
 The map holds every point of the neural point cloud (dense depth points first, then the
-back-projected reference keypoints): positions, scene-agnostic descriptors (for matching),
-learned scores S (Sec. 3.2), and the precomputed per-point quantities the radiance field needs
-(scene-specific neural feature from the adaptation module, colour, confidence). Only the dense
+back-projected reference keypoints): positions, scene-agnostic descriptors (of the keypoint
+points, the ones matched), learned scores S (Sec. 3.2), and the precomputed per-point
+quantities the radiance field needs (scene-specific neural feature from the adaptation module,
+colour, confidence, normal, source-image patch with its own-surface mask). Only the dense
 points (the first ``num_field_points``) carry the radiance field and sit in the neighbour grid;
 keypoint points exist for matching.
 
 Rendering (Eq. 1-2): a pixel's ray ``o + t d`` (unit d) is sampled only inside occupied cells
 (:func:`jaxloc.neighbours.sample_rays`), each sample gets its K neighbour points
 (:func:`jaxloc.neighbours.query_neighbours`), :class:`jaxloc.field.PointField` regresses
-(sigma, colour) and :func:`jaxloc.render.composite` integrates. The depth returned is camera z
-(= t * z_per_t), 0 for a ray that met no point.
+(sigma, colour) and :func:`jaxloc.render.composite` integrates. Each neighbour's colour is its
+patch read where the ray crosses the neighbour's tangent plane (:func:`point_colours`), and
+Eq. 2 averages those crossings, so colour and depth stay sharp where the learned density is
+not. The depth returned is camera z (= t * z_per_t), 0 for a ray that met no point.
 """
 
 from __future__ import annotations
