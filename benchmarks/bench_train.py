@@ -67,7 +67,6 @@ def run(quick: bool = False) -> dict[str, float]:
     step_len = (far - near) / n_cand
     field = make_field(fc, voxel)
     adapt = Adaptation(feature_dim=fc.feature_dim, width=fc.adapt_width)
-    S, K = fc.n_samples, fc.k
     f_params = init_field_params(field, jax.random.PRNGKey(0))
     a_params = adapt.init(jax.random.PRNGKey(1), jnp.zeros((1, D)), jnp.zeros((1, 3)))
     params = {"field": f_params, "adapt": a_params,

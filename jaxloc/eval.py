@@ -271,7 +271,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
     loc = Localiser(nmap, extractor, config, refine_config)
     _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
-    records, poses = {}, {}
+    records = {}
     for i, frame in enumerate(queries):
         p = qdir / f"{i:05d}.json"
         if p.is_file():

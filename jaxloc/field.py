@@ -48,11 +48,10 @@ def positional_encoding(x: Float[Array, "... c"], n_freqs: int) -> Float[Array, 
     return jnp.concatenate([x, jnp.sin(xs), jnp.cos(xs)], -1)
 
 
-def idw_weights(x: Float[Array, "r s 3"], p: Float[Array, "r s k 3"], gamma: Float[Array, "r s k"],
+def idw_weights(rel: Float[Array, "r s k 3"], gamma: Float[Array, "r s k"],
                 valid: Bool[Array, "r s k"]) -> Float[Array, "r s k"]:
-    """Normalised inverse-distance weights times confidence, ``gamma_k / ||x - p_k||`` over the
-    valid neighbours (all 0 for a sample with none)."""
-    rel = x[..., None, :] - p
+    """Normalised inverse-distance weights times confidence, ``gamma_k / ||rel_k||`` (rel_k =
+    x - p_k, or any other offset from p_k) over the valid neighbours (all 0 for none)."""
     dist = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-12)
     w = jnp.where(valid, gamma / jnp.maximum(dist, _EPS_DIST), 0.0)
     wsum = jnp.sum(w, -1, keepdims=True)
@@ -76,7 +75,8 @@ class PointField(nn.Module):
                  own: Float[Array, "r s k"] | None = None):
         cfg = self.config
         act = nn.leaky_relu
-        rel = (x[..., None, :] - p) / self.radius
+        rel_m = x[..., None, :] - p
+        rel = rel_m / self.radius
         parts = [f, positional_encoding(rel, cfg.pos_freqs)]
         if normal is not None:
             # signed distance of x to p's tangent plane; distance from p to where the ray meets
@@ -88,7 +88,7 @@ class PointField(nn.Module):
         h = jnp.concatenate(parts, -1)
         for _ in range(cfg.point_layers):
             h = act(nn.Dense(cfg.width)(h))
-        wn = idw_weights(x, p, gamma, valid)
+        wn = idw_weights(rel_m, gamma, valid)
         any_valid = jnp.any(valid & (gamma > 0), -1)
         agg = jnp.sum(wn[..., None] * h, -2)                       # (r, s, width)
         raw = nn.Dense(1, bias_init=nn.initializers.constant(_DENSITY_BIAS))(agg)[..., 0]

@@ -33,7 +33,6 @@ Mutual test: query i and map point j = M(i) are kept only when i is also the bes
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax

@@ -230,20 +230,21 @@ def render_rays(field: PointField, field_params, grid: HashGrid,
     nvalid = nvalid & svalid[..., None]
     p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
     f, gamma, c, g, patch, patch_A, normal, patch_mask = point_attrs(idx)
-    shift, facing = plane_shift(x[:, :, None, :] - p, normal, dirs, max_shift=field.radius)
+    rel = x[:, :, None, :] - p
+    shift, facing = plane_shift(rel, normal, dirs, max_shift=field.radius)
     surf_shift = jnp.where(facing, shift, 0.0)
     c, cw, own = point_colours(x, p, c, g, patch, patch_A, patch_half, surf_shift, dirs,
                                patch_mask)
     if patch_half > 0:  # blend by the distance from each point to where its texel is read
-        hit = x[:, :, None, :] - p + surf_shift[..., None] * dirs[:, None, None, :]
-        cw = cw * idw_weights(jnp.zeros_like(x), -hit, gamma, nvalid)
+        hit = rel + surf_shift[..., None] * dirs[:, None, None, :]
+        cw = cw * idw_weights(hit, gamma, nvalid)
     sigma, rgb = field.apply(field_params, x, dirs, p, f, gamma, c, nvalid,
                              None if patch_half == 0 else cw, normal=normal, shift=shift,
                              own=own)
     if step_len is None:
         step_len = (far - near) / n_candidates
     # depth (Eq. 2) at the surface the sample's neighbours define: t + the blended plane shift
-    w = idw_weights(x, p, gamma, nvalid)
+    w = idw_weights(rel, gamma, nvalid)
     t_surf = jnp.where(svalid, t + jnp.sum(w * surf_shift, -1), t)
     rgb_r, depth_t, _, acc = composite(sigma, rgb, t, svalid, last_delta=step_len,
                                        max_delta=step_len, t_depth=t_surf)

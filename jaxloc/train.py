@@ -39,8 +39,8 @@ from jaxloc.adapt import Adaptation, bce_with_logits, matchability_labels, roc_a
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.neighbours import HashGrid, build_grid
-from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for, render_pixels_chunked,
-                               render_rays, save_map)
+from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
+                               render_pixels_chunked, render_rays, save_map)
 from jaxloc.pointcloud import PointCloud, build_point_cloud
 
 POINTS_FILE = "points.npz"
@@ -293,7 +293,6 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     key = jax.random.PRNGKey(config.seed)
     k_field, k_adapt = jax.random.split(key)
     D = cloud.descriptors.shape[1]
-    S, K = fc.n_samples, fc.k
     f_params = init_field_params(field, k_field)
     a_params = adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3)))
     rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)

@@ -101,7 +101,6 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
     xyz = np.stack([x.ravel(), y.ravel(), np.full(x.size, PLANE_Z)], -1).astype(np.float32)
     cfg = FieldConfig(width=16, feature_dim=8, near=0.5, far=4.0)
     field = make_field(cfg, voxel)
-    S, K = cfg.n_samples, cfg.k
     params = init_field_params(field, jax.random.PRNGKey(seed))
     P = len(xyz)
     rng = np.random.default_rng(seed)
@@ -117,6 +116,6 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
         normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
         patch_mask=jnp.ones((P, 1), jnp.uint32),
         confidence=jnp.ones(P, jnp.float32),
-        grid=build_grid(xyz, radius, K), field_params=params, field_config=cfg,
+        grid=build_grid(xyz, radius, cfg.k), field_params=params, field_config=cfg,
         voxel_size=voxel, near=cfg.near, far=cfg.far,
         n_candidates=n_candidates_for(cfg, voxel, cfg.near, cfg.far), extractor="patch")
