@@ -14,6 +14,8 @@ the surfaces like real ray samples: a random surface point moved along the norma
   a figure less inflated by other users of a shared machine.
 * ``neighbour_queries_per_s_2threads``: the same function called from two threads on the two
   halves of the batch (XLA runs one query call on one core; this uses both).
+* ``neighbour_topk_queries_per_s`` and ``neighbour_rounds_vs_topk``: the same query with the
+  K smallest taken by ``lax.top_k`` (the previous selection), measured in the same run.
 * ``neighbour_build_s``: host-side :func:`build_grid` time.
 * ``sample_rays_per_s``: :func:`jaxloc.neighbours.sample_rays` with 400 candidates and 24
   samples per ray from cameras inside the room.
@@ -63,6 +65,18 @@ def surface_queries(xyz: np.ndarray, n: int, radius: float, seed: int = 1) -> np
     axis = np.argmin(dist_to_face, 1)
     q[np.arange(n), axis] += rng.uniform(-radius, radius, n)
     return q.astype(np.float32)
+
+
+def topk_query(grid: nb.HashGrid, x: jax.Array):
+    """:func:`jaxloc.neighbours.query_neighbours` with ``lax.top_k`` as the K-smallest step."""
+    def flat(xc):
+        cand = grid.candidates.at[nb._candidate_rows(grid, xc)].get(mode="promise_in_bounds")
+        d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - xc[:, i:i + 1]) ** 2
+                 for i in range(3))
+        neg, col = jax.lax.top_k(-d2, grid.k)
+        valid = -neg <= np.float32(grid.radius) ** 2
+        return jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0), valid
+    return nb._chunked(flat, x, 4096)
 
 
 # ---- the naive variant: 27 padded cells + full sort ------------------------------------------
@@ -132,7 +146,7 @@ def run(quick: bool = False) -> dict:
     for _ in range(repeats):
         jax.block_until_ready(nb.query_neighbours(grid, q))
     cpu_s = (time.process_time() - cpu0) / repeats
-    # XLA runs this query on one core (top_k is a single-threaded call): two Python threads,
+    # XLA runs most of this query on one core: two Python threads,
     # each querying half of the batch, use both cores of the machine
     halves = (q[: n_queries // 2], q[n_queries // 2:])
     for half in halves:
@@ -144,6 +158,11 @@ def run(quick: bool = False) -> dict:
             list(pool.map(lambda x: jax.block_until_ready(nb.query_neighbours(grid, x)), halves))
             runs.append(time.perf_counter() - t0)
     threads_s = statistics.median(runs)
+
+    topk = jax.jit(topk_query)
+    _, topk_s = compile_and_time(topk, grid, q, repeats=repeats)
+    topk_agree = bool(np.array_equal(np.asarray(topk(grid, q)[0]),
+                                     np.asarray(nb.query_neighbours(grid, q)[0])))
 
     naive = build_naive(xyz, radius)
     nq, nargs = make_naive_query(naive, 8)
@@ -170,6 +189,9 @@ def run(quick: bool = False) -> dict:
         "neighbour_compile_s": compile_s,
         "neighbour_queries_per_cpu_s": n_queries / cpu_s,
         "neighbour_queries_per_s_2threads": n_queries / threads_s,
+        "neighbour_topk_queries_per_s": n_queries / topk_s,
+        "neighbour_rounds_vs_topk": topk_s / run_s,
+        "neighbour_topk_agreement": float(topk_agree),
         "neighbour_build_s": build_s,
         "neighbour_naive_queries_per_s": naive_rate,
         "neighbour_speedup_vs_naive": rate / naive_rate,

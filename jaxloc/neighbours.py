@@ -29,11 +29,13 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
   :func:`sample_rays`.
 
 Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
-distances -> the ``K`` smallest by ``lax.top_k`` (ties: lower point index first, because the
-candidate lists are sorted by index and ``top_k`` is stable). Returned sorted by distance.
-Queries run in chunks of 4096 (``lax.map``) so intermediates stay in cache. Measured
-alternatives that lost on this CPU (benchmarks in the commit log): full ``argsort`` (~8x
-slower than ``top_k``), ``k`` rounds of masked min (~1.2-2x slower), a Batcher sorting network
+distances -> the ``K`` smallest by ``K`` rounds of (row min, lowest column at it, mask it)
+(ties: lower point index first, because the candidate lists are sorted by index). Returned
+sorted by distance. Queries run in chunks of 4096 (``lax.map``) so intermediates stay in
+cache. Measured alternatives that lost on this CPU (benchmarks in the commit log):
+``lax.top_k`` (a scalar partial sort per row; 0.6x the rounds at K = 8, still used above
+K = 16), full ``argsort`` (~8x slower than ``top_k``), a bitonic block sort + merge of
+(distance, column) keys packed in float64 (0.4x the rounds), a Batcher sorting network
 over the candidates (>10x slower and long compiles), storing candidate coordinates per cell
 (one contiguous row gather; no faster, 4x the memory), splitting recursively to depth 2-3
 (L 96 -> 83 -> 75; no measurable gain, the extra descent gathers eat it).
@@ -392,14 +394,39 @@ def _chunked(fn, x: Float[Array, "n 3"], chunk: int):
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
 
+_ROUNDS_MAX_K = 16  # up to this K, K rounds of min beat lax.top_k (below); above, top_k
+
+
+def _smallest_k(d2: Float[Array, "n l"], k: int) -> tuple[Float[Array, "n k"], Int[Array, "n k"]]:
+    """The ``k`` smallest values per row and their columns, ascending; ties: lower column first.
+
+    For small ``k``: ``k`` rounds of (row min, lowest column holding it, mask that column).
+    Each round is two vectorised reductions and a select over the row, where XLA CPU's
+    ``top_k`` is a scalar partial sort: 1.6-1.8x the rate at K = 8, L = 85-96
+    (benchmarks/bench_neighbours.py). Same result as ``lax.top_k(-d2, k)`` for finite rows.
+    """
+    if k > _ROUNDS_MAX_K:
+        neg, col = jax.lax.top_k(-d2, k)  # stable: ties by column
+        return -neg, col
+    width = d2.shape[-1]
+    iota = jnp.arange(width, dtype=jnp.int32)
+    vals, cols = [], []
+    for _ in range(k):
+        m = jnp.min(d2, -1, keepdims=True)
+        c = jnp.min(jnp.where(d2 == m, iota, width - 1), -1, keepdims=True)  # NaN row: last
+        vals.append(m)
+        cols.append(c)
+        d2 = jnp.where(iota == c, jnp.inf, d2)
+    return jnp.concatenate(vals, -1), jnp.concatenate(cols, -1)
+
+
 def _query_flat(grid: HashGrid, x: Float[Array, "n 3"]
                 ) -> tuple[Int[Array, "n k"], Float[Array, "n k"], Bool[Array, "n k"]]:
     # Gathers with in-bounds promises (all indices are valid by construction): no clamping.
     cand = grid.candidates.at[_candidate_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
     d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - x[:, i:i + 1]) ** 2
              for i in range(3))                                                  # (n, L)
-    neg, col = jax.lax.top_k(-d2, grid.k)                              # stable: ties by column
-    d2k = -neg
+    d2k, col = _smallest_k(d2, grid.k)
     valid = d2k <= np.float32(grid.radius) ** 2
     idx = jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0)
     safe = jnp.where(valid & (d2k > 0), d2k, 1.0)
