@@ -203,3 +203,18 @@ def test_sample_rays_jitter_stays_in_strata():
     x = origins[:, None] + t[..., None] * dirs[:, None]
     d = np.sqrt(((x[valid][:, None] - xyz[None]) ** 2).sum(-1)).min(1)
     assert np.all(d <= np.sqrt(3) * 0.05 + 1e-5)
+
+
+@pytest.mark.parametrize("k", [1, 8, 20])
+def test_smallest_k_matches_lexsort_with_ties(k):
+    """The K-rounds selection (and top_k above K = 16) against (value, column) lexsort, on rows
+    full of exact ties and with an infinite entry."""
+    from jaxloc.neighbours import _smallest_k
+    rng = np.random.default_rng(3)
+    d2 = rng.integers(0, 6, (64, 40)).astype(np.float32)  # many equal values per row
+    d2[:, 5] = np.inf
+    vals, cols = (np.asarray(a) for a in _smallest_k(jnp.asarray(d2), k))
+    for i in range(len(d2)):
+        want = np.lexsort((np.arange(d2.shape[1]), d2[i]))[:k]
+        assert np.array_equal(cols[i], want), (i, cols[i], want)
+        assert np.array_equal(vals[i], d2[i][want])
