@@ -11,8 +11,10 @@ of :mod:`jaxloc.warp` (Eq. 10-11). The perturbation is on the left of the world-
 Where the paper runs 250-500 Adam steps on Eq. 10, we solve the squared form with
 Levenberg-Marquardt (``optimistix``; ``jaxopt`` as a second backend, Gauss-Newton as a third),
 with a robust loss (Cauchy by default, re-weighted at every iterate, adaptive scale), a
-blurred query pyramid solved coarse to fine (default one level, sigma 4 px, on a quarter of the
-pixels), and optionally R re-renders. The refined pose is kept only if the cost went down on the pixels valid
+blurred query pyramid solved coarse to fine (default one level, sigma 4 px, built at a quarter
+of the resolution, on a quarter of the pixels), and optionally R re-renders. The solvers'
+linearisation uses the warp's closed-form Jacobian (:func:`jaxloc.warp.residual_and_jacobian`)
+through a custom JVP. The refined pose is kept only if the cost went down on the pixels valid
 before and after and enough pixels stayed valid; otherwise the PnP pose is returned with a
 status code saying why. A 6x6 covariance of ``delta`` (same tangent convention, at the returned
 pose) comes from the Gauss-Newton normal matrix: ``Sigma = sigma^2 (J^T W J)^-1`` with
@@ -45,8 +47,8 @@ from jaxtyping import Array, Float, Int
 
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, invert_pose, se3_exp, se3_log
-from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, pack_quads,
-                         residual, residual_and_mask)
+from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, residual,
+                         residual_and_jacobian, residual_and_mask)
 
 RenderFn = Callable[[Camera, Array, Array], tuple[Array, Array]]
 
@@ -61,6 +63,7 @@ SOLVERS = ("lm", "gauss_newton", "jaxopt_lm", "adam", "photometric")
 ROBUST_LOSSES = ("none", "huber", "cauchy")
 SAMPLINGS = ("uniform", "gradient")
 _SCALE_SAMPLE = 1024  # pixels whose median residual sets the adaptive robust scale
+_SCALE_CHANGE = 0.25  # a further robust round runs only if the adaptive scale moved by this much
 _NORM = optx.rms_norm  # termination norm (see RefineConfig.rtol)
 _UNINFORMATIVE_VARIANCE = 1e6  # covariance diagonal reported when too few pixels constrain the pose
 
@@ -91,6 +94,12 @@ class RefineConfig:
     Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
     coarse_max_steps: int = 10
     """Iteration cap of one solve on each blurred pyramid level."""
+    coarse_tol_factor: float = 10.0
+    """Blurred levels stop at ``rtol`` and ``atol`` times this: they only need to bring the
+    pose into the sharp level's basin, not to their own (blur-biased) optimum. Measured
+    (benchmarks/bench_refine.py variants, 12 box queries from 3-10 cm starts and 8 scene
+    queries from PnP): 1 -> 10 cut the median steps 13 -> 9 (box) and 15.5 -> 8-9.5 (scene)
+    at the same error; 30 let the box's coarse level stop too early (26 steps, 0.21 mm)."""
     coarse_pixel_fraction: float = 0.25
     """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
     rtol: float = 1e-2
@@ -108,9 +117,10 @@ class RefineConfig:
     """Robust loss scale k, in colour units (images in [0, 1])."""
     robust_iterations: int = 5
     """Most robust solves on the sharp image when a robust loss is on, each with the scale taken
-    afresh where it starts (they stop early once a solve no longer moves the pose); each blurred
-    level gets one. The robust cost sum_i rho(|r_i|^2) is minimised directly: the residual is
-    scaled by sqrt(rho(e^2) / e^2), i.e. re-weighted at every iterate. Measured on the textured
+    afresh where it starts (they stop early once a solve no longer moves the pose, or once the
+    scale has settled: within 25 % of the last round's); each blurred level gets one. The
+    robust cost sum_i rho(|r_i|^2) is minimised directly: the residual is scaled by
+    sqrt(rho(e^2) / e^2), i.e. re-weighted at every iterate. Measured on the textured
     box from 3-10 cm / 1-3 deg starts: 0.14 mm in 14-27 steps, against 0.40 mm in 30-36 steps
     when each solve kept the weights fixed from its start (classic IRLS)."""
     robust_adaptive: float = 1.5
@@ -229,14 +239,32 @@ def _robust_weight(e2, config: RefineConfig, k=None):
 
 def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
     """Robust scale k_t = max(robust_scale, robust_adaptive * median |r_i|) at ``delta``."""
-    r, valid = residual_and_mask(delta, problem)
-    e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
-    k = jnp.asarray(config.robust_scale, r.dtype)
+    k = jnp.asarray(config.robust_scale, problem.xyz_cam.dtype)
     if config.robust_adaptive > 0:
-        sub = slice(0, _SCALE_SAMPLE)  # the pixels are a random draw: a subset suffices
-        med = jnp.nanmedian(jnp.where(valid[sub], e[sub], jnp.nan))
+        # the pixels are a random draw: the first _SCALE_SAMPLE suffice for the median
+        sub = problem.replace(**{f: getattr(problem, f)[:_SCALE_SAMPLE]
+                                 for f in ("xyz_cam", "rgb_rendered", "weight")})
+        r, valid = residual_and_mask(delta, sub)
+        e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
+        med = jnp.nanmedian(jnp.where(valid, e, jnp.nan))
         k = jnp.maximum(k, config.robust_adaptive * jnp.where(jnp.isfinite(med), med, 0.0))
-    return k, e * e
+    return k
+
+
+def _robust_s2(x, config: RefineConfig):
+    """``s2 = rho(e^2) / e^2`` as a function of ``x = e^2 / k^2``, and ``d s2 / d x``."""
+    small = x < 1e-3
+    xs = jnp.where(small, 1.0, x)
+    if config.robust_loss == "cauchy":  # rho = k^2 log(1 + x)
+        s2 = jnp.where(small, 1.0 - 0.5 * x + x * x / 3.0, jnp.log1p(xs) / xs)
+        ds2 = jnp.where(small, -0.5 + 2.0 * x / 3.0, (xs / (1.0 + xs) - jnp.log1p(xs)) / (xs * xs))
+        return s2, ds2
+    # huber: rho = 2 k e - k^2 beyond k
+    big = x > 1.0
+    xb = jnp.where(big, x, 1.0)
+    s2 = jnp.where(big, (2.0 * jnp.sqrt(xb) - 1.0) / xb, 1.0)
+    ds2 = jnp.where(big, (1.0 - jnp.sqrt(xb)) / (xb * xb), 0.0)
+    return s2, ds2
 
 
 def _robust_residual(delta, args, config: RefineConfig):
@@ -245,16 +273,41 @@ def _robust_residual(delta, args, config: RefineConfig):
     minimises sum_i rho(|r_i|^2) at the fixed scale ``k``)."""
     problem, k = args
     r = residual(delta, problem)
-    x = jnp.sum(r * r, -1) / (k * k)
-    small = x < 1e-3
-    xs = jnp.where(small, 1.0, x)
-    if config.robust_loss == "cauchy":  # rho = k^2 log(1 + x)
-        s2 = jnp.where(small, 1.0 - 0.5 * x + x * x / 3.0, jnp.log1p(xs) / xs)
-    else:  # huber: rho = 2 k e - k^2 beyond k
-        big = x > 1.0
-        xb = jnp.where(big, x, 1.0)
-        s2 = jnp.where(big, (2.0 * jnp.sqrt(xb) - 1.0) / xb, 1.0)
+    s2, _ = _robust_s2(jnp.sum(r * r, -1) / (k * k), config)
     return r * jnp.sqrt(s2)[:, None]
+
+
+def _robust_residual_and_jacobian(delta, problem: WarpProblem, k, config: RefineConfig):
+    """:func:`_lsq_residual` (3, n) and its exact Jacobian (6, 3, n),
+    ``d(s r)/d delta = s J + r (ds/dx) (2 r^T J / k^2)``, from the warp's analytic one."""
+    r, J = residual_and_jacobian(delta, problem)
+    if k is None:
+        return r, J
+    # explicit sums over the 3 channels: XLA CPU reduces a middle axis slowly
+    s2, ds2 = _robust_s2((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (k * k), config)  # (n,)
+    s = jnp.sqrt(s2)
+    dx = (2.0 / (k * k)) * (r[0] * J[:, 0] + r[1] * J[:, 1] + r[2] * J[:, 2])  # dx/d delta (6, n)
+    J = s * J + r * ((0.5 * ds2 / s) * dx)[:, None]
+    return r * s, J
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _lsq_residual(delta, args, config: RefineConfig):
+    """What the least-squares solvers minimise, channel-first (3, n): ``args = (problem, k)``,
+    the robust residual at scale ``k`` (``k = None``: the plain warping residual). Its JVP
+    comes from the analytic Jacobian (:func:`jaxloc.warp.residual_and_jacobian`): a solver's
+    linearisation then costs about 1.5 residual evaluations instead of 6 tangents through the
+    chain. Differentiable in ``delta`` only."""
+    problem, k = args
+    r = residual(delta, problem) if k is None else _robust_residual(delta, args, config)
+    return r.T
+
+
+@_lsq_residual.defjvp
+def _lsq_residual_jvp(config, primals, tangents):
+    (delta, (problem, k)), (d_delta, _) = primals, tangents
+    r, J = _robust_residual_and_jacobian(delta, problem, k, config)
+    return r, jnp.tensordot(d_delta, J, 1)
 
 
 # ----------------------------------------------------------------------------- solvers
@@ -288,9 +341,11 @@ def _warping_loss(delta, problem: WarpProblem):
     return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
-def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k=None):
+def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k=None,
+           coarse: bool = False):
     """One least-squares solve from ``delta0`` -> (delta, ok, num_steps); ``k`` = robust scale
-    of :func:`_robust_residual` (None: plain residual).
+    of :func:`_robust_residual` (None: plain residual); ``coarse``: a blurred pyramid level,
+    solved to ``RefineConfig.coarse_tol_factor`` times looser tolerances.
 
     ``ok`` is False on a solver error (singular system, non-finite values, divergence); running
     out of steps is not an error here (the caller's acceptance test judges the result).
@@ -298,21 +353,18 @@ def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k
     if config.solver in ("lm", "gauss_newton"):
         cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
         # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
-        solver = cls(rtol=config.rtol, atol=config.atol, norm=_NORM,
+        loose = config.coarse_tol_factor if coarse else 1.0
+        solver = cls(rtol=config.rtol * loose, atol=config.atol * loose, norm=_NORM,
                      linear_solver=lx.Normal(lx.Cholesky()))
-        fn, args = residual, problem
-        if k is not None:
-            fn, args = functools.partial(_robust_residual, config=config), (problem, k)
-        sol = optx.least_squares(fn, solver, delta0, args=args, max_steps=max_steps, throw=False)
+        fn = functools.partial(_lsq_residual, config=config)
+        sol = optx.least_squares(fn, solver, delta0, args=(problem, k), max_steps=max_steps,
+                                 throw=False)
         ok = ((sol.result == optx.RESULTS.successful)
               | (sol.result == optx.RESULTS.nonlinear_max_steps_reached))
         delta, steps = sol.value, sol.stats["num_steps"]
     elif config.solver == "jaxopt_lm":
         import jaxopt
-        if k is None:
-            fn, args = (lambda d, p: residual(d, p).ravel()), problem
-        else:
-            fn, args = (lambda d, a: _robust_residual(d, a, config).ravel()), (problem, k)
+        fn, args = (lambda d, a: _lsq_residual(d, a, config).ravel()), (problem, k)
         lm = jaxopt.LevenbergMarquardt(fn, maxiter=max_steps,
                                        stop_criterion="madsen-nielsen", xtol=config.rtol,
                                        gtol=config.atol * 1e-3, materialize_jac=True,
@@ -331,36 +383,46 @@ def _weighted_at(problem: WarpProblem, delta, config: RefineConfig, robust: bool
     (for the covariance)."""
     if not robust:
         return problem
-    k, e2 = _adaptive_scale(delta, problem, config)
-    return problem.replace(weight=problem.weight * _robust_weight(e2, config, k))
+    k = _adaptive_scale(delta, problem, config)
+    r, _ = residual_and_mask(delta, problem)
+    return problem.replace(weight=problem.weight * _robust_weight(jnp.sum(r * r, -1), config, k))
 
 
 def _robust_solve(problem: WarpProblem, delta, config: RefineConfig, robust: bool,
-                  max_steps: int):
+                  max_steps: int, coarse: bool = False):
     """One solve of the warping cost from ``delta``; with a robust loss, of the robust cost at
     the adaptive scale taken from the residuals at ``delta``."""
-    k = _adaptive_scale(delta, problem, config)[0] if robust else None
-    return _solve(problem, delta, config, max_steps, k)
+    k = _adaptive_scale(delta, problem, config) if robust else None
+    return _solve(problem, delta, config, max_steps, k, coarse)
 
 
 def _sharp_rounds(problem: WarpProblem, delta, ok, steps, config: RefineConfig, robust: bool):
     """Up to ``robust_iterations`` robust solves on the sharp image (one without a robust
-    loss); stops after a round whose pose change is below the solver tolerance."""
-    rounds = config.robust_iterations if robust else 1
+    loss). A round runs only while the previous one moved the pose by more than the solver
+    tolerance and the adaptive scale where it starts differs by more than
+    ``_SCALE_CHANGE`` from the previous round's: with the same scale the solve would repeat the
+    converged one (and cost two LM steps to say so)."""
+    if not robust:
+        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps)
+        return new, ok & ok_i, steps + steps_i
+    rounds = config.robust_iterations
 
     def cond(carry):
-        _, _, _, i, moved = carry
-        return (i < rounds) & moved
+        _, _, _, i, go, _ = carry
+        return (i < rounds) & go
 
     def body(carry):
-        delta, ok, steps, i, _ = carry
-        new, ok_i, steps_i = _robust_solve(problem, delta, config, robust, config.max_steps)
+        delta, ok, steps, i, _, k = carry
+        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps, k)
         change = jnp.max(jnp.abs(new - delta))
         moved = change > config.atol + config.rtol * jnp.max(jnp.abs(new))
-        return new, ok & ok_i, steps + steps_i, i + 1, moved
+        k_next = _adaptive_scale(new, problem, config)
+        rescaled = jnp.abs(k_next - k) > _SCALE_CHANGE * k
+        return new, ok & ok_i, steps + steps_i, i + 1, moved & rescaled, k_next
 
-    carry = (delta, ok, steps, jnp.asarray(0, jnp.int32), jnp.asarray(True))
-    delta, ok, steps, _, _ = jax.lax.while_loop(cond, body, carry)
+    k0 = _adaptive_scale(delta, problem, config)
+    carry = (delta, ok, steps, jnp.asarray(0, jnp.int32), jnp.asarray(True), k0)
+    delta, ok, steps, _, _, _ = jax.lax.while_loop(cond, body, carry)
     return delta, ok, steps
 
 
@@ -382,14 +444,18 @@ def _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config: Ref
 # ----------------------------------------------------------------------------- covariance
 
 def _covariance(problem: WarpProblem, T_new_init, num_valid):
-    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring)."""
-    def r_of(eps):
-        return residual(se3_log(se3_exp(eps) @ T_new_init), problem).ravel()
+    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring).
 
-    eps0 = jnp.zeros(6, T_new_init.dtype)
-    J = jax.jacfwd(r_of)(eps0)
-    r = r_of(eps0)
-    H = J.T @ J
+    ``J = J_delta D``: the warp's analytic Jacobian at ``delta = log(T_new_init)`` times the
+    6x6 ``D = d log(exp(eps) T_new_init) / d eps`` at ``eps = 0``."""
+    delta = se3_log(T_new_init)
+    D = jax.jacfwd(lambda eps: se3_log(se3_exp(eps) @ T_new_init))(jnp.zeros_like(delta))
+    r, J_delta = residual_and_jacobian(delta, problem)
+    # J^T J from its 21 distinct entries, each a sum over (channel, pixel): the (6, 3n) matrix
+    # product took 1 ms on XLA CPU
+    upper = {(a, b): jnp.sum(J_delta[a] * J_delta[b]) for a in range(6) for b in range(a, 6)}
+    H = jnp.stack([jnp.stack([upper[min(a, b), max(a, b)] for b in range(6)]) for a in range(6)])
+    H = D.T @ H @ D
     dof = jnp.maximum(3 * num_valid - 6, 1)
     sigma2 = jnp.sum(r * r) / dof
     scale = jnp.trace(H) / 6 + 1e-30
@@ -413,6 +479,34 @@ def _problem_from(query_rgb, camera, uv, rgb, depth, config):
     return make_problem(query_rgb, camera, uv, rgb, depth, keep.astype(query_rgb.dtype))
 
 
+def _half_resolution(image: Float[Array, "h w 3"], camera: Camera):
+    """2x2 block average (odd last row/column dropped) and its camera: the new pixel ``i``
+    averages old pixels ``2i, 2i+1``, so ``u' = (u + 0.5) / 2 - 0.5`` (pixel centres)."""
+    h, w = image.shape[0] // 2, image.shape[1] // 2
+    im = image[:2 * h, :2 * w]
+    # strided slices, not reshape(h, 2, w, 2, c).mean: 6x faster on XLA CPU
+    half = 0.25 * ((im[0::2, 0::2] + im[1::2, 0::2]) + (im[0::2, 1::2] + im[1::2, 1::2]))
+    cam = Camera(camera.fx * 0.5, camera.fy * 0.5, (camera.cx + 0.5) * 0.5 - 0.5,
+                 (camera.cy + 0.5) * 0.5 - 0.5, w, h)
+    return half, cam
+
+
+_PYRAMID_HALVE_ABOVE = 1.9  # halve the level's resolution while the blur left exceeds this (px)
+
+
+def _pyramid_level(query_rgb, camera: Camera, sigma: float):
+    """The query blurred by ``sigma`` pixels, with its camera, built at the coarsest
+    resolution that keeps about a pixel of the blur: each halving (2x2 average, variance 0.25
+    px^2) leaves ``sqrt(sigma^2 - 0.25) / 2`` new pixels of blur to apply. Sigma 4 is built
+    at a quarter of the resolution with a 1-pixel blur; the full-resolution blur alone took
+    longer than a robust LM step."""
+    image, cam = query_rgb, camera
+    while sigma > _PYRAMID_HALVE_ABOVE and min(image.shape[0], image.shape[1]) >= 16:
+        image, cam = _half_resolution(image, cam)
+        sigma = float(np.sqrt(sigma**2 - 0.25)) / 2
+    return gaussian_blur(image, sigma), cam
+
+
 def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
                 rendered=None):
     if rendered is None:
@@ -430,7 +524,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         # The "adam" ablation is the paper's: one level, its own (L2-norm) loss, no re-weighting.
         paper = config.solver == "adam"
         sigmas = () if paper else config.pyramid_sigmas
-        coarse = [pack_quads(gaussian_blur(query_rgb, s)) for s in sigmas]
+        coarse = [_pyramid_level(query_rgb, camera, s) for s in sigmas]
         n_coarse = max(7, int(round(config.num_pixels * config.coarse_pixel_fraction)))
         robust = config.robust_loss != "none" and not paper
         T = T_world_cam_init
@@ -441,11 +535,11 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
             # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
             # the sharp image; a robust solve takes its scale from the residuals where it
             # starts, and the sharp rounds stop once a round no longer moves the pose
-            for quads in coarse:
-                level = WarpProblem(quads, base.camera, base.xyz_cam[:n_coarse],
+            for level_rgb, level_camera in coarse:
+                level = WarpProblem(level_rgb, level_camera, base.xyz_cam[:n_coarse],
                                     base.rgb_rendered[:n_coarse], base.weight[:n_coarse])
                 delta, ok_i, steps_i = _robust_solve(level, delta, config, robust,
-                                                     config.coarse_max_steps)
+                                                     config.coarse_max_steps, coarse=True)
                 ok, steps = ok & ok_i, steps + steps_i
             delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust)
             T = T @ invert_pose(se3_exp(delta))
@@ -474,8 +568,10 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     T_out = jnp.where(refined, T_final, T_world_cam_init)
 
     # one covariance, of the returned pose: the last solve's problem, or the first rendering's
-    cov_problem = jax.tree_util.tree_map(lambda a, b: jnp.where(refined, a, b), last_problem,
-                                         problem0)
+    # (the query image is the same in both: selecting it too would copy it)
+    cov_problem = problem0.replace(**{
+        f: jnp.where(refined, getattr(last_problem, f), getattr(problem0, f))
+        for f in ("xyz_cam", "rgb_rendered", "weight")})
     T_cov = jnp.where(refined, T_last, jnp.eye(4, dtype=T_out.dtype))
     _, valid_cov = residual_and_mask(se3_log(T_cov), cov_problem)
     cov = _covariance(cov_problem, T_cov, jnp.sum(valid_cov))

@@ -24,36 +24,40 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 from flax import struct
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.geometry import Camera, project, se3_exp, unproject
 
 _MIN_WARPED_Z = 1e-6  # a warped point must lie this far in front of the camera (metres)
 
 
-def pack_quads(image: Float[Array, "h w c"]) -> Float[Array, "h w 4 c"]:
-    """The 2x2 texel neighbourhood of every pixel, ``[I(v,u), I(v,u+1), I(v+1,u), I(v+1,u+1)]``.
+def _corners(image: Float[Array, "h w c"], u0: Int[Array, "..."], v0: Int[Array, "..."]):
+    """The 2x2 texels ``I(v0,u0), I(v0,u0+1), I(v0+1,u0), I(v0+1,u0+1)`` (each (..., C)).
 
-    Sampling a packed image is one gather per point instead of four (edge-replicated at the
-    last row and column, which the clamped lookup never reads as a second corner).
+    Two contiguous ``2C``-float windows of the flat image per point (row ``v0`` and row
+    ``v0 + 1``, columns ``u0, u0 + 1``): as fast as one gather from a pre-packed (h, w, 4, C)
+    copy, without building that copy (which cost 3 ms at 600x340, more than an LM step).
+    Needs ``0 <= u0 <= w - 2`` and ``0 <= v0 <= h - 2``.
     """
-    right = jnp.concatenate([image[:, 1:], image[:, -1:]], 1)
-    down = jnp.concatenate([image[1:], image[-1:]], 0)
-    diag = jnp.concatenate([right[1:], right[-1:]], 0)
-    return jnp.stack([image, right, down, diag], -2)
+    h, w, c = image.shape
+    flat = image.reshape(h * w * c)
+    start = ((v0 * w + u0) * c).reshape(-1)
+    window = jax.vmap(lambda i: jax.lax.dynamic_slice(flat, (i,), (2 * c,)))
+    top = window(start).reshape(u0.shape + (2, c))
+    bottom = window(start + w * c).reshape(u0.shape + (2, c))
+    return top[..., 0, :], top[..., 1, :], bottom[..., 0, :], bottom[..., 1, :]
 
 
-def _bilinear(quads, uv_pixels, with_grad: bool):
-    """Values (and d/du, d/dv) of the bilinear interpolant of a packed image, clamped positions."""
-    h, w = quads.shape[0], quads.shape[1]
+def _bilinear(image, uv_pixels, with_grad: bool):
+    """Values (and d/du, d/dv) of the bilinear interpolant of an image, clamped positions."""
+    h, w = image.shape[0], image.shape[1]
     u = jnp.clip(uv_pixels[..., 0], 0.0, w - 1.0)
     v = jnp.clip(uv_pixels[..., 1], 0.0, h - 1.0)
     u0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
     v0 = jnp.clip(jnp.floor(v), 0, max(h - 2, 0)).astype(jnp.int32)
     a = (u - u0)[..., None]
     b = (v - v0)[..., None]
-    corners = quads[v0, u0]  # (..., 4, C)
-    i00, i01, i10, i11 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :], corners[..., 3, :]
+    i00, i01, i10, i11 = _corners(image, u0, v0)
     top = i00 + (i01 - i00) * a
     bottom = i10 + (i11 - i10) * a
     value = top + (bottom - top) * b
@@ -68,22 +72,22 @@ def _bilinear(quads, uv_pixels, with_grad: bool):
 
 
 @jax.custom_jvp
-def _bilinear_value(quads, uv_pixels):
-    return _bilinear(quads, uv_pixels, False)
+def _bilinear_value(image, uv_pixels):
+    return _bilinear(image, uv_pixels, False)
 
 
 @functools.partial(_bilinear_value.defjvp, symbolic_zeros=True)
 def _bilinear_value_jvp(primals, tangents):
     # One pass gives the value and the image gradient at the sample (the same four texels), so
     # a forward-mode Jacobian costs no extra gathers per tangent direction.
-    quads, uv_pixels = primals
-    d_quads, d_uv = tangents
-    value, d_du, d_dv = _bilinear(quads, uv_pixels, True)
+    image, uv_pixels = primals
+    d_image, d_uv = tangents
+    value, d_du, d_dv = _bilinear(image, uv_pixels, True)
     tangent = jnp.zeros_like(value)
     if not isinstance(d_uv, SymbolicZero):
         tangent = tangent + d_du * d_uv[..., :1] + d_dv * d_uv[..., 1:]
-    if not isinstance(d_quads, SymbolicZero):
-        tangent = tangent + _bilinear_value(d_quads, uv_pixels)  # linear in the image
+    if not isinstance(d_image, SymbolicZero):
+        tangent = tangent + _bilinear_value(d_image, uv_pixels)  # linear in the image
     return value, tangent
 
 
@@ -93,22 +97,16 @@ def _inside(shape, uv_pixels):
     return (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
 
 
-def sample_quads(quads: Float[Array, "h w 4 c"], uv_pixels: Float[Array, "n 2"]
-                 ) -> tuple[Float[Array, "n c"], Bool[Array, "n"]]:
-    """:func:`bilinear_sample` of an image packed by :func:`pack_quads`."""
-    return _bilinear_value(quads, uv_pixels), _inside(quads.shape, uv_pixels)
-
-
 def bilinear_sample(image: Float[Array, "h w c"], uv_pixels: Float[Array, "n 2"]
                     ) -> tuple[Float[Array, "n c"], Bool[Array, "n"]]:
-    """Bilinear lookup of ``image`` at sub-pixel ``uv_pixels`` -> (values, inside).
+    """Bilinear lookup of ``image`` (at least 2x2) at sub-pixel ``uv_pixels`` -> (values, inside).
 
     Pixel centres are at integer (u, v) (see :mod:`jaxloc.geometry`). ``inside`` is True where
     ``0 <= u <= W-1`` and ``0 <= v <= H-1``; outside it the value is the clamped border sample
     (finite, with zero gradient), and callers mask it. Differentiable in ``image`` and ``uv``
     (custom JVP: the interpolant's exact derivative inside each cell).
     """
-    return sample_quads(pack_quads(image), uv_pixels)
+    return _bilinear_value(image, uv_pixels), _inside(image.shape, uv_pixels)
 
 
 @struct.dataclass
@@ -116,15 +114,15 @@ class WarpProblem:
     """Everything the warping residual needs; a pytree (vmaps over queries).
 
     Attributes:
-        query_quads: (H, W, 4, 3) query image I_q packed by :func:`pack_quads` (possibly
-            blurred, for a pyramid level).
+        query_rgb: (H, W, 3) query image I_q (possibly blurred and halved, for a pyramid
+            level).
         camera: intrinsics shared by the rendering and the query.
         xyz_cam: (N, 3) rendered pixels back-projected into the initial camera frame.
         rgb_rendered: (N, 3) rendered colours c_i.
         weight: (N,) fixed per-pixel weights w_i >= 0 (blank-depth mask x robust weight).
     """
 
-    query_quads: Float[Array, "h w 4 3"]
+    query_rgb: Float[Array, "h w 3"]
     camera: Camera
     xyz_cam: Float[Array, "n 3"]
     rgb_rendered: Float[Array, "n 3"]
@@ -135,7 +133,7 @@ def make_problem(query_rgb, camera: Camera, uv_pixels: Float[Array, "n 2"],
                  rgb_rendered: Float[Array, "n 3"], depth_z: Float[Array, "n"],
                  weight: Float[Array, "n"]) -> WarpProblem:
     """Back-project the rendered pixels (camera-z depth) and bundle the problem."""
-    return WarpProblem(pack_quads(query_rgb), camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
+    return WarpProblem(query_rgb, camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
                        weight)
 
 
@@ -152,7 +150,7 @@ def residual_and_mask(delta: Float[Array, "6"], problem: WarpProblem
                       ) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
     """Unweighted colour residual ``I_q(W(p_i)) - c_i`` and the validity mask m_i."""
     uv, in_front = warp(delta, problem)
-    sampled, inside = sample_quads(problem.query_quads, uv)
+    sampled, inside = bilinear_sample(problem.query_rgb, uv)
     valid = inside & in_front & (problem.weight > 0)
     r = jnp.where(valid[:, None], sampled - problem.rgb_rendered, 0.0)
     return r, valid
@@ -162,6 +160,39 @@ def residual(delta: Float[Array, "6"], problem: WarpProblem) -> Float[Array, "n 
     """The weighted warping residual ``r_i(delta)`` (optimistix ``fn(y, args)`` shape)."""
     r, _ = residual_and_mask(delta, problem)
     return r * jnp.sqrt(problem.weight)[:, None]
+
+
+def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
+                          ) -> tuple[Float[Array, "3 n"], Float[Array, "6 3 n"]]:
+    """:func:`residual` and its exact Jacobian d r / d delta in one pass, channel-first:
+    ``r[c, i]`` is ``residual(delta, problem)[i, c]`` and ``J[k, c, i] = d r[c, i] / d delta_k``.
+
+    The chain ``r(delta) = sqrt(w) m (I_q(pi(T(delta) x)) - c)`` written out per pixel: the pose
+    derivative ``dT/d delta`` is a (4, 4, 6) forward-mode Jacobian of :func:`se3_exp` (tiny),
+    the projection's is the pinhole closed form, and the image's is the bilinear interpolant's
+    own derivative at the sample (the four texels the value reads). Pixels are the last axis so
+    that every operation is a vectorised loop over them (XLA CPU runs (n, 3, 6)-shaped
+    arithmetic several times slower). Costs about 1.5 residual evaluations, where
+    ``jax.jacfwd(residual)`` pushes 6 tangents through the whole chain.
+    """
+    T = se3_exp(delta)
+    dT = jax.jacfwd(se3_exp)(delta)                                   # (4, 4, 6)
+    x = problem.xyz_cam.T                                             # (3, n)
+    xyz_new = T[:3, :3] @ x + T[:3, 3:]                               # (3, n)
+    # d x'_a / d delta_k = sum_j dR[a, j, k] x_j + dt[a, k]: (3, 6, n)
+    dx = sum(dT[:3, j, :, None] * x[j] for j in range(3)) + dT[:3, 3, :, None]
+    uv, z = project(problem.camera, xyz_new.T)
+    value, d_du, d_dv = (v.T for v in _bilinear(problem.query_rgb, uv, True))  # (3, n) each
+    valid = _inside(problem.query_rgb.shape, uv) & (z > _MIN_WARPED_Z) & (problem.weight > 0)
+    scale = jnp.where(valid, jnp.sqrt(problem.weight), 0.0)           # (n,)
+    z_safe = jnp.where(jnp.abs(z) < 1e-9, 1e-9, z)
+    inv_z = 1.0 / z_safe
+    gu = d_du * (problem.camera.fx * inv_z * scale)                   # d r / d x'  (3, n)
+    gv = d_dv * (problem.camera.fy * inv_z * scale)
+    gz = -(gu * (xyz_new[0] * inv_z) + gv * (xyz_new[1] * inv_z))
+    r = (value - problem.rgb_rendered.T) * scale
+    J = gu[None] * dx[0][:, None] + gv[None] * dx[1][:, None] + gz[None] * dx[2][:, None]
+    return r, J
 
 
 def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h w c"]:
@@ -178,6 +209,6 @@ def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h
     return sum(k[i] * rows[i:i + h] for i in range(2 * radius + 1))
 
 
-__all__ = ["WarpProblem", "bilinear_sample", "pack_quads", "sample_quads", "make_problem", "warp", "residual",
-           "residual_and_mask", "gaussian_blur"]
-_ = jax
+__all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "residual",
+           "residual_and_mask", "residual_and_jacobian", "gaussian_blur"]
+

@@ -169,7 +169,7 @@ def test_robust_residual_squared_norm_is_the_robust_cost(loss):
     rho in closed form (Cauchy k^2 log(1 + e^2/k^2); Huber e^2 inside k, 2 k e - k^2 beyond),
     across the small-residual series branch and large residuals."""
     from jaxloc.refine import _robust_residual
-    from jaxloc.warp import WarpProblem, pack_quads
+    from jaxloc.warp import WarpProblem
 
     rng = np.random.default_rng(0)
     k = 0.05
@@ -179,7 +179,7 @@ def test_robust_residual_squared_norm_is_the_robust_cost(loss):
     # a constant query image of 0 and rendered colours -r give the residual rows r at delta = 0
     camera = Camera.create(50.0, 50.0, 15.5, 15.5, 32, 32)
     xyz = np.c_[np.zeros((len(e), 2)), np.ones(len(e))]            # all at the image centre
-    problem = WarpProblem(pack_quads(jnp.zeros((32, 32, 3))), camera, jnp.asarray(xyz, jnp.float32),
+    problem = WarpProblem(jnp.zeros((32, 32, 3)), camera, jnp.asarray(xyz, jnp.float32),
                           jnp.asarray(-r, jnp.float32), jnp.ones(len(e), jnp.float32))
     config = RefineConfig(robust_loss=loss)
     out = np.asarray(_robust_residual(jnp.zeros(6), (problem, jnp.float32(k)), config), np.float64)
@@ -190,3 +190,76 @@ def test_robust_residual_squared_norm_is_the_robust_cost(loss):
     np.testing.assert_allclose(np.sum(out**2, -1), rho, rtol=2e-5)
     np.testing.assert_allclose(out / np.linalg.norm(out, axis=1, keepdims=True),
                                r / e[:, None], atol=1e-5)             # direction kept
+
+
+def _random_problem(n=300, seed=2):
+    from jaxloc.warp import gaussian_blur, make_problem
+    rng = np.random.default_rng(seed)
+    camera = Camera.create(80.0, 80.0, 47.5, 35.5, 96, 72)
+    image = gaussian_blur(jnp.asarray(rng.random((72, 96, 3))), 2.0)
+    uv = jnp.asarray(np.stack([rng.uniform(-5, 100, n), rng.uniform(15, 57, n)], -1))
+    weight = jnp.asarray((rng.random(n) > 0.1) * rng.uniform(0.5, 2.0, n))
+    return make_problem(image, camera, uv, jnp.asarray(rng.random((n, 3))),
+                        jnp.asarray(rng.uniform(1.0, 3.0, n)), weight)
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "huber", "none"])
+def test_solver_jacobian_matches_autodiff_x64(loss):
+    """The least-squares residual's custom JVP (analytic robust chain) against jax.jacfwd of
+    the plain-autodiff robust residual, at two robust scales (small- and large-x branches)."""
+    from jaxloc.refine import _lsq_residual, _robust_residual
+    from jaxloc.warp import residual
+    with jax.enable_x64(True):
+        problem = _random_problem()
+        config = RefineConfig(robust_loss=loss)
+        delta = jnp.asarray([0.01, -0.02, 0.015, 0.01, 0.005, -0.01])
+        for k in ((None,) if loss == "none" else (0.05, 0.3)):
+            kk = None if k is None else jnp.asarray(k)
+            if kk is None:
+                ref = jax.jacfwd(lambda d: residual(d, problem).T)(delta)
+            else:
+                ref = jax.jacfwd(lambda d: _robust_residual(d, (problem, kk), config).T)(delta)
+            got = jax.jacfwd(lambda d: _lsq_residual(d, (problem, kk), config))(delta)
+            np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-12)
+            assert float(jnp.abs(ref).max()) > 0.1
+
+
+def test_covariance_equals_autodiff_left_perturbation_x64():
+    """sigma^2 (J^T J)^-1 with J from the analytic chain equals the one with J = jacfwd of
+    eps -> residual(log(exp(eps) T)) (the definition)."""
+    from jaxloc.geometry import se3_log
+    from jaxloc.refine import _covariance
+    from jaxloc.warp import residual
+    with jax.enable_x64(True):
+        problem = _random_problem()
+        T = se3_exp(jnp.asarray([0.02, 0.01, -0.03, 0.02, -0.01, 0.03]))
+        J = jax.jacfwd(lambda e: residual(se3_log(se3_exp(e) @ T), problem).ravel())(jnp.zeros(6))
+        r = residual(se3_log(T), problem).ravel()
+        H = J.T @ J
+        want = jnp.sum(r * r) / (3 * 250 - 6) * jnp.linalg.inv(H + 1e-9 * jnp.trace(H) / 6
+                                                              * jnp.eye(6))
+        got = _covariance(problem, T, jnp.asarray(250))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9,
+                                   atol=1e-12 * float(jnp.abs(want).max()))
+
+
+def test_half_resolution_camera_matches_the_averaged_image():
+    """A 2x2-averaged image of a linear ramp, read at a point's projection with the halved
+    camera, equals the full-resolution ramp at the full-resolution projection (box averaging
+    keeps linear images exact at pixel centres; this pins the half-pixel offset)."""
+    from jaxloc.geometry import project
+    from jaxloc.refine import _half_resolution
+    from jaxloc.warp import bilinear_sample
+    camera = Camera.create(80.0, 75.0, 47.5, 35.5, 96, 72)
+    v, u = np.mgrid[0:72, 0:96].astype(np.float32)
+    ramp = np.stack([0.01 * u, 0.02 * v, 0.003 * u + 0.004 * v + 0.1], -1)
+    half, cam_half = _half_resolution(jnp.asarray(ramp), camera)
+    assert half.shape == (36, 48, 3) and (cam_half.width, cam_half.height) == (48, 36)
+    rng = np.random.default_rng(0)
+    xyz = jnp.asarray(np.c_[rng.uniform(-0.5, 0.5, (50, 2)), rng.uniform(1.5, 2.5, 50)],
+                      jnp.float32)
+    uv_full, _ = project(camera, xyz)
+    uv_half, _ = project(cam_half, xyz)
+    got, _ = bilinear_sample(half, uv_half)
+    want, _ = bilinear_sample(jnp.asarray(ramp), uv_full)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)

@@ -8,12 +8,13 @@ from scipy.ndimage import map_coordinates
 
 from jaxloc import textured_planes
 from jaxloc.geometry import Camera, se3_exp
-from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, pack_quads,
-                         residual, residual_and_mask)
+from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, residual,
+                         residual_and_jacobian, residual_and_mask)
 
 _SAMPLE_TOL = 1e-5      # float32 bilinear vs scipy's order-1 spline
 _FD_JAC_RTOL = 1e-6     # x64 forward-mode Jacobian vs central differences
 _SELF_WARP_TOL = 1e-5   # float32 unproject -> project round trip moves a pixel by ~1e-5 px
+_ANALYTIC_JAC_ATOL = 1e-12  # x64 closed-form chain vs forward-mode autodiff (same maths)
 
 
 def _camera():
@@ -99,13 +100,39 @@ def test_pixels_warped_outside_are_masked_not_dropped():
     assert np.all(np.isfinite(np.asarray(residual(big, problem))))
 
 
-def test_pack_quads_layout():
-    image = jnp.arange(2 * 3 * 1, dtype=jnp.float32).reshape(2, 3, 1)
-    q = pack_quads(image)
-    np.testing.assert_array_equal(np.asarray(q[0, 0, :, 0]), [0, 1, 3, 4])
-    np.testing.assert_array_equal(np.asarray(q[1, 2, :, 0]), [5, 5, 5, 5])
-    assert isinstance(make_problem(image, _camera(), jnp.zeros((1, 2)), jnp.zeros((1, 1)),
-                                   jnp.ones(1), jnp.ones(1)), WarpProblem)
+def test_bilinear_reads_the_last_row_and_column():
+    """The two-window texel read at the far border (u0 = W-2, v0 = H-2, weight 1 on the last
+    texel) and at texel centres returns the image exactly."""
+    image = jnp.arange(4 * 5 * 2, dtype=jnp.float32).reshape(4, 5, 2)
+    uv = jnp.asarray([[4.0, 3.0], [0.0, 0.0], [4.0, 0.0], [0.0, 3.0], [2.0, 1.0]])
+    values, inside = bilinear_sample(image, uv)
+    want = np.asarray(image)[[3, 0, 0, 3, 1], [4, 0, 4, 0, 2]]
+    np.testing.assert_array_equal(np.asarray(values), want)
+    assert bool(jnp.all(inside))
+    assert isinstance(make_problem(image[..., :1].repeat(3, -1), _camera(), jnp.zeros((1, 2)),
+                                   jnp.zeros((1, 3)), jnp.ones(1), jnp.ones(1)), WarpProblem)
+
+
+def test_analytic_jacobian_matches_autodiff_x64():
+    """residual_and_jacobian (channel-first) against jax.jacfwd of the residual, at a nonzero
+    delta, with pixels warped outside the image and unequal weights (some zero)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(5)
+        camera = _camera()
+        image = gaussian_blur(jnp.asarray(rng.random((72, 96, 3))), 2.0)
+        n = 300
+        uv = jnp.asarray(np.stack([rng.uniform(-5, 100, n), rng.uniform(10, 62, n)], -1))
+        weight = jnp.asarray((rng.random(n) > 0.1) * rng.uniform(0.5, 2.0, n))
+        problem = make_problem(image, camera, uv, jnp.asarray(rng.random((n, 3))),
+                               jnp.asarray(rng.uniform(1.0, 3.0, n)), weight)
+        delta = jnp.asarray([0.01, -0.02, 0.015, 0.01, 0.005, -0.01])
+        r, J = residual_and_jacobian(delta, problem)
+        J_ref = jax.jacfwd(residual)(delta, problem)                  # (n, 3, 6)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(residual(delta, problem)).T,
+                                   atol=1e-14)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(J_ref).transpose(2, 1, 0),
+                                   atol=_ANALYTIC_JAC_ATOL)
+        assert float(jnp.abs(J).max()) > 0.1  # a real test, not all-masked zeros
 
 
 def test_gaussian_blur_preserves_constant_and_mean():
