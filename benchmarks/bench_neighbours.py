@@ -76,7 +76,7 @@ def topk_query(grid: nb.HashGrid, x: jax.Array):
         neg, col = jax.lax.top_k(-d2, grid.k)
         valid = -neg <= np.float32(grid.radius) ** 2
         return jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0), valid
-    return nb._chunked(flat, x, 4096)
+    return nb._chunked(flat, x, 16384)  # the same chunking as query_neighbours
 
 
 # ---- the naive variant: 27 padded cells + full sort ------------------------------------------

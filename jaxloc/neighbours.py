@@ -31,8 +31,8 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
 Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
 distances -> the ``K`` smallest by ``K`` rounds of (row min, lowest column at it, mask it)
 (ties: lower point index first, because the candidate lists are sorted by index). Returned
-sorted by distance. Queries run in chunks of 4096 (``lax.map``) so intermediates stay in
-cache. Measured alternatives that lost on this CPU (benchmarks in the commit log):
+sorted by distance. Queries run in chunks of 16384 (``lax.map``): big enough for XLA CPU to
+split each chunk's loops over both cores, small enough for the intermediates to stay in cache. Measured alternatives that lost on this CPU (benchmarks in the commit log):
 ``lax.top_k`` (a scalar partial sort per row; 0.6x the rounds at K = 8, still used above
 K = 16), full ``argsort`` (~8x slower than ``top_k``), a bitonic block sort + merge of
 (distance, column) keys packed in float64 (0.4x the rounds), a Batcher sorting network
@@ -435,15 +435,16 @@ def _query_flat(grid: HashGrid, x: Float[Array, "n 3"]
 
 
 @partial(jax.jit, static_argnames=("chunk",))
-def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int = 4096
+def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int = 16384
                      ) -> tuple[Int[Array, "... k"], Float[Array, "... k"], Bool[Array, "... k"]]:
     """The ``K = grid.k`` nearest points within ``grid.radius`` of each query, exactly.
 
     Args:
         grid: from :func:`build_grid`.
         xyz: (..., 3) query positions (world frame). NaN/inf queries get no neighbours.
-        chunk: queries are processed ``chunk`` at a time (``lax.map``) so that the (chunk, L)
-            intermediates stay in cache (~1.25x faster than one pass over 256k queries).
+        chunk: queries are processed ``chunk`` at a time (``lax.map``). Measured on the
+            200k-point benchmark (262k queries, 2 cores, two sweeps): 2048: 0.94-1.19 M/s,
+            4096: 1.09-1.29, 8192: 1.35-1.41, 16384: 1.46-1.55, 32768: 1.26-1.36.
 
     Returns:
         idx: (..., K) int32 point indices sorted by increasing distance (ties: lower index
