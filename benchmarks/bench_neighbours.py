@@ -26,6 +26,7 @@ from __future__ import annotations
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -69,14 +70,7 @@ def surface_queries(xyz: np.ndarray, n: int, radius: float, seed: int = 1) -> np
 
 def topk_query(grid: nb.HashGrid, x: jax.Array):
     """:func:`jaxloc.neighbours.query_neighbours` with ``lax.top_k`` as the K-smallest step."""
-    def flat(xc):
-        cand = grid.candidates.at[nb._candidate_rows(grid, xc)].get(mode="promise_in_bounds")
-        d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - xc[:, i:i + 1]) ** 2
-                 for i in range(3))
-        neg, col = jax.lax.top_k(-d2, grid.k)
-        valid = -neg <= np.float32(grid.radius) ** 2
-        return jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0), valid
-    return nb._chunked(flat, x, 16384)  # the same chunking as query_neighbours
+    return nb._chunked(partial(nb._query_flat, grid, smallest_k=nb.smallest_k_top_k), x, 16384)
 
 
 # ---- the naive variant: 27 padded cells + full sort ------------------------------------------

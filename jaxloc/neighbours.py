@@ -406,8 +406,7 @@ def _smallest_k(d2: Float[Array, "n l"], k: int) -> tuple[Float[Array, "n k"], I
     (benchmarks/bench_neighbours.py). Same result as ``lax.top_k(-d2, k)`` for finite rows.
     """
     if k > _ROUNDS_MAX_K:
-        neg, col = jax.lax.top_k(-d2, k)  # stable: ties by column
-        return -neg, col
+        return smallest_k_top_k(d2, k)
     width = d2.shape[-1]
     iota = jnp.arange(width, dtype=jnp.int32)
     vals, cols = [], []
@@ -420,13 +419,20 @@ def _smallest_k(d2: Float[Array, "n l"], k: int) -> tuple[Float[Array, "n k"], I
     return jnp.concatenate(vals, -1), jnp.concatenate(cols, -1)
 
 
-def _query_flat(grid: HashGrid, x: Float[Array, "n 3"]
+def smallest_k_top_k(d2: Float[Array, "n l"], k: int
+                     ) -> tuple[Float[Array, "n k"], Int[Array, "n k"]]:
+    """:func:`_smallest_k` by ``lax.top_k`` (stable: ties by column); the benchmark's variant."""
+    neg, col = jax.lax.top_k(-d2, k)
+    return -neg, col
+
+
+def _query_flat(grid: HashGrid, x: Float[Array, "n 3"], smallest_k=_smallest_k
                 ) -> tuple[Int[Array, "n k"], Float[Array, "n k"], Bool[Array, "n k"]]:
     # Gathers with in-bounds promises (all indices are valid by construction): no clamping.
     cand = grid.candidates.at[_candidate_rows(grid, x)].get(mode="promise_in_bounds")  # (n, L)
     d2 = sum((grid.xyz_soa[i].at[cand].get(mode="promise_in_bounds") - x[:, i:i + 1]) ** 2
              for i in range(3))                                                  # (n, L)
-    d2k, col = _smallest_k(d2, grid.k)
+    d2k, col = smallest_k(d2, grid.k)
     valid = d2k <= np.float32(grid.radius) ** 2
     idx = jnp.where(valid, jnp.take_along_axis(cand, col, -1), 0)
     safe = jnp.where(valid & (d2k > 0), d2k, 1.0)

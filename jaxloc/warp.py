@@ -146,12 +146,18 @@ def warp(delta: Float[Array, "6"], problem: WarpProblem
     return uv, z > _MIN_WARPED_Z
 
 
+def _valid(problem: WarpProblem, inside: Bool[Array, "n"], in_front: Bool[Array, "n"]
+           ) -> Bool[Array, "n"]:
+    """m_i: warped inside the image, in front of the camera, and with a positive weight."""
+    return inside & in_front & (problem.weight > 0)
+
+
 def residual_and_mask(delta: Float[Array, "6"], problem: WarpProblem
                       ) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
     """Unweighted colour residual ``I_q(W(p_i)) - c_i`` and the validity mask m_i."""
     uv, in_front = warp(delta, problem)
     sampled, inside = bilinear_sample(problem.query_rgb, uv)
-    valid = inside & in_front & (problem.weight > 0)
+    valid = _valid(problem, inside, in_front)
     r = jnp.where(valid[:, None], sampled - problem.rgb_rendered, 0.0)
     return r, valid
 
@@ -183,7 +189,7 @@ def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
     dx = sum(dT[:3, j, :, None] * x[j] for j in range(3)) + dT[:3, 3, :, None]
     uv, z = project(problem.camera, xyz_new.T)
     value, d_du, d_dv = (v.T for v in _bilinear(problem.query_rgb, uv, True))  # (3, n) each
-    valid = _inside(problem.query_rgb.shape, uv) & (z > _MIN_WARPED_Z) & (problem.weight > 0)
+    valid = _valid(problem, _inside(problem.query_rgb.shape, uv), z > _MIN_WARPED_Z)
     scale = jnp.where(valid, jnp.sqrt(problem.weight), 0.0)           # (n,)
     z_safe = jnp.where(jnp.abs(z) < 1e-9, 1e-9, z)
     inv_z = 1.0 / z_safe
