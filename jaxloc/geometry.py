@@ -23,6 +23,7 @@ from flax import struct
 from jaxtyping import Array, Float
 
 _EPS_SMALL_ANGLE = 1e-4  # below this rotation angle (rad) the Taylor branches are used
+_SERIES_ANGLE = 0.5  # below this angle (rad) the cancelling SE(3) terms use their series
 
 
 @struct.dataclass
@@ -78,7 +79,7 @@ def so3_exp(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     theta2_safe = jnp.where(small, 1.0, theta2)
     theta = jnp.sqrt(theta2_safe)
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
-    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / theta2_safe)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, _one_minus_cos_over_t2(theta))
     W = _skew(w)
     eye = jnp.eye(3, dtype=W.dtype)
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
@@ -135,12 +136,23 @@ def quaternion_to_rotation(q_wxyz: Float[Array, "... 4"]) -> Float[Array, "... 3
     ], -2)
 
 
+def _one_minus_cos_over_t2(t):
+    """``(1 - cos t) / t^2`` as ``(sin(t/2) / (t/2))^2 / 2``: no cancellation (in float32,
+    ``1 - cos t`` is 0 or 100 % off for t below ~3e-4 rad)."""
+    s = jnp.sin(0.5 * t) / (0.5 * t)
+    return 0.5 * s * s
+
+
 def _so3_left_jacobian_terms(theta2):
+    """``b = (1 - cos t) / t^2`` and ``c = (t - sin t) / t^3`` of the SO(3) left Jacobian.
+    ``c`` by its series below ``_SERIES_ANGLE`` (``t - sin t`` loses every digit in float32 there),
+    in closed form above."""
     small = theta2 < _EPS_SMALL_ANGLE**2
     t2 = jnp.where(small, 1.0, theta2)
     t = jnp.sqrt(t2)
-    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(t)) / t2)
-    c = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (t - jnp.sin(t)) / (t2 * t))
+    b = jnp.where(small, 0.5 - theta2 / 24.0, _one_minus_cos_over_t2(t))
+    series = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0 - theta2**3 / 362880.0
+    c = jnp.where(theta2 < _SERIES_ANGLE**2, series, (t - jnp.sin(t)) / (t2 * t))
     return b, c
 
 
@@ -162,12 +174,14 @@ def se3_log(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
     R, t = T[..., :3, :3], T[..., :3, 3]
     w = so3_log(R)
     theta2 = jnp.sum(w * w, -1)
-    small = theta2 < _EPS_SMALL_ANGLE**2
-    t2 = jnp.where(small, 1.0, theta2)
+    series = theta2 < _SERIES_ANGLE**2
+    t2 = jnp.where(series, 1.0, theta2)
     th = jnp.sqrt(t2)
-    # V^-1 = I - W/2 + d W^2 with d = (1 - th sin th / (2 (1 - cos th))) / th^2
-    d = jnp.where(small, 1.0 / 12.0 + theta2 / 720.0,
-                  (1.0 - th * jnp.sin(th) / (2.0 * (1.0 - jnp.cos(th)))) / t2)
+    # V^-1 = I - W/2 + d W^2 with d = (1 - (th/2) cot(th/2)) / th^2, by its series at small
+    # angles (the closed form divides by 1 - cos th, which float32 rounds to 0 near 1e-4 rad)
+    d = jnp.where(series,
+                  1.0 / 12.0 + theta2 / 720.0 + theta2**2 / 30240.0 + theta2**3 / 1209600.0,
+                  (1.0 - 0.5 * th / jnp.tan(0.5 * th)) / t2)
     W = _skew(w)
     Vinv = jnp.eye(3, dtype=T.dtype) - 0.5 * W + d[..., None, None] * (W @ W)
     v = jnp.einsum("...ij,...j->...i", Vinv, t)

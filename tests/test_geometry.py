@@ -52,6 +52,41 @@ def test_exp_log_roundtrip_near_identity(xi):
     np.testing.assert_allclose(g.se3_exp(g.se3_log(T)), T, atol=EXP_LOG_TOL)
 
 
+F32_TOL = 1e-6  # float32 exp/log vs a float64 reference, per unit of |xi| (eps 6e-8 x ~10 ops)
+
+
+def _se3_exp_series(xi):
+    """float64 reference: the matrix exponential of the twist by its power series."""
+    v, w = xi[:3], xi[3:]
+    X = np.zeros((4, 4))
+    X[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    X[:3, 3] = v
+    T, term = np.eye(4), np.eye(4)
+    for k in range(1, 40):
+        term = term @ X / k
+        T = T + term
+    return T
+
+
+@pytest.mark.parametrize("angle", [1e-5, 1e-4, 2e-4, 3e-4, 1e-3, 3e-3, 1e-2, 0.1, 0.45, 0.55, 1.0, 2.5])
+def test_float32_exp_log_accurate_at_small_angles(angle):
+    # Refinement deltas are 1e-4 - 1e-2 rad. The closed forms divide by 1 - cos(theta), which
+    # float32 rounds to 0 (or 100 % off) near 3e-4 rad: se3_log gave NaN or 0.3 mm errors there.
+    rng = np.random.default_rng(int(angle * 1e6))
+    for scale in (1e-3, 0.1, 1.0):
+        w = rng.normal(size=3)
+        v = rng.normal(size=3)
+        xi = np.r_[v / np.linalg.norm(v) * scale, w / np.linalg.norm(w) * angle]
+        T_ref = _se3_exp_series(xi)
+        tol = F32_TOL * max(1.0, np.abs(xi).max())
+        T32 = np.asarray(g.se3_exp(jnp.asarray(xi, jnp.float32)))
+        assert T32.dtype == np.float32
+        np.testing.assert_allclose(T32, T_ref, atol=tol)
+        log32 = np.asarray(g.se3_log(jnp.asarray(T_ref, jnp.float32)))
+        assert np.all(np.isfinite(log32))
+        np.testing.assert_allclose(log32, xi, atol=tol)
+
+
 def test_exp_is_rigid_and_batched():
     xi = np.random.default_rng(0).normal(size=(4, 3, 6))
     T = np.asarray(g.se3_exp(xi))
