@@ -105,6 +105,9 @@ def _errors(queries, results):
     return float(np.median(np.asarray(t))), float(np.median(np.asarray(r)))
 
 
+SCENE_QUERIES = 16  # full mode: the scene's median over 8 moved by 0.1 mm with the pixel draw
+
+
 def scene_queries(num_queries: int):
     """The default synthetic scene's map render_fn and its first queries with PnP starts."""
     from jaxloc.data import load_scene
@@ -192,7 +195,7 @@ def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
     out["refine_lm_batch_s_per_query"] = (time.perf_counter() - t_start) / len(images)
 
     if not quick:
-        scene_fn, scene_q = scene_queries(8)
+        scene_fn, scene_q = scene_queries(SCENE_QUERIES)
         scene_variants = {
             "lm": (base, None),
             "jaxopt_lm": (dataclasses.replace(base, solver="jaxopt_lm"), None),

@@ -77,8 +77,9 @@ class RefineConfig:
     margin_px: int = 16
     """Pixels are sampled at least this far from the image border (paper code: 50 at 1200x680)."""
     sampling: str = "uniform"
-    """"uniform" (integer pixels, uniform inside the margin) or "gradient" (drawn with
-    probability ~ query-image gradient magnitude, plus a floor). Deterministic given the key.
+    """"uniform" (uniform inside the margin) or "gradient" (a pixel drawn with probability ~
+    query-image gradient magnitude, plus a floor, then a uniform position inside it); both
+    sub-pixel (see :func:`sample_pixels`). Deterministic given the key.
     Measured on the textured box: gradient 0.17 mm / 0.0036 deg vs uniform 0.40 mm / 0.0081 deg,
     but gradient sampling piles pixels onto the edges of an occluder in the query (the occluder
     test fails with it), so uniform is the default."""
@@ -103,14 +104,17 @@ class RefineConfig:
     coarse_pixel_fraction: float = 0.25
     """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
     rtol: float = 1e-2
-    atol: float = 1e-3
+    atol: float = 2e-4
     """Convergence tolerances of the least-squares solvers: optimistix stops once both the RMS
     over the 6 tangent coordinates (m, rad) of step / (atol + rtol |delta|) and the RMS over
     the residuals of change / (atol + rtol |r|) are below 1. With Gauss-Newton's quadratic
-    convergence the error is then far below the last step. Measured on the textured box (6
-    queries, 3-10 cm / 1-3 deg starts): 0.12 mm in 10-16 steps, against 0.13 mm in 12-26 with
-    1e-3 / 1e-4; optimistix's default max norm over the 24k residuals stopped a solve only
-    after 17-28 steps where 6 had converged."""
+    convergence the error would be far below the last step, but the Cauchy loss makes it
+    linear on a rendered scene (each step closes ~25 % of the gap: Gauss-Newton overrates the
+    curvature of the pixels beyond the robust scale), so the last step still says how far the
+    pose is from the optimum: atol 1e-3 stopped 1-2 mm short. Measured on the default scene
+    (24 queries from PnP, 2.04 mm): atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm in 12.5,
+    2e-4 0.69 mm in 14, 1e-4 0.67-0.68 mm in 19-20. optimistix's default max norm over the
+    24k residuals stopped a solve only after 17-28 steps where 6 had converged (box)."""
     robust_loss: str = "cauchy"
     """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
     robust_scale: float = 0.02
@@ -192,13 +196,20 @@ class RefineResult:
 
 def sample_pixels(query_rgb: Float[Array, "h w 3"], config: RefineConfig, key
                   ) -> Float[Array, "n 2"]:
-    """N integer pixel positions (u, v) inside the margin; see ``RefineConfig.sampling``."""
+    """N sub-pixel positions (u, v) inside the margin; see ``RefineConfig.sampling``.
+
+    Continuous, not integer: at an integer position a bilinear read returns the raw texel,
+    half a pixel away it averages four. Had the pixels sat on integers, the warping cost at
+    ``delta = 0`` would read the sharp query exactly while any other ``delta`` reads it
+    smoothed, and the rendering (smoother than a photograph) then matches every pose but the
+    start better: the cost had a spike at the start pose and the solve left it in a random
+    direction (scene: LM from the true pose drifted 1-5 mm; now 0.2-1 mm)."""
     h, w = query_rgb.shape[0], query_rgb.shape[1]
     m, n = config.margin_px, config.num_pixels
     if config.sampling == "uniform":
         ku, kv = jax.random.split(key)
-        u = jax.random.randint(ku, (n,), m, w - m)
-        v = jax.random.randint(kv, (n,), m, h - m)
+        u = jax.random.uniform(ku, (n,), query_rgb.dtype, m, w - 1 - m)
+        v = jax.random.uniform(kv, (n,), query_rgb.dtype, m, h - 1 - m)
     else:
         grey = gaussian_blur(jnp.mean(query_rgb, -1, keepdims=True), 1.0)[..., 0]
         gx = jnp.zeros_like(grey).at[:, 1:-1].set(0.5 * (grey[:, 2:] - grey[:, :-2]))
@@ -211,6 +222,11 @@ def sample_pixels(query_rgb: Float[Array, "h w 3"], config: RefineConfig, key
         idx = jnp.minimum(idx, cdf.shape[0] - 1)
         wc = w - 2 * m
         u, v = idx % wc + m, idx // wc + m
+        # a uniform position inside the drawn pixel's cell
+        jitter = jax.random.uniform(jax.random.fold_in(key, 1), (2, n), query_rgb.dtype,
+                                    -0.5, 0.5)
+        u = jnp.clip(u + jitter[0], m, w - 1 - m)
+        v = jnp.clip(v + jitter[1], m, h - 1 - m)
     return jnp.stack([u, v], -1).astype(query_rgb.dtype)
 
 
