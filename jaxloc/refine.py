@@ -296,7 +296,7 @@ def _robust_residual(delta, args, config: RefineConfig):
 def _robust_residual_and_jacobian(delta, problem: WarpProblem, k, config: RefineConfig):
     """:func:`_lsq_residual` (3, n) and its exact Jacobian (6, 3, n),
     ``d(s r)/d delta = s J + r (ds/dx) (2 r^T J / k^2)``, from the warp's analytic one."""
-    r, J = residual_and_jacobian(delta, problem)
+    r, J, _ = residual_and_jacobian(delta, problem)
     if k is None:
         return r, J
     # explicit sums over the 3 channels: XLA CPU reduces a middle axis slowly
@@ -459,14 +459,16 @@ def _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config: Ref
 
 # ----------------------------------------------------------------------------- covariance
 
-def _covariance(problem: WarpProblem, T_new_init, num_valid):
-    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring).
+def _covariance(problem: WarpProblem, T_new_init):
+    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring), with
+    ``n_valid`` the pixels valid there.
 
     ``J = J_delta D``: the warp's analytic Jacobian at ``delta = log(T_new_init)`` times the
     6x6 ``D = d log(exp(eps) T_new_init) / d eps`` at ``eps = 0``."""
     delta = se3_log(T_new_init)
     D = jax.jacfwd(lambda eps: se3_log(se3_exp(eps) @ T_new_init))(jnp.zeros_like(delta))
-    r, J_delta = residual_and_jacobian(delta, problem)
+    r, J_delta, valid = residual_and_jacobian(delta, problem)
+    num_valid = jnp.sum(valid)
     # J^T J from its 21 distinct entries, each a sum over (channel, pixel): the (6, 3n) matrix
     # product took 1 ms on XLA CPU
     upper = {(a, b): jnp.sum(J_delta[a] * J_delta[b]) for a in range(6) for b in range(a, 6)}
@@ -589,8 +591,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         f: jnp.where(refined, getattr(last_problem, f), getattr(problem0, f))
         for f in ("xyz_cam", "rgb_rendered", "weight")})
     T_cov = jnp.where(refined, T_last, jnp.eye(4, dtype=T_out.dtype))
-    _, valid_cov = residual_and_mask(se3_log(T_cov), cov_problem)
-    cov = _covariance(cov_problem, T_cov, jnp.sum(valid_cov))
+    cov = _covariance(cov_problem, T_cov)
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 

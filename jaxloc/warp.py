@@ -169,9 +169,10 @@ def residual(delta: Float[Array, "6"], problem: WarpProblem) -> Float[Array, "n 
 
 
 def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
-                          ) -> tuple[Float[Array, "3 n"], Float[Array, "6 3 n"]]:
-    """:func:`residual` and its exact Jacobian d r / d delta in one pass, channel-first:
-    ``r[c, i]`` is ``residual(delta, problem)[i, c]`` and ``J[k, c, i] = d r[c, i] / d delta_k``.
+                          ) -> tuple[Float[Array, "3 n"], Float[Array, "6 3 n"], Bool[Array, "n"]]:
+    """:func:`residual` and its exact Jacobian d r / d delta in one pass, channel-first, with
+    the validity mask m_i: ``r[c, i]`` is ``residual(delta, problem)[i, c]`` and
+    ``J[k, c, i] = d r[c, i] / d delta_k``.
 
     The chain ``r(delta) = sqrt(w) m (I_q(pi(T(delta) x)) - c)`` written out per pixel: the pose
     derivative ``dT/d delta`` is a (4, 4, 6) forward-mode Jacobian of :func:`se3_exp` (tiny),
@@ -198,7 +199,7 @@ def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
     gz = -(gu * (xyz_new[0] * inv_z) + gv * (xyz_new[1] * inv_z))
     r = (value - problem.rgb_rendered.T) * scale
     J = gu[None] * dx[0][:, None] + gv[None] * dx[1][:, None] + gz[None] * dx[2][:, None]
-    return r, J
+    return r, J, valid
 
 
 def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h w c"]:

@@ -249,16 +249,17 @@ def test_covariance_equals_autodiff_left_perturbation_x64():
     eps -> residual(log(exp(eps) T)) (the definition)."""
     from jaxloc.geometry import se3_log
     from jaxloc.refine import _covariance
-    from jaxloc.warp import residual
+    from jaxloc.warp import residual, residual_and_mask
     with jax.enable_x64(True):
         problem = _random_problem()
         T = se3_exp(jnp.asarray([0.02, 0.01, -0.03, 0.02, -0.01, 0.03]))
         J = jax.jacfwd(lambda e: residual(se3_log(se3_exp(e) @ T), problem).ravel())(jnp.zeros(6))
         r = residual(se3_log(T), problem).ravel()
+        n_valid = int(jnp.sum(residual_and_mask(se3_log(T), problem)[1]))
         H = J.T @ J
-        want = jnp.sum(r * r) / (3 * 250 - 6) * jnp.linalg.inv(H + 1e-9 * jnp.trace(H) / 6
-                                                              * jnp.eye(6))
-        got = _covariance(problem, T, jnp.asarray(250))
+        want = jnp.sum(r * r) / (3 * n_valid - 6) * jnp.linalg.inv(H + 1e-9 * jnp.trace(H) / 6
+                                                                  * jnp.eye(6))
+        got = _covariance(problem, T)
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9,
                                    atol=1e-12 * float(jnp.abs(want).max()))
 

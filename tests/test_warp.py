@@ -126,7 +126,9 @@ def test_analytic_jacobian_matches_autodiff_x64():
         problem = make_problem(image, camera, uv, jnp.asarray(rng.random((n, 3))),
                                jnp.asarray(rng.uniform(1.0, 3.0, n)), weight)
         delta = jnp.asarray([0.01, -0.02, 0.015, 0.01, 0.005, -0.01])
-        r, J = residual_and_jacobian(delta, problem)
+        r, J, valid = residual_and_jacobian(delta, problem)
+        np.testing.assert_array_equal(np.asarray(valid),
+                                      np.asarray(residual_and_mask(delta, problem)[1]))
         J_ref = jax.jacfwd(residual)(delta, problem)                  # (n, 3, 6)
         np.testing.assert_allclose(np.asarray(r), np.asarray(residual(delta, problem)).T,
                                    atol=1e-14)
