@@ -525,6 +525,21 @@ def _pyramid_level(query_rgb, camera: Camera, sigma: float):
     return gaussian_blur(image, sigma), cam
 
 
+def _mean_costs(problem: WarpProblem, r_a, valid_a, delta_b, config: RefineConfig):
+    """Mean robust cost at a pose with residuals ``r_a`` (mask ``valid_a``) and at ``delta_b``,
+    over the pixels valid at both -> (cost_a, cost_b, valid_b); a non-finite cost_b is inf.
+    The robust loss has the fixed ``robust_scale``, so two poses compare on the same cost."""
+    r_b, valid_b = residual_and_mask(delta_b, problem)
+    both = valid_a & valid_b
+    n_both = jnp.maximum(jnp.sum(both), 1)
+
+    def mean(r):
+        return jnp.sum(jnp.where(both, _robust_rho(jnp.sum(r * r, -1), config), 0)) / n_both
+
+    cost_b = mean(r_b)
+    return mean(r_a), jnp.where(jnp.isfinite(cost_b), cost_b, jnp.inf), valid_b
+
+
 def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
                 rendered=None):
     if rendered is None:
@@ -532,6 +547,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     uv, rgb_r, depth_r = rendered
     problem0 = _problem_from(query_rgb, camera, uv, rgb_r, depth_r, config)
     zero = jnp.zeros(6, query_rgb.dtype)
+    r0, valid0 = residual_and_mask(zero, problem0)
     ok, steps = jnp.asarray(True), jnp.asarray(0, jnp.int32)
 
     if config.solver == "photometric":
@@ -547,8 +563,11 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         robust = config.robust_loss != "none" and not paper
         T = T_world_cam_init
         for rnd in range(config.rerenders):
-            base = problem0 if rnd == 0 else _render_problem(render_fn, query_rgb, camera, T, uv,
-                                                             config)
+            if rnd == 0:
+                base, r_start, valid_start = problem0, r0, valid0
+            else:
+                base = _render_problem(render_fn, query_rgb, camera, T, uv, config)
+                r_start, valid_start = residual_and_mask(zero, base)
             delta = zero
             # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
             # the sharp image; a robust solve takes its scale from the residuals where it
@@ -559,6 +578,14 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                 delta, ok_i, steps_i = _robust_solve(level, delta, config, robust,
                                                      config.coarse_max_steps, coarse=True)
                 ok, steps = ok & ok_i, steps + steps_i
+            if coarse:
+                # the blurred levels' optimum is biased and loose (few pixels, weak gradients):
+                # from a good start it is farther off than the start (scene, PnP starts at
+                # 0.7-9 mm: 1-19 mm after the level), so the sharp image starts from it only
+                # if it lowers the sharp cost
+                cost_start, cost_coarse, _ = _mean_costs(base, r_start, valid_start, delta,
+                                                         config)
+                delta = jnp.where(cost_coarse < cost_start, delta, zero)
             delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust)
             T = T @ invert_pose(se3_exp(delta))
         T_final = T
@@ -566,13 +593,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
 
     # Acceptance on the first rendering: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
     delta_total = se3_log(invert_pose(T_final) @ T_world_cam_init)
-    r0, valid0 = residual_and_mask(zero, problem0)
-    rf, validf = residual_and_mask(delta_total, problem0)
-    both = valid0 & validf
-    n_both = jnp.maximum(jnp.sum(both), 1)
-    cost_initial = jnp.sum(jnp.where(both, _robust_rho(jnp.sum(r0 * r0, -1), config), 0)) / n_both
-    cost_final = jnp.sum(jnp.where(both, _robust_rho(jnp.sum(rf * rf, -1), config), 0)) / n_both
-    cost_final = jnp.where(jnp.isfinite(cost_final), cost_final, jnp.inf)
+    cost_initial, cost_final, validf = _mean_costs(problem0, r0, valid0, delta_total, config)
     n0, nf = jnp.sum(valid0), jnp.sum(validf)
     finite = jnp.all(jnp.isfinite(T_final))
     enough_final = (nf >= config.min_valid_pixels) & (nf >= config.min_valid_fraction * n0)
