@@ -10,7 +10,7 @@ of :mod:`jaxloc.warp` (Eq. 10-11). The perturbation is on the left of the world-
 
 Where the paper runs 250-500 Adam steps on Eq. 10, we solve the squared form with
 Levenberg-Marquardt (``optimistix``; ``jaxopt`` as a second backend, Gauss-Newton as a third),
-with a robust loss (Cauchy by default, re-weighted at every iterate, adaptive scale), a
+with a robust loss (Geman-McClure by default, re-weighted at every iterate, adaptive scale), a
 blurred query pyramid solved coarse to fine (default one level, sigma 4 px, built at a quarter
 of the resolution, on a quarter of the pixels), and optionally R re-renders. The solvers'
 linearisation uses the warp's closed-form Jacobian (:func:`jaxloc.warp.residual_and_jacobian`)
@@ -37,6 +37,7 @@ import functools
 from typing import Callable
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -60,11 +61,13 @@ STATUS_NAMES = ("refined", "fallback: too few valid pixels", "fallback: cost inc
                 "fallback: solver failed")
 
 SOLVERS = ("lm", "gauss_newton", "jaxopt_lm", "adam", "photometric")
-ROBUST_LOSSES = ("none", "huber", "cauchy")
+ROBUST_LOSSES = ("none", "huber", "cauchy", "geman_mcclure")
+ADAPTIVE_FACTORS = {"none": 0.0, "huber": 1.5, "cauchy": 1.5, "geman_mcclure": 3.0}
 SAMPLINGS = ("uniform", "gradient")
 _SCALE_SAMPLE = 1024  # pixels whose median residual sets the adaptive robust scale
 _SCALE_CHANGE = 0.25  # a further robust round runs only if the adaptive scale moved by this much
 _NORM = optx.rms_norm  # termination norm (see RefineConfig.rtol)
+_GRADIENT_FLOOR = 0.05  # gradient sampling: density ~ |grad| + this times its mean
 _UNINFORMATIVE_VARIANCE = 1e6  # covariance diagonal reported when too few pixels constrain the pose
 
 
@@ -108,15 +111,21 @@ class RefineConfig:
     """Convergence tolerances of the least-squares solvers: optimistix stops once both the RMS
     over the 6 tangent coordinates (m, rad) of step / (atol + rtol |delta|) and the RMS over
     the residuals of change / (atol + rtol |r|) are below 1. With Gauss-Newton's quadratic
-    convergence the error would be far below the last step, but the Cauchy loss makes it
+    convergence the error would be far below the last step, but a robust loss makes it
     linear on a rendered scene (each step closes ~25 % of the gap: Gauss-Newton overrates the
     curvature of the pixels beyond the robust scale), so the last step still says how far the
     pose is from the optimum: atol 1e-3 stopped 1-2 mm short. Measured on the default scene
-    (24 queries from PnP, 2.04 mm): atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm in 12.5,
+    with the Cauchy loss (24 queries from PnP, 2.04 mm): atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm in 12.5,
     2e-4 0.69 mm in 14, 1e-4 0.67-0.68 mm in 19-20. optimistix's default max norm over the
     24k residuals stopped a solve only after 17-28 steps where 6 had converged (box)."""
-    robust_loss: str = "cauchy"
-    """"none", "huber" or "cauchy" on the per-pixel colour residual norm (against occluders)."""
+    robust_loss: str = "geman_mcclure"
+    """"none", "huber", "cauchy" or "geman_mcclure" on the per-pixel colour residual norm
+    (against occluders and badly rendered pixels). With x = e^2 / k^2: Huber is linear beyond
+    k, Cauchy k^2 log(1 + x) grows logarithmically, Geman-McClure k^2 x / (1 + x) saturates
+    (an outlier's pull falls as 1 / e^3). Measured on the default scene, 8192 pixels, PnP starts
+    (queries 0-24 | 24-56): plain L2 2.0 mm (no better than PnP: rendering outliers dominate),
+    Cauchy 0.64 | 0.56 mm, Geman-McClure 0.49 | 0.48 mm and rotation 0.012 | 0.016 deg against
+    0.018; on the textured box from 3-10 cm starts 0.12 mm against Cauchy's 0.10."""
     robust_scale: float = 0.02
     """Robust loss scale k, in colour units (images in [0, 1])."""
     robust_iterations: int = 5
@@ -127,9 +136,13 @@ class RefineConfig:
     sqrt(rho(e^2) / e^2), i.e. re-weighted at every iterate. Measured on the textured
     box from 3-10 cm / 1-3 deg starts: 0.14 mm in 14-27 steps, against 0.40 mm in 30-36 steps
     when each solve kept the weights fixed from its start (classic IRLS)."""
-    robust_adaptive: float = 1.5
+    robust_adaptive: float | None = None
     """Scale k_t = max(robust_scale, robust_adaptive * median_i |r_i|) from the residuals where a
-    solve starts: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k."""
+    solve starts: mild far from the optimum (wide basin), robust_scale once aligned. 0 = fixed k;
+    None = the loss's own default (``ADAPTIVE_FACTORS``), measured on the default scene:
+    Geman-McClure 3 (queries 24-56: 2 -> 0.54 mm, 3 -> 0.48, 4 -> 0.55, 6 -> 0.65; queries
+    0-24: 1.5 -> 0.64, 3 -> 0.49), Cauchy and Huber 1.5 (Cauchy, queries 0-24: 1.5 -> 0.64 mm,
+    2.5 -> 0.74, 4 -> 0.86)."""
     rerenders: int = 1
     """R: render at the current pose and solve again, R times in all (paper: 1)."""
     pyramid_sigmas: tuple[float, ...] = (4.0,)
@@ -142,6 +155,12 @@ class RefineConfig:
     adam_lr: float = 1e-3
     adam_steps: int = 250
     """Adam settings of the "adam" and "photometric" ablations (the paper's)."""
+
+    def adaptive_factor(self) -> float:
+        """``robust_adaptive``, or the robust loss's default when it is None."""
+        if self.robust_adaptive is None:
+            return ADAPTIVE_FACTORS[self.robust_loss]
+        return self.robust_adaptive
 
     def __post_init__(self):
         def bad(what):
@@ -215,7 +234,7 @@ def sample_pixels(query_rgb: Float[Array, "h w 3"], config: RefineConfig, key
         gx = jnp.zeros_like(grey).at[:, 1:-1].set(0.5 * (grey[:, 2:] - grey[:, :-2]))
         gy = jnp.zeros_like(grey).at[1:-1].set(0.5 * (grey[2:] - grey[:-2]))
         g = jnp.sqrt(gx**2 + gy**2)[m:h - m, m:w - m]
-        g = g + 0.05 * jnp.mean(g) + 1e-12  # keep flat regions reachable
+        g = g + _GRADIENT_FLOOR * jnp.mean(g) + 1e-12  # keep flat regions reachable
         # inverse-CDF draw (categorical() would build an (N, pixels) Gumbel array)
         cdf = jnp.cumsum(g.ravel())
         idx = jnp.searchsorted(cdf, jax.random.uniform(key, (n,), cdf.dtype) * cdf[-1])
@@ -240,6 +259,8 @@ def _robust_rho(e2, config: RefineConfig):
         return jnp.where(e <= k, e2, 2 * k * e - k * k)
     if config.robust_loss == "cauchy":
         return k * k * jnp.log1p(e2 / (k * k))
+    if config.robust_loss == "geman_mcclure":
+        return e2 / (1.0 + e2 / (k * k))
     return e2
 
 
@@ -250,21 +271,30 @@ def _robust_weight(e2, config: RefineConfig, k=None):
         return jnp.minimum(1.0, k / jnp.sqrt(e2 + 1e-20))
     if config.robust_loss == "cauchy":
         return 1.0 / (1.0 + e2 / (k * k))
+    if config.robust_loss == "geman_mcclure":
+        return 1.0 / (1.0 + e2 / (k * k)) ** 2
     return jnp.ones_like(e2)
 
 
-def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
-    """Robust scale k_t = max(robust_scale, robust_adaptive * median |r_i|) at ``delta``."""
-    k = jnp.asarray(config.robust_scale, problem.xyz_cam.dtype)
-    if config.robust_adaptive > 0:
-        # the pixels are a random draw: the first _SCALE_SAMPLE suffice for the median
-        sub = problem.replace(**{f: getattr(problem, f)[:_SCALE_SAMPLE]
-                                 for f in ("xyz_cam", "rgb_rendered", "weight")})
-        r, valid = residual_and_mask(delta, sub)
-        e = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(r * r, -1)))
-        med = jnp.nanmedian(jnp.where(valid, e, jnp.nan))
-        k = jnp.maximum(k, config.robust_adaptive * jnp.where(jnp.isfinite(med), med, 0.0))
+def _scale_from(e2, valid, config: RefineConfig):
+    """Robust scale k_t = max(robust_scale, robust_adaptive * median |r_i|) from squared
+    residual norms ``e2`` (n,) and their mask; the pixels are a random draw, so the first
+    ``_SCALE_SAMPLE`` suffice for the median."""
+    k = jnp.asarray(config.robust_scale, e2.dtype)
+    factor = config.adaptive_factor()
+    if factor > 0:
+        e = jax.lax.stop_gradient(jnp.sqrt(e2[:_SCALE_SAMPLE]))
+        med = jnp.nanmedian(jnp.where(valid[:_SCALE_SAMPLE], e, jnp.nan))
+        k = jnp.maximum(k, factor * jnp.where(jnp.isfinite(med), med, 0.0))
     return k
+
+
+def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
+    """:func:`_scale_from` the residuals at ``delta`` (of the first ``_SCALE_SAMPLE`` pixels)."""
+    sub = problem.replace(**{f: getattr(problem, f)[:_SCALE_SAMPLE]
+                             for f in ("xyz_cam", "rgb_rendered", "weight")})
+    r, valid = residual_and_mask(delta, sub)
+    return _scale_from(jnp.sum(r * r, -1), valid, config)
 
 
 def _robust_s2(x, config: RefineConfig):
@@ -275,6 +305,8 @@ def _robust_s2(x, config: RefineConfig):
         s2 = jnp.where(small, 1.0 - 0.5 * x + x * x / 3.0, jnp.log1p(xs) / xs)
         ds2 = jnp.where(small, -0.5 + 2.0 * x / 3.0, (xs / (1.0 + xs) - jnp.log1p(xs)) / (xs * xs))
         return s2, ds2
+    if config.robust_loss == "geman_mcclure":  # rho = k^2 x / (1 + x)
+        return 1.0 / (1.0 + x), -1.0 / (1.0 + x) ** 2
     # huber: rho = 2 k e - k^2 beyond k
     big = x > 1.0
     xb = jnp.where(big, x, 1.0)
@@ -357,6 +389,44 @@ def _warping_loss(delta, problem: WarpProblem):
     return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
+class GramCholesky(lx.AbstractLinearSolver):
+    """Least squares ``min |A x - b|`` for a tall ``A`` (m, n) with small n, by the normal
+    equations formed as one matrix product: ``(A^T A) x = A^T b``, Cholesky on the n x n.
+
+    The same solution as ``lx.Normal(lx.Cholesky())`` (which the tests check), cheaper on CPU:
+    that one multiplies the materialised operator by its transpose through n vmapped operator
+    products, 0.66 ms against 0.17 ms here for an LM step at 8192 pixels (A is 24582 x 6), a
+    third of the step. Like ``lx.Cholesky`` it does not check definiteness: a singular
+    ``A^T A`` gives a non-finite solution, which the caller treats as a solver failure.
+    Not differentiable (the refinement never differentiates through its solver)."""
+
+    def init(self, operator, options):
+        del options
+        y = operator.in_structure()  # an array (the pose tangent)
+        basis = jnp.eye(operator.in_size(), dtype=y.dtype)
+        # A^T (n, m) row by row, each row contiguous: XLA CPU forms A^T A from it 3x faster
+        # than from lineax's (m, n) as_matrix()
+        A_T = jax.vmap(lambda e: jax.flatten_util.ravel_pytree(operator.mv(e.reshape(y.shape)))[0])(basis)
+        factor, _ = jax.scipy.linalg.cho_factor(A_T @ A_T.T)
+        return A_T, factor
+
+    def compute(self, state, vector, options):
+        del options
+        A_T, factor = state
+        b, _ = jax.flatten_util.ravel_pytree(vector)
+        x = jax.scipy.linalg.cho_solve((factor, False), A_T @ b)
+        return x, lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        raise NotImplementedError("GramCholesky does not support differentiation")
+
+    def conj(self, state, options):
+        raise NotImplementedError("GramCholesky does not support differentiation")
+
+    def assume_full_rank(self):
+        return True
+
+
 def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k=None,
            coarse: bool = False):
     """One least-squares solve from ``delta0`` -> (delta, ok, num_steps); ``k`` = robust scale
@@ -371,7 +441,7 @@ def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k
         # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
         loose = config.coarse_tol_factor if coarse else 1.0
         solver = cls(rtol=config.rtol * loose, atol=config.atol * loose, norm=_NORM,
-                     linear_solver=lx.Normal(lx.Cholesky()))
+                     linear_solver=GramCholesky())
         fn = functools.partial(_lsq_residual, config=config)
         sol = optx.least_squares(fn, solver, delta0, args=(problem, k), max_steps=max_steps,
                                  throw=False)
@@ -392,16 +462,6 @@ def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k
         ok, steps = jnp.asarray(True), jnp.asarray(config.adam_steps)
     finite = jnp.all(jnp.isfinite(delta))
     return jnp.where(finite, delta, delta0), ok & finite, jnp.asarray(steps, jnp.int32)
-
-
-def _weighted_at(problem: WarpProblem, delta, config: RefineConfig, robust: bool) -> WarpProblem:
-    """The problem with the robust weights rho'(e^2) of the residuals at ``delta`` folded in
-    (for the covariance)."""
-    if not robust:
-        return problem
-    k = _adaptive_scale(delta, problem, config)
-    r, _ = residual_and_mask(delta, problem)
-    return problem.replace(weight=problem.weight * _robust_weight(jnp.sum(r * r, -1), config, k))
 
 
 def _robust_solve(problem: WarpProblem, delta, config: RefineConfig, robust: bool,
@@ -459,21 +519,21 @@ def _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config: Ref
 
 # ----------------------------------------------------------------------------- covariance
 
-def _covariance(problem: WarpProblem, T_new_init):
-    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (Sec. docstring), with
-    ``n_valid`` the pixels valid there.
+def _log_left_jacobian(T_new_init):
+    """``D = d log(exp(eps) T_new_init) / d eps`` at ``eps = 0`` (6x6)."""
+    zero = jnp.zeros(6, T_new_init.dtype)
+    return jax.jacfwd(lambda eps: se3_log(se3_exp(eps) @ T_new_init))(zero)
 
-    ``J = J_delta D``: the warp's analytic Jacobian at ``delta = log(T_new_init)`` times the
-    6x6 ``D = d log(exp(eps) T_new_init) / d eps`` at ``eps = 0``."""
-    delta = se3_log(T_new_init)
-    D = jax.jacfwd(lambda eps: se3_log(se3_exp(eps) @ T_new_init))(jnp.zeros_like(delta))
-    r, J_delta, valid = residual_and_jacobian(delta, problem)
+
+def _covariance_from(r, J_delta, valid, D):
+    """sigma^2 (J^T W J)^-1 of the left perturbation at ``T_new_init`` (module docstring) from
+    the weighted residuals ``r`` (3, n) at ``delta = log(T_new_init)``, their Jacobian
+    ``J_delta`` (6, 3, n) in ``delta`` (:func:`jaxloc.warp.residual_and_jacobian`) and mask
+    (n,): ``J = J_delta D``, with ``D`` from :func:`_log_left_jacobian` (the identity at
+    ``delta = 0``) and ``n_valid`` the pixels valid there."""
     num_valid = jnp.sum(valid)
-    # J^T J from its 21 distinct entries, each a sum over (channel, pixel): the (6, 3n) matrix
-    # product took 1 ms on XLA CPU
-    upper = {(a, b): jnp.sum(J_delta[a] * J_delta[b]) for a in range(6) for b in range(a, 6)}
-    H = jnp.stack([jnp.stack([upper[min(a, b), max(a, b)] for b in range(6)]) for a in range(6)])
-    H = D.T @ H @ D
+    M = J_delta.reshape(6, -1)  # (6, 3n) rows contiguous: the fastest J^T J on XLA CPU
+    H = D.T @ (M @ M.T) @ D
     dof = jnp.maximum(3 * num_valid - 6, 1)
     sigma2 = jnp.sum(r * r) / dof
     scale = jnp.trace(H) / 6 + 1e-30
@@ -525,19 +585,18 @@ def _pyramid_level(query_rgb, camera: Camera, sigma: float):
     return gaussian_blur(image, sigma), cam
 
 
-def _mean_costs(problem: WarpProblem, r_a, valid_a, delta_b, config: RefineConfig):
-    """Mean robust cost at a pose with residuals ``r_a`` (mask ``valid_a``) and at ``delta_b``,
-    over the pixels valid at both -> (cost_a, cost_b, valid_b); a non-finite cost_b is inf.
-    The robust loss has the fixed ``robust_scale``, so two poses compare on the same cost."""
-    r_b, valid_b = residual_and_mask(delta_b, problem)
+def _mean_costs(e2_a, valid_a, e2_b, valid_b, config: RefineConfig):
+    """Mean robust cost at two poses from their squared residual norms (n,) and masks, over
+    the pixels valid at both -> (cost_a, cost_b); a non-finite cost_b is inf. The robust loss
+    has the fixed ``robust_scale``, so the two poses compare on the same cost."""
     both = valid_a & valid_b
     n_both = jnp.maximum(jnp.sum(both), 1)
 
-    def mean(r):
-        return jnp.sum(jnp.where(both, _robust_rho(jnp.sum(r * r, -1), config), 0)) / n_both
+    def mean(e2):
+        return jnp.sum(jnp.where(both, _robust_rho(e2, config), 0)) / n_both
 
-    cost_b = mean(r_b)
-    return mean(r_a), jnp.where(jnp.isfinite(cost_b), cost_b, jnp.inf), valid_b
+    cost_b = mean(e2_b)
+    return mean(e2_a), jnp.where(jnp.isfinite(cost_b), cost_b, jnp.inf)
 
 
 def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
@@ -547,27 +606,28 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     uv, rgb_r, depth_r = rendered
     problem0 = _problem_from(query_rgb, camera, uv, rgb_r, depth_r, config)
     zero = jnp.zeros(6, query_rgb.dtype)
-    r0, valid0 = residual_and_mask(zero, problem0)
+    # residuals (3, n) and Jacobian at the start: its acceptance cost and fallback covariance
+    r0, J0, valid0 = residual_and_jacobian(zero, problem0)
+    e2_0 = jnp.sum(r0 * r0, 0)
     ok, steps = jnp.asarray(True), jnp.asarray(0, jnp.int32)
+    # The "adam" ablation is the paper's: one level, its own (L2-norm) loss, no re-weighting.
+    robust = config.robust_loss != "none" and config.solver not in ("adam", "photometric")
 
     if config.solver == "photometric":
         T_final = _photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config)
         steps = jnp.asarray(config.adam_steps, jnp.int32)
-        last_problem, T_last = problem0, invert_pose(T_final) @ T_world_cam_init
     else:
-        # The "adam" ablation is the paper's: one level, its own (L2-norm) loss, no re-weighting.
-        paper = config.solver == "adam"
-        sigmas = () if paper else config.pyramid_sigmas
+        sigmas = () if config.solver == "adam" else config.pyramid_sigmas
         coarse = [_pyramid_level(query_rgb, camera, s) for s in sigmas]
         n_coarse = max(7, int(round(config.num_pixels * config.coarse_pixel_fraction)))
-        robust = config.robust_loss != "none" and not paper
         T = T_world_cam_init
         for rnd in range(config.rerenders):
             if rnd == 0:
-                base, r_start, valid_start = problem0, r0, valid0
+                base, e2_start, valid_start = problem0, e2_0, valid0
             else:
                 base = _render_problem(render_fn, query_rgb, camera, T, uv, config)
                 r_start, valid_start = residual_and_mask(zero, base)
+                e2_start = jnp.sum(r_start * r_start, -1)
             delta = zero
             # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
             # the sharp image; a robust solve takes its scale from the residuals where it
@@ -583,17 +643,21 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                 # from a good start it is farther off than the start (scene, PnP starts at
                 # 0.7-9 mm: 1-19 mm after the level), so the sharp image starts from it only
                 # if it lowers the sharp cost
-                cost_start, cost_coarse, _ = _mean_costs(base, r_start, valid_start, delta,
-                                                         config)
+                r_c, valid_c = residual_and_mask(delta, base)
+                cost_start, cost_coarse = _mean_costs(e2_start, valid_start,
+                                                      jnp.sum(r_c * r_c, -1), valid_c, config)
                 delta = jnp.where(cost_coarse < cost_start, delta, zero)
             delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust)
             T = T @ invert_pose(se3_exp(delta))
         T_final = T
-        last_problem, T_last = _weighted_at(base, delta, config, robust), se3_exp(delta)
 
-    # Acceptance on the first rendering: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
-    delta_total = se3_log(invert_pose(T_final) @ T_world_cam_init)
-    cost_initial, cost_final, validf = _mean_costs(problem0, r0, valid0, delta_total, config)
+    # Acceptance and covariance on the first rendering, from one residual + Jacobian pass at
+    # the candidate: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
+    T_new_init = invert_pose(T_final) @ T_world_cam_init
+    delta_total = se3_log(T_new_init)
+    rf, Jf, validf = residual_and_jacobian(delta_total, problem0)
+    e2_f = jnp.sum(rf * rf, 0)
+    cost_initial, cost_final = _mean_costs(e2_0, valid0, e2_f, validf, config)
     n0, nf = jnp.sum(valid0), jnp.sum(validf)
     finite = jnp.all(jnp.isfinite(T_final))
     enough_final = (nf >= config.min_valid_pixels) & (nf >= config.min_valid_fraction * n0)
@@ -606,13 +670,13 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     refined = status == STATUS_REFINED
     T_out = jnp.where(refined, T_final, T_world_cam_init)
 
-    # one covariance, of the returned pose: the last solve's problem, or the first rendering's
-    # (the query image is the same in both: selecting it too would copy it)
-    cov_problem = problem0.replace(**{
-        f: jnp.where(refined, getattr(last_problem, f), getattr(problem0, f))
-        for f in ("xyz_cam", "rgb_rendered", "weight")})
-    T_cov = jnp.where(refined, T_last, jnp.eye(4, dtype=T_out.dtype))
-    cov = _covariance(cov_problem, T_cov)
+    # the covariance of the returned pose; a refined one weighs its pixels by the robust
+    # weights rho'(e^2) at the scale the residuals there give
+    if robust:
+        w = jnp.sqrt(_robust_weight(e2_f, config, _scale_from(e2_f, validf, config)))
+        rf, Jf = rf * w, Jf * w
+    cov = jnp.where(refined, _covariance_from(rf, Jf, validf, _log_left_jacobian(T_new_init)),
+                    _covariance_from(r0, J0, valid0, jnp.eye(6, dtype=r0.dtype)))
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 

@@ -106,12 +106,13 @@ def test_robust_loss_downweights_an_occluder(plane_case):
     occluded[30:70, 50:98] = np.array([1.0, 0.0, 1.0])  # a magenta box over 10 % of the image
     T_init = _perturb(T_gt, 0.03, 1.0, seed=4)
     errors = {}
-    for loss in ("none", "cauchy"):  # huber: in the slow ablation test
+    for loss in ("none", "cauchy", "geman_mcclure"):  # huber: in the slow ablation test
         cfg = dataclasses.replace(CONFIG, robust_loss=loss)
         res = refine_pose(render_fn, occluded, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
         errors[loss] = float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0])
-    assert errors["cauchy"] < 0.1 * errors["none"], errors
-    assert errors["cauchy"] < 1e-2, errors  # from a 3 cm start (plain LM: ~20 cm, dragged off)
+    for loss in ("cauchy", "geman_mcclure"):
+        assert errors[loss] < 0.1 * errors["none"], errors
+        assert errors[loss] < 1e-2, errors  # from a 3 cm start (plain LM: ~20 cm, dragged off)
 
 
 def test_covariance_symmetric_psd_and_shrinks_with_more_pixels(plane_case):
@@ -183,11 +184,12 @@ def test_render_once_then_refine_equals_refine(plane_case):
     assert int(a.status) == int(b.status)
 
 
-@pytest.mark.parametrize("loss", ["cauchy", "huber"])
+@pytest.mark.parametrize("loss", ["cauchy", "huber", "geman_mcclure"])
 def test_robust_residual_squared_norm_is_the_robust_cost(loss):
     """One least-squares solve minimises sum rho(|r_i|^2): the scaled rows' squared norms equal
-    rho in closed form (Cauchy k^2 log(1 + e^2/k^2); Huber e^2 inside k, 2 k e - k^2 beyond),
-    across the small-residual series branch and large residuals."""
+    rho in closed form (Cauchy k^2 log(1 + e^2/k^2); Huber e^2 inside k, 2 k e - k^2 beyond;
+    Geman-McClure e^2 / (1 + e^2/k^2)), across the small-residual series branch and large
+    residuals."""
     from jaxloc.refine import _robust_residual
     from jaxloc.warp import WarpProblem
 
@@ -205,6 +207,8 @@ def test_robust_residual_squared_norm_is_the_robust_cost(loss):
     out = np.asarray(_robust_residual(jnp.zeros(6), (problem, jnp.float32(k)), config), np.float64)
     if loss == "cauchy":
         rho = k * k * np.log1p(e**2 / k**2)
+    elif loss == "geman_mcclure":
+        rho = e**2 / (1 + e**2 / k**2)
     else:
         rho = np.where(e <= k, e**2, 2 * k * e - k * k)
     np.testing.assert_allclose(np.sum(out**2, -1), rho, rtol=2e-5)
@@ -223,7 +227,7 @@ def _random_problem(n=300, seed=2):
                         jnp.asarray(rng.uniform(1.0, 3.0, n)), weight)
 
 
-@pytest.mark.parametrize("loss", ["cauchy", "huber", "none"])
+@pytest.mark.parametrize("loss", ["cauchy", "huber", "geman_mcclure", "none"])
 def test_solver_jacobian_matches_autodiff_x64(loss):
     """The least-squares residual's custom JVP (analytic robust chain) against jax.jacfwd of
     the plain-autodiff robust residual, at two robust scales (small- and large-x branches)."""
@@ -248,8 +252,8 @@ def test_covariance_equals_autodiff_left_perturbation_x64():
     """sigma^2 (J^T J)^-1 with J from the analytic chain equals the one with J = jacfwd of
     eps -> residual(log(exp(eps) T)) (the definition)."""
     from jaxloc.geometry import se3_log
-    from jaxloc.refine import _covariance
-    from jaxloc.warp import residual, residual_and_mask
+    from jaxloc.refine import _covariance_from, _log_left_jacobian
+    from jaxloc.warp import residual, residual_and_jacobian, residual_and_mask
     with jax.enable_x64(True):
         problem = _random_problem()
         T = se3_exp(jnp.asarray([0.02, 0.01, -0.03, 0.02, -0.01, 0.03]))
@@ -259,7 +263,8 @@ def test_covariance_equals_autodiff_left_perturbation_x64():
         H = J.T @ J
         want = jnp.sum(r * r) / (3 * n_valid - 6) * jnp.linalg.inv(H + 1e-9 * jnp.trace(H) / 6
                                                                   * jnp.eye(6))
-        got = _covariance(problem, T)
+        r_got, J_got, valid = residual_and_jacobian(se3_log(T), problem)
+        got = _covariance_from(r_got, J_got, valid, _log_left_jacobian(T))
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9,
                                    atol=1e-12 * float(jnp.abs(want).max()))
 
@@ -284,3 +289,25 @@ def test_half_resolution_camera_matches_the_averaged_image():
     got, _ = bilinear_sample(half, uv_half)
     want, _ = bilinear_sample(jnp.asarray(ramp), uv_full)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+
+
+def test_gram_cholesky_equals_lineax_normal_cholesky():
+    """The LM's linear solver: (A^T A) x = A^T b from one matrix product equals lineax's
+    Normal(Cholesky) on a damped tall operator shaped like the solver's ((3, n) residual rows
+    and 6 damping rows)."""
+    import lineax as lx
+    from jaxloc.refine import GramCholesky
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        J = jnp.asarray(rng.normal(size=(6, 3, 500)))
+        r = jnp.asarray(rng.normal(size=(3, 500)))
+        lam = 0.7
+        op = lx.FunctionLinearOperator(lambda d: (jnp.tensordot(d, J, 1), jnp.sqrt(lam) * d),
+                                       jax.ShapeDtypeStruct((6,), jnp.float64))
+        vector = (r, jnp.zeros(6))
+        want = lx.linear_solve(op, vector, lx.Normal(lx.Cholesky())).value
+        got = lx.linear_solve(op, vector, GramCholesky()).value
+        M = np.asarray(J).reshape(6, -1)
+        closed = np.linalg.solve(M @ M.T + lam * np.eye(6), M @ np.asarray(r).ravel())
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(got), closed, rtol=1e-10)
