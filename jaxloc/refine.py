@@ -115,9 +115,11 @@ class RefineConfig:
     linear on a rendered scene (each step closes ~25 % of the gap: Gauss-Newton overrates the
     curvature of the pixels beyond the robust scale), so the last step still says how far the
     pose is from the optimum: atol 1e-3 stopped 1-2 mm short. Measured on the default scene
-    with the Cauchy loss (24 queries from PnP, 2.04 mm): atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm in 12.5,
-    2e-4 0.69 mm in 14, 1e-4 0.67-0.68 mm in 19-20. optimistix's default max norm over the
-    24k residuals stopped a solve only after 17-28 steps where 6 had converged (box)."""
+    (24 queries from PnP, 2.04 mm), Cauchy loss: atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm
+    in 12.5, 2e-4 0.69 mm in 14, 1e-4 0.67-0.68 mm in 19-20; Geman-McClure: 1e-3 0.96 mm in
+    6.5, 5e-4 0.67 mm in 8, 2e-4 0.49 mm in 12, 1e-4 0.52 mm in 14.5. optimistix's default
+    max norm over the 24k residuals stopped a solve only after 17-28 steps where 6 had
+    converged (box)."""
     robust_loss: str = "geman_mcclure"
     """"none", "huber", "cauchy" or "geman_mcclure" on the per-pixel colour residual norm
     (against occluders and badly rendered pixels). With x = e^2 / k^2: Huber is linear beyond
@@ -406,7 +408,10 @@ class GramCholesky(lx.AbstractLinearSolver):
         basis = jnp.eye(operator.in_size(), dtype=y.dtype)
         # A^T (n, m) row by row, each row contiguous: XLA CPU forms A^T A from it 3x faster
         # than from lineax's (m, n) as_matrix()
-        A_T = jax.vmap(lambda e: jax.flatten_util.ravel_pytree(operator.mv(e.reshape(y.shape)))[0])(basis)
+        def row(e):
+            return jax.flatten_util.ravel_pytree(operator.mv(e.reshape(y.shape)))[0]
+
+        A_T = jax.vmap(row)(basis)
         factor, _ = jax.scipy.linalg.cho_factor(A_T @ A_T.T)
         return A_T, factor
 
