@@ -379,7 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "ablations adam (warping + Adam) and photometric (iNeRF-style)")
     p.add_argument("--num-pixels", type=int, default=d.num_pixels, help="pixels rendered once")
     p.add_argument("--rerenders", type=int, default=d.rerenders, help="render + solve rounds")
-    p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss)
+    p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss,
+                   help="robust loss on each pixel's colour residual, against occluders and "
+                        "badly rendered pixels (none = plain least squares)")
     p.add_argument("--no-depth-mask", action="store_true", help="ablation: keep blank pixels")
     p.add_argument("--no-consistency-check", action="store_true",
                    help="keep every refined pose, even one the PnP inliers reject")
