@@ -397,9 +397,11 @@ class GramCholesky(lx.AbstractLinearSolver):
 
     The same solution as ``lx.Normal(lx.Cholesky())`` (which the tests check), cheaper on CPU:
     that one multiplies the materialised operator by its transpose through n vmapped operator
-    products, 0.66 ms against 0.17 ms here for an LM step at 8192 pixels (A is 24582 x 6), a
-    third of the step. Like ``lx.Cholesky`` it does not check definiteness: a singular
-    ``A^T A`` gives a non-finite solution, which the caller treats as a solver failure.
+    products. At 8192 pixels (A is 24582 x 6) the linear solve of an LM step takes 0.46 ms
+    against 0.56-0.66 ms, and a 9-step solve 12.1 ms against 13.0 ms (the Gram product alone
+    is 0.13 ms; the rest is materialising A). Like ``lx.Cholesky`` it does not check
+    definiteness: a singular ``A^T A`` gives a non-finite solution, which the caller treats as
+    a solver failure.
     Not differentiable (the refinement never differentiates through its solver)."""
 
     def init(self, operator, options):
