@@ -64,11 +64,16 @@ def analytic_queries(num_queries: int, seed: int = 0, t_range=(0.03, 0.10), r_ra
 
 
 def _time_per_query(render_fn, queries, config, repeats):
-    """(compile s, median render s, median solve s per query, results of the last repeat).
+    """(compile s, median render s, solve s per query, results of the last repeat).
 
-    The warping solvers get the rendering precomputed; the photometric one renders itself."""
+    The solve time is the median over the queries of each query's fastest repeat: on a shared
+    machine a transient load only ever adds time, and a 20 ms LM solve moved by 25 % between
+    quick runs with one repeat. The warping solvers get the rendering precomputed; the
+    photometric one renders itself, once per query (100x slower, so its noise does not matter
+    and its repeats would take minutes)."""
     images, camera, _, T_init = queries
     photometric = config.solver == "photometric"
+    repeats = 1 if photometric else repeats
 
     def render(b):
         return render_reference(render_fn, images[b], camera, T_init[b], config,
@@ -81,8 +86,9 @@ def _time_per_query(render_fn, queries, config, repeats):
     t0 = time.perf_counter()
     jax.block_until_ready(solve(0, None if photometric else jax.block_until_ready(render(0))))
     compile_s = time.perf_counter() - t0
-    render_times, times, results = [], [], []
-    for _ in range(repeats):
+    render_times, results = [], []
+    times = np.full((repeats, len(images)), np.inf)
+    for i in range(repeats):
         results = []
         for b in range(len(images)):
             rendered = None
@@ -92,10 +98,10 @@ def _time_per_query(render_fn, queries, config, repeats):
                 render_times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             res = jax.block_until_ready(solve(b, rendered))
-            times.append(time.perf_counter() - t0)
+            times[i, b] = time.perf_counter() - t0
             results.append(res)
     render_s = float(np.median(render_times)) if render_times else float("nan")
-    return compile_s, render_s, float(np.median(times)), results
+    return compile_s, render_s, float(np.median(times.min(0))), results
 
 
 def _errors(queries, results):
@@ -163,7 +169,7 @@ def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
 
 def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
     num_queries = 4 if quick else 12
-    repeats = 1 if quick else 3
+    repeats = 3
     if queries is None:
         render_fn_default, queries = analytic_queries(num_queries)
         render_fn = render_fn if render_fn is not None else render_fn_default
@@ -202,7 +208,7 @@ def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
             "adam": (dataclasses.replace(base, solver="adam"), None),
             "photometric": (dataclasses.replace(base, solver="photometric"), 2),
         }
-        out.update(_measure(scene_fn, scene_q, scene_variants, 1, "scene_refine_"))
+        out.update(_measure(scene_fn, scene_q, scene_variants, repeats, "scene_refine_"))
     return out
 
 
