@@ -254,28 +254,18 @@ def sample_pixels(query_rgb: Float[Array, "h w 3"], config: RefineConfig, key
 # ----------------------------------------------------------------------------- robust loss
 
 def _robust_rho(e2, config: RefineConfig):
-    """rho(e) of the squared residual norm e2 = |r_i|^2, scaled so that rho ~ e^2 for small e."""
+    """rho of the squared residual norm e2 = |r_i|^2 at the fixed ``robust_scale``
+    (``e2 s2(e2 / k^2)``, :func:`_robust_s2`); rho ~ e^2 for small e."""
     k = config.robust_scale
-    if config.robust_loss == "huber":
-        e = jnp.sqrt(e2 + 1e-20)
-        return jnp.where(e <= k, e2, 2 * k * e - k * k)
-    if config.robust_loss == "cauchy":
-        return k * k * jnp.log1p(e2 / (k * k))
-    if config.robust_loss == "geman_mcclure":
-        return e2 / (1.0 + e2 / (k * k))
-    return e2
+    return e2 * _robust_s2(e2 / (k * k), config)[0]
 
 
-def _robust_weight(e2, config: RefineConfig, k=None):
-    """Robust weight w = rho'(e^2) (the Gauss-Newton weight of pixel i at the optimum)."""
-    k = config.robust_scale if k is None else k
-    if config.robust_loss == "huber":
-        return jnp.minimum(1.0, k / jnp.sqrt(e2 + 1e-20))
-    if config.robust_loss == "cauchy":
-        return 1.0 / (1.0 + e2 / (k * k))
-    if config.robust_loss == "geman_mcclure":
-        return 1.0 / (1.0 + e2 / (k * k)) ** 2
-    return jnp.ones_like(e2)
+def _robust_weight(e2, config: RefineConfig, k):
+    """Robust weight w = d rho / d(e^2) = s2 + x ds2/dx at scale ``k`` (the Gauss-Newton weight
+    of pixel i at the optimum)."""
+    x = e2 / (k * k)
+    s2, ds2 = _robust_s2(x, config)
+    return s2 + x * ds2
 
 
 def _scale_from(e2, valid, config: RefineConfig):
@@ -300,7 +290,10 @@ def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
 
 
 def _robust_s2(x, config: RefineConfig):
-    """``s2 = rho(e^2) / e^2`` as a function of ``x = e^2 / k^2``, and ``d s2 / d x``."""
+    """``s2 = rho(e^2) / e^2`` as a function of ``x = e^2 / k^2``, and ``d s2 / d x``: the one
+    definition of each robust loss (rho and its weight derive from it)."""
+    if config.robust_loss == "none":
+        return jnp.ones_like(x), jnp.zeros_like(x)
     small = x < 1e-3
     xs = jnp.where(small, 1.0, x)
     if config.robust_loss == "cauchy":  # rho = k^2 log(1 + x)

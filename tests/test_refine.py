@@ -216,6 +216,27 @@ def test_robust_residual_squared_norm_is_the_robust_cost(loss):
                                r / e[:, None], atol=1e-5)             # direction kept
 
 
+@pytest.mark.parametrize("loss", ["none", "huber", "cauchy", "geman_mcclure"])
+def test_robust_rho_and_weight_derived_from_s2_match_closed_forms_x64(loss):
+    """rho (acceptance cost) and its weight d rho / d(e^2) (covariance) both derive from
+    _robust_s2; they equal each loss's closed form across the series branch and both sides of
+    the scale."""
+    from jaxloc.refine import _robust_rho, _robust_weight
+    with jax.enable_x64(True):
+        config = RefineConfig(robust_loss=loss)
+        k = config.robust_scale
+        e2 = np.r_[1e-10, 1e-6, 1e-4, 0.9 * k * k, 1.1 * k * k, 1e-3, 0.01, 0.5]
+        e, x = np.sqrt(e2), e2 / k**2
+        rho = {"none": e2, "huber": np.where(e <= k, e2, 2 * k * e - k * k),
+               "cauchy": k * k * np.log1p(x), "geman_mcclure": e2 / (1 + x)}[loss]
+        weight = {"none": np.ones_like(e2), "huber": np.minimum(1.0, k / e),
+                  "cauchy": 1 / (1 + x), "geman_mcclure": 1 / (1 + x) ** 2}[loss]
+        np.testing.assert_allclose(np.asarray(_robust_rho(jnp.asarray(e2), config)), rho,
+                                   rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(_robust_weight(jnp.asarray(e2), config, k)),
+                                   weight, rtol=1e-12)
+
+
 def _random_problem(n=300, seed=2):
     from jaxloc.warp import gaussian_blur, make_problem
     rng = np.random.default_rng(seed)
