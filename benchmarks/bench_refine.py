@@ -87,15 +87,16 @@ def _time_per_query(render_fn, queries, config, repeats):
     jax.block_until_ready(solve(0, None if photometric else jax.block_until_ready(render(0))))
     compile_s = time.perf_counter() - t0
     render_times, results = [], []
+    renderings = [None] * len(images)  # rendered once per query, reused by every repeat
+    if not photometric:
+        for b in range(len(images)):
+            t0 = time.perf_counter()
+            renderings[b] = jax.block_until_ready(render(b))
+            render_times.append(time.perf_counter() - t0)
     times = np.full((repeats, len(images)), np.inf)
     for i in range(repeats):
         results = []
-        for b in range(len(images)):
-            rendered = None
-            if not photometric:
-                t0 = time.perf_counter()
-                rendered = jax.block_until_ready(render(b))
-                render_times.append(time.perf_counter() - t0)
+        for b, rendered in enumerate(renderings):
             t0 = time.perf_counter()
             res = jax.block_until_ready(solve(b, rendered))
             times[i, b] = time.perf_counter() - t0
