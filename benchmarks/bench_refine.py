@@ -63,46 +63,65 @@ def analytic_queries(num_queries: int, seed: int = 0, t_range=(0.03, 0.10), r_ra
     return textured_planes.render_fn(scene), queries
 
 
-def _time_per_query(render_fn, queries, config, repeats):
-    """(compile s, median render s, solve s per query, results of the last repeat).
+def _time_variants(render_fn, queries, variants, repeats):
+    """{name: (compile s, median render s, solve s per query, results)} for ``variants``
+    {name: (config, number of queries or None for all)}, timed side by side.
 
-    The solve time is the median over the queries of each query's fastest repeat: on a shared
-    machine a transient load only ever adds time, and a 20 ms LM solve moved by 25 % between
-    quick runs with one repeat. The warping solvers get the rendering precomputed; the
-    photometric one renders itself, once per query (100x slower, so its noise does not matter
-    and its repeats would take minutes)."""
+    Each repeat times every variant on every query in turn (query by query, variant by
+    variant), so a load that comes and goes on a shared machine falls on all variants alike and
+    their ratios stay fair (timed one variant after the other, the scene's LM-vs-Adam ratio
+    read 9.0-14.6x across runs). The solve time is the median over the queries of each query's
+    fastest repeat: a transient load only ever adds time. The warping solvers get the rendering
+    precomputed, once per query and pixel draw, shared by the variants that draw the same
+    pixels; the photometric one renders itself and runs once per query (100x slower, so its
+    noise does not matter and its repeats would take minutes)."""
     images, camera, _, T_init = queries
-    photometric = config.solver == "photometric"
-    repeats = 1 if photometric else repeats
+    counts = {name: len(images) if n is None else min(n, len(images))
+              for name, (_, n) in variants.items()}
 
-    def render(b):
+    def draw(config):  # what the rendering at the initial pose depends on
+        return config.num_pixels, config.margin_px, config.sampling
+
+    def render(config, b):
         return render_reference(render_fn, images[b], camera, T_init[b], config,
                                 jax.random.PRNGKey(b))
 
-    def solve(b, rendered):
+    def solve(config, b, rendered):
         return refine_pose(render_fn, images[b], camera, T_init[b], config,
                            jax.random.PRNGKey(b), rendered=rendered)
 
-    t0 = time.perf_counter()
-    jax.block_until_ready(solve(0, None if photometric else jax.block_until_ready(render(0))))
-    compile_s = time.perf_counter() - t0
-    render_times, results = [], []
-    renderings = [None] * len(images)  # rendered once per query, reused by every repeat
-    if not photometric:
-        for b in range(len(images)):
-            t0 = time.perf_counter()
-            renderings[b] = jax.block_until_ready(render(b))
-            render_times.append(time.perf_counter() - t0)
-    times = np.full((repeats, len(images)), np.inf)
+    renderings, render_times, compile_s = {}, {}, {}
+    for name, (config, _) in variants.items():
+        photometric = config.solver == "photometric"
+        if not photometric and draw(config) not in renderings:
+            times, out = [], []
+            for b in range(len(images)):
+                t0 = time.perf_counter()
+                out.append(jax.block_until_ready(render(config, b)))
+                times.append(time.perf_counter() - t0)
+            renderings[draw(config)], render_times[draw(config)] = out, times[1:] or times
+        t0 = time.perf_counter()
+        jax.block_until_ready(solve(config, 0, None if photometric else renderings[draw(config)][0]))
+        compile_s[name] = time.perf_counter() - t0
+    times = {name: np.full((repeats, counts[name]), np.inf) for name in variants}
+    results = {name: [None] * counts[name] for name in variants}
     for i in range(repeats):
-        results = []
-        for b, rendered in enumerate(renderings):
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(solve(b, rendered))
-            times[i, b] = time.perf_counter() - t0
-            results.append(res)
-    render_s = float(np.median(render_times)) if render_times else float("nan")
-    return compile_s, render_s, float(np.median(times.min(0))), results
+        for b in range(len(images)):
+            for name, (config, _) in variants.items():
+                photometric = config.solver == "photometric"
+                if b >= counts[name] or (photometric and i > 0):
+                    continue
+                rendered = None if photometric else renderings[draw(config)][b]
+                t0 = time.perf_counter()
+                results[name][b] = jax.block_until_ready(solve(config, b, rendered))
+                times[name][i, b] = time.perf_counter() - t0
+    out = {}
+    for name, (config, _) in variants.items():
+        t = times[name] if config.solver != "photometric" else times[name][:1]
+        rt = render_times.get(draw(config))
+        out[name] = (compile_s[name], float(np.median(rt)) if rt else float("nan"),
+                     float(np.median(t.min(0))), results[name])
+    return out
 
 
 def _errors(queries, results):
@@ -146,10 +165,9 @@ def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
     t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
     out = {f"{prefix}init_t_m": float(np.median(np.asarray(t0))),
            f"{prefix}init_r_deg": float(np.median(np.asarray(r0)))}
-    for name, (config, subset) in variants.items():
-        q = queries if subset is None else tuple(
-            a[:subset] if isinstance(a, np.ndarray) else a for a in queries)
-        compile_s, render_s, run_s, results = _time_per_query(render_fn, q, config, repeats)
+    timed = _time_variants(render_fn, queries, variants, repeats)
+    for name, (compile_s, render_s, run_s, results) in timed.items():
+        q = tuple(a[:len(results)] if isinstance(a, np.ndarray) else a for a in queries)
         t_m, r_deg = _errors(q, results)
         out[f"{prefix}{name}_s"] = run_s
         out[f"{prefix}{name}_compile_s"] = compile_s
