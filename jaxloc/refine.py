@@ -14,9 +14,11 @@ with a robust loss (Geman-McClure by default, re-weighted at every iterate, adap
 blurred query pyramid solved coarse to fine (default one level, sigma 4 px, built at a quarter
 of the resolution, on a quarter of the pixels), and optionally R re-renders. The solvers'
 linearisation uses the warp's closed-form Jacobian (:func:`jaxloc.warp.residual_and_jacobian`)
-through a custom JVP. The refined pose is kept only if the cost went down on the pixels valid
-before and after and enough pixels stayed valid; otherwise the PnP pose is returned with a
-status code saying why. A 6x6 covariance of ``delta`` (same tangent convention, at the returned
+through a custom JVP, and optimistix sees the 3N residuals reduced to 7 with the same cost and
+Gauss-Newton model (:func:`_reduced_terms`), so its loop never carries the (3N, 6) Jacobian.
+The refined pose is kept only if the cost went down on the pixels valid before and after and
+enough pixels stayed valid; otherwise the PnP pose is returned with a status code saying why.
+A 6x6 covariance of ``delta`` (same tangent convention, at the returned
 pose) comes from the Gauss-Newton normal matrix: ``Sigma = sigma^2 (J^T W J)^-1`` with
 ``sigma^2 = r^T W r / (3 n_valid - 6)`` (three colour residuals per pixel).
 
@@ -37,7 +39,6 @@ import functools
 from typing import Callable
 
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -108,18 +109,19 @@ class RefineConfig:
     """Blurred levels use this fraction of the N pixels (the first ones of the random draw)."""
     rtol: float = 1e-2
     atol: float = 2e-4
-    """Convergence tolerances of the least-squares solvers: optimistix stops once both the RMS
-    over the 6 tangent coordinates (m, rad) of step / (atol + rtol |delta|) and the RMS over
-    the residuals of change / (atol + rtol |r|) are below 1. With Gauss-Newton's quadratic
-    convergence the error would be far below the last step, but a robust loss makes it
-    linear on a rendered scene (each step closes ~25 % of the gap: Gauss-Newton overrates the
-    curvature of the pixels beyond the robust scale), so the last step still says how far the
-    pose is from the optimum: atol 1e-3 stopped 1-2 mm short. Measured on the default scene
-    (24 queries from PnP, 2.04 mm), Cauchy loss: atol 1e-3 1.37 mm in 10 steps, 3e-4 0.74 mm
-    in 12.5, 2e-4 0.69 mm in 14, 1e-4 0.67-0.68 mm in 19-20; Geman-McClure: 1e-3 0.96 mm in
-    6.5, 5e-4 0.67 mm in 8, 2e-4 0.49 mm in 12, 1e-4 0.52 mm in 14.5. optimistix's default
-    max norm over the 24k residuals stopped a solve only after 17-28 steps where 6 had
-    converged (box)."""
+    """Convergence tolerances of the optimistix solvers, in colour units: a solve stops once
+    its last step changed the valid residuals by less than ``atol + rtol |y|`` RMS (to first
+    order; ``|y|`` is the RMS change from where the solve started, see :func:`_metric`), and
+    the cost by less than ``rtol``. (optimistix's own test is on the step in the tangent
+    coordinates, which the solve whitens for this, and on the change of the residuals, which
+    it no longer sees one by one: see :func:`_reduced_terms`.) A robust loss makes the
+    convergence linear on a rendered scene (each step closes ~30 % of the gap: Gauss-Newton
+    overrates the curvature of the pixels beyond the robust scale), so the last step still
+    says how far the pose is from the optimum. Measured on the default scene, Geman-McClure,
+    8192 pixels, PnP starts (queries 0-24 | 24-56): atol 1e-4 0.52 | 0.49 mm in 15.5 | 18
+    steps, 2e-4 0.52 | 0.47 mm in 13.5 | 12.5, 4e-4 0.51 | 0.51 mm in 12 | 12, 1e-3 0.57 |
+    0.65 mm in 10.5 | 8. jaxopt's LM reads ``rtol`` as its step tolerance and
+    ``atol * 1e-3`` as its gradient tolerance."""
     robust_loss: str = "geman_mcclure"
     """"none", "huber", "cauchy" or "geman_mcclure" on the per-pixel colour residual norm
     (against occluders and badly rendered pixels). With x = e^2 / k^2: Huber is linear beyond
@@ -281,11 +283,15 @@ def _scale_from(e2, valid, config: RefineConfig):
     return k
 
 
+def _first_pixels(problem: WarpProblem, n: int) -> WarpProblem:
+    """The problem on its first ``n`` pixels (a random subset: the pixels are a random draw)."""
+    return problem.replace(xyz_cam=problem.xyz_cam[:n], rgb_rendered=problem.rgb_rendered[:n],
+                           weight=problem.weight[:n])
+
+
 def _adaptive_scale(delta, problem: WarpProblem, config: RefineConfig):
     """:func:`_scale_from` the residuals at ``delta`` (of the first ``_SCALE_SAMPLE`` pixels)."""
-    sub = problem.replace(**{f: getattr(problem, f)[:_SCALE_SAMPLE]
-                             for f in ("xyz_cam", "rgb_rendered", "weight")})
-    r, valid = residual_and_mask(delta, sub)
+    r, valid = residual_and_mask(delta, _first_pixels(problem, _SCALE_SAMPLE))
     return _scale_from(jnp.sum(r * r, -1), valid, config)
 
 
@@ -384,70 +390,107 @@ def _warping_loss(delta, problem: WarpProblem):
     return jnp.sum(jnp.where(valid, e, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
-class GramCholesky(lx.AbstractLinearSolver):
-    """Least squares ``min |A x - b|`` for a tall ``A`` (m, n) with small n, by the normal
-    equations formed as one matrix product: ``(A^T A) x = A^T b``, Cholesky on the n x n.
+def _normal_matrix(J):
+    """``J^T J`` (6, 6) of a Jacobian (6, 3, n) as a broadcast product summed over residuals:
+    XLA CPU fuses it into the loop that computes J. As a matrix product of the reshaped
+    (6, 3n) J it cost 1.1 ms more at 8192 pixels, when J is computed in the same program (the
+    product waits for J in memory, in its own layout)."""
+    return jnp.sum(J[:, None] * J[None], axis=(2, 3))
 
-    The same solution as ``lx.Normal(lx.Cholesky())`` (which the tests check), cheaper on CPU:
-    that one multiplies the materialised operator by its transpose through n vmapped operator
-    products. At 8192 pixels (A is 24582 x 6) the linear solve of an LM step takes 0.46 ms
-    against 0.56-0.66 ms, and a 9-step solve 12.1 ms against 13.0 ms (the Gram product alone
-    is 0.13 ms; the rest is materialising A). Like ``lx.Cholesky`` it does not check
-    definiteness: a singular ``A^T A`` gives a non-finite solution, which the caller treats as
-    a solver failure.
-    Not differentiable (the refinement never differentiates through its solver)."""
 
-    def init(self, operator, options):
-        del options
-        y = operator.in_structure()  # an array (the pose tangent)
-        basis = jnp.eye(operator.in_size(), dtype=y.dtype)
-        # A^T (n, m) row by row, each row contiguous: XLA CPU forms A^T A from it 3x faster
-        # than from lineax's (m, n) as_matrix()
-        def row(e):
-            return jax.flatten_util.ravel_pytree(operator.mv(e.reshape(y.shape)))[0]
+def _cholesky(H):
+    """Lower Cholesky factor of a symmetric PSD 6x6, with a relative jitter of 1e-7 (and an
+    absolute floor) so that a singular H (no valid pixel) gives a finite factor."""
+    jitter = 1e-7 * jnp.trace(H) / 6 + 1e-30
+    return jnp.linalg.cholesky(H + jitter * jnp.eye(6, dtype=H.dtype))
 
-        A_T = jax.vmap(row)(basis)
-        factor, _ = jax.scipy.linalg.cho_factor(A_T @ A_T.T)
-        return A_T, factor
 
-    def compute(self, state, vector, options):
-        del options
-        A_T, factor = state
-        b, _ = jax.flatten_util.ravel_pytree(vector)
-        x = jax.scipy.linalg.cho_solve((factor, False), A_T @ b)
-        return x, lx.RESULTS.successful, {}
+def _reduced_terms(delta, problem: WarpProblem, k, config: RefineConfig):
+    """The least-squares problem of :func:`_lsq_residual` at ``delta`` reduced to 7 residuals
+    -> (f (7,), L (6, 6)): ``f = [L^-1 J^T r, sqrt(|r|^2 - |L^-1 J^T r|^2)]`` with
+    ``L L^T = J^T J``; its Jacobian is ``[L^T; 0]``.
 
-    def transpose(self, state, options):
-        raise NotImplementedError("GramCholesky does not support differentiation")
+    With the thin QR ``J = Q R`` (``R = L^T``), ``L^-1 J^T r = Q^T r`` and
+    ``|r + J s|^2 = |Q^T r + R s|^2 + |r - Q Q^T r|^2`` for every step ``s``: the 7 residuals
+    have the same cost, gradient ``J^T r`` and Gauss-Newton model as the 3n, so
+    Levenberg-Marquardt takes the same steps and accepts the same ones. What it no longer does
+    is carry, copy and multiply the (6, 3n) Jacobian inside its loop (its copies, products and
+    materialisation cost more than computing it). Measured at 8192 pixels on the default
+    scene, timed side by side: an LM step 1.15 -> 0.78 ms, a whole refinement 16.8 -> 11.4
+    ms."""
+    r, J = _robust_residual_and_jacobian(delta, problem, k, config)
+    H = _normal_matrix(J)
+    g = jnp.sum(J * r, axis=(1, 2))
+    L = _cholesky(H)
+    c = jax.scipy.linalg.solve_triangular(L, g, lower=True)
+    s = jnp.sqrt(jnp.maximum(jnp.sum(r * r) - jnp.sum(c * c), 0.0))
+    return jnp.concatenate([c, s[None]]), L
 
-    def conj(self, state, options):
-        raise NotImplementedError("GramCholesky does not support differentiation")
 
-    def assume_full_rank(self):
-        return True
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _reduced_residual(y, args, config: RefineConfig):
+    """What optimistix minimises: :func:`_reduced_terms` as a function of the whitened tangent
+    ``y = W delta`` (``args = (problem, k, W)``, ``W`` upper triangular, see :func:`_metric`);
+    its JVP is ``[L^T W^-1; 0]``."""
+    problem, k, W = args
+    delta = jax.scipy.linalg.solve_triangular(W, y, lower=False)
+    return _reduced_terms(delta, problem, k, config)[0]
+
+
+@_reduced_residual.defjvp
+def _reduced_residual_jvp(config, primals, tangents):
+    (y, (problem, k, W)), (dy, _) = primals, tangents
+    delta = jax.scipy.linalg.solve_triangular(W, y, lower=False)
+    f, L = _reduced_terms(delta, problem, k, config)
+    d_delta = jax.scipy.linalg.solve_triangular(W, dy, lower=False)
+    return f, jnp.concatenate([L.T @ d_delta, jnp.zeros((1,), f.dtype)])
+
+
+def _metric(J, valid):
+    """``W`` (6, 6, upper triangular) with ``W^T W = J^T J / (3 n_valid)`` from a Jacobian
+    (6, 3, n) of the plain warping residual: ``|W s|`` is the RMS change that a step ``s``
+    makes to the valid residuals (to first order), in colour units."""
+    n_res = 3 * jnp.maximum(jnp.sum(valid), 1)
+    return _cholesky(_normal_matrix(J) / n_res).T
+
+
+def _termination_norm(x):
+    """optimistix's Cauchy test applies one norm to the scaled step (6,) and to the scaled
+    change of the residuals (7,). The step, in whitened units, is the test (see
+    ``RefineConfig.atol``); of the 7 residuals only the last, about the cost's square root,
+    counts: at the first step optimistix compares it with zero, which keeps a solve from
+    stopping before its first step, and later it only asks the cost to have settled to
+    ``rtol``."""
+    return _NORM(x) if x.shape == (6,) else jnp.abs(x[6])
 
 
 def _solve(problem: WarpProblem, delta0, config: RefineConfig, max_steps: int, k=None,
-           coarse: bool = False):
+           coarse: bool = False, W=None):
     """One least-squares solve from ``delta0`` -> (delta, ok, num_steps); ``k`` = robust scale
     of :func:`_robust_residual` (None: plain residual); ``coarse``: a blurred pyramid level,
-    solved to ``RefineConfig.coarse_tol_factor`` times looser tolerances.
+    solved to ``RefineConfig.coarse_tol_factor`` times looser tolerances; ``W``: the metric
+    of the termination test (:func:`_metric`; None: from the Jacobian at ``delta0``).
+    optimistix solves for the whitened ``y = W delta``, so LM's damping ``lambda I`` acts as
+    ``lambda W^T W`` on ``delta`` (Marquardt's scaling by the curvature).
 
     ``ok`` is False on a solver error (singular system, non-finite values, divergence); running
     out of steps is not an error here (the caller's acceptance test judges the result).
     """
     if config.solver in ("lm", "gauss_newton"):
+        if W is None:
+            _, J0, valid0 = residual_and_jacobian(delta0, problem)
+            W = _metric(J0, valid0)
         cls = optx.LevenbergMarquardt if config.solver == "lm" else optx.GaussNewton
-        # Normal equations + Cholesky: J is (3N, 6); a tall QR is ~5x slower on CPU.
         loose = config.coarse_tol_factor if coarse else 1.0
-        solver = cls(rtol=config.rtol * loose, atol=config.atol * loose, norm=_NORM,
-                     linear_solver=GramCholesky())
-        fn = functools.partial(_lsq_residual, config=config)
-        sol = optx.least_squares(fn, solver, delta0, args=(problem, k), max_steps=max_steps,
-                                 throw=False)
+        solver = cls(rtol=config.rtol * loose, atol=config.atol * loose,
+                     norm=_termination_norm, linear_solver=lx.QR())
+        fn = functools.partial(_reduced_residual, config=config)
+        sol = optx.least_squares(fn, solver, W @ delta0, args=(problem, k, W),
+                                 max_steps=max_steps, throw=False)
         ok = ((sol.result == optx.RESULTS.successful)
               | (sol.result == optx.RESULTS.nonlinear_max_steps_reached))
-        delta, steps = sol.value, sol.stats["num_steps"]
+        delta = jax.scipy.linalg.solve_triangular(W, sol.value, lower=False)
+        steps = sol.stats["num_steps"]
     elif config.solver == "jaxopt_lm":
         import jaxopt
         fn, args = (lambda d, a: _lsq_residual(d, a, config).ravel()), (problem, k)
@@ -472,14 +515,17 @@ def _robust_solve(problem: WarpProblem, delta, config: RefineConfig, robust: boo
     return _solve(problem, delta, config, max_steps, k, coarse)
 
 
-def _sharp_rounds(problem: WarpProblem, delta, ok, steps, config: RefineConfig, robust: bool):
+def _sharp_rounds(problem: WarpProblem, delta, ok, steps, config: RefineConfig, robust: bool,
+                  W, k0):
     """Up to ``robust_iterations`` robust solves on the sharp image (one without a robust
-    loss). A round runs only while the previous one moved the pose by more than the solver
-    tolerance and the adaptive scale where it starts differs by more than
-    ``_SCALE_CHANGE`` from the previous round's: with the same scale the solve would repeat the
-    converged one (and cost two LM steps to say so)."""
+    loss), with the termination metric ``W`` (:func:`_metric`), the first at the robust scale
+    ``k0`` (:func:`_scale_from` the residuals at ``delta``). A round runs only while the
+    previous one moved the pose by more than the solver tolerance (in that metric) and the
+    adaptive scale where it starts differs by more than ``_SCALE_CHANGE`` from the previous
+    round's: with the same scale the solve would repeat the converged one (and cost two LM
+    steps to say so)."""
     if not robust:
-        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps)
+        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps, W=W)
         return new, ok & ok_i, steps + steps_i
     rounds = config.robust_iterations
 
@@ -489,14 +535,12 @@ def _sharp_rounds(problem: WarpProblem, delta, ok, steps, config: RefineConfig, 
 
     def body(carry):
         delta, ok, steps, i, _, k = carry
-        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps, k)
-        change = jnp.max(jnp.abs(new - delta))
-        moved = change > config.atol + config.rtol * jnp.max(jnp.abs(new))
+        new, ok_i, steps_i = _solve(problem, delta, config, config.max_steps, k, W=W)
+        moved = _NORM(W @ (new - delta)) > config.atol + config.rtol * _NORM(W @ new)
         k_next = _adaptive_scale(new, problem, config)
         rescaled = jnp.abs(k_next - k) > _SCALE_CHANGE * k
         return new, ok & ok_i, steps + steps_i, i + 1, moved & rescaled, k_next
 
-    k0 = _adaptive_scale(delta, problem, config)
     carry = (delta, ok, steps, jnp.asarray(0, jnp.int32), jnp.asarray(True), k0)
     delta, ok, steps, _, _, _ = jax.lax.while_loop(cond, body, carry)
     return delta, ok, steps
@@ -532,8 +576,7 @@ def _covariance_from(r, J_delta, valid, D):
     (n,): ``J = J_delta D``, with ``D`` from :func:`_log_left_jacobian` (the identity at
     ``delta = 0``) and ``n_valid`` the pixels valid there."""
     num_valid = jnp.sum(valid)
-    M = J_delta.reshape(6, -1)  # (6, 3n) rows contiguous: the fastest J^T J on XLA CPU
-    H = D.T @ (M @ M.T) @ D
+    H = D.T @ _normal_matrix(J_delta) @ D
     dof = jnp.maximum(3 * num_valid - 6, 1)
     sigma2 = jnp.sum(r * r) / dof
     scale = jnp.trace(H) / 6 + 1e-30
@@ -623,18 +666,19 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         T = T_world_cam_init
         for rnd in range(config.rerenders):
             if rnd == 0:
-                base, e2_start, valid_start = problem0, e2_0, valid0
+                base, e2_start, valid_start, J_start = problem0, e2_0, valid0, J0
             else:
                 base = _render_problem(render_fn, query_rgb, camera, T, uv, config)
-                r_start, valid_start = residual_and_mask(zero, base)
-                e2_start = jnp.sum(r_start * r_start, -1)
+                r_start, J_start, valid_start = residual_and_jacobian(zero, base)
+                e2_start = jnp.sum(r_start * r_start, 0)
             delta = zero
+            e2_k, valid_k = e2_start, valid_start  # residuals where the sharp rounds start
             # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
             # the sharp image; a robust solve takes its scale from the residuals where it
             # starts, and the sharp rounds stop once a round no longer moves the pose
             for level_rgb, level_camera in coarse:
-                level = WarpProblem(level_rgb, level_camera, base.xyz_cam[:n_coarse],
-                                    base.rgb_rendered[:n_coarse], base.weight[:n_coarse])
+                level = _first_pixels(base, n_coarse).replace(query_rgb=level_rgb,
+                                                               camera=level_camera)
                 delta, ok_i, steps_i = _robust_solve(level, delta, config, robust,
                                                      config.coarse_max_steps, coarse=True)
                 ok, steps = ok & ok_i, steps + steps_i
@@ -642,12 +686,18 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                 # the blurred levels' optimum is biased and loose (few pixels, weak gradients):
                 # from a good start it is farther off than the start (scene, PnP starts at
                 # 0.7-9 mm: 1-19 mm after the level), so the sharp image starts from it only
-                # if it lowers the sharp cost
-                r_c, valid_c = residual_and_mask(delta, base)
-                cost_start, cost_coarse = _mean_costs(e2_start, valid_start,
-                                                      jnp.sum(r_c * r_c, -1), valid_c, config)
-                delta = jnp.where(cost_coarse < cost_start, delta, zero)
-            delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust)
+                # if it lowers the sharp cost, on the level's pixels (a quarter of the cost of
+                # all; the choice is rarely close: 10-20 % apart in the scene's trace)
+                r_c, valid_c = residual_and_mask(delta, _first_pixels(base, n_coarse))
+                e2_c = jnp.sum(r_c * r_c, -1)
+                e2_s, valid_s = e2_start[:n_coarse], valid_start[:n_coarse]
+                cost_start, cost_coarse = _mean_costs(e2_s, valid_s, e2_c, valid_c, config)
+                take = cost_coarse < cost_start
+                delta = jnp.where(take, delta, zero)
+                e2_k, valid_k = jnp.where(take, e2_c, e2_s), jnp.where(take, valid_c, valid_s)
+            k0 = _scale_from(e2_k, valid_k, config) if robust else None
+            delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust,
+                                             _metric(J_start, valid_start), k0)
             T = T @ invert_pose(se3_exp(delta))
         T_final = T
 
@@ -672,11 +722,16 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
 
     # the covariance of the returned pose; a refined one weighs its pixels by the robust
     # weights rho'(e^2) at the scale the residuals there give
-    if robust:
-        w = jnp.sqrt(_robust_weight(e2_f, config, _scale_from(e2_f, validf, config)))
-        rf, Jf = rf * w, Jf * w
-    cov = jnp.where(refined, _covariance_from(rf, Jf, validf, _log_left_jacobian(T_new_init)),
-                    _covariance_from(r0, J0, valid0, jnp.eye(6, dtype=r0.dtype)))
+    # (lax.cond: a single query computes only the one it returns)
+    def refined_covariance():
+        r, J = rf, Jf
+        if robust:
+            w = jnp.sqrt(_robust_weight(e2_f, config, _scale_from(e2_f, validf, config)))
+            r, J = r * w, J * w
+        return _covariance_from(r, J, validf, _log_left_jacobian(T_new_init))
+
+    cov = jax.lax.cond(refined, refined_covariance,
+                       lambda: _covariance_from(r0, J0, valid0, jnp.eye(6, dtype=r0.dtype)))
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 

@@ -312,23 +312,73 @@ def test_half_resolution_camera_matches_the_averaged_image():
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
 
 
-def test_gram_cholesky_equals_lineax_normal_cholesky():
-    """The LM's linear solver: (A^T A) x = A^T b from one matrix product equals lineax's
-    Normal(Cholesky) on a damped tall operator shaped like the solver's ((3, n) residual rows
-    and 6 damping rows)."""
-    import lineax as lx
-    from jaxloc.refine import GramCholesky
+def test_reduced_residual_has_the_cost_and_gauss_newton_model_of_the_full_one_x64():
+    """The 7 residuals optimistix minimises, f = [L^-1 J^T r, s] with Jacobian [L^T; 0]: for
+    any step, |f + [L^T step; 0]|^2 equals |r + J step|^2 of the 3n robust residuals (same
+    cost at step 0, same gradient, same Gauss-Newton matrix), to the Cholesky's relative
+    jitter of 1e-7."""
+    from jaxloc.refine import _reduced_terms, _robust_residual_and_jacobian
     with jax.enable_x64(True):
-        rng = np.random.default_rng(3)
-        J = jnp.asarray(rng.normal(size=(6, 3, 500)))
-        r = jnp.asarray(rng.normal(size=(3, 500)))
-        lam = 0.7
-        op = lx.FunctionLinearOperator(lambda d: (jnp.tensordot(d, J, 1), jnp.sqrt(lam) * d),
-                                       jax.ShapeDtypeStruct((6,), jnp.float64))
-        vector = (r, jnp.zeros(6))
-        want = lx.linear_solve(op, vector, lx.Normal(lx.Cholesky())).value
-        got = lx.linear_solve(op, vector, GramCholesky()).value
+        problem = _random_problem()
+        config = RefineConfig()
+        delta = jnp.asarray([0.01, -0.02, 0.015, 0.01, 0.005, -0.01])
+        k = jnp.asarray(0.05)
+        r, J = _robust_residual_and_jacobian(delta, problem, k, config)
+        f, L = _reduced_terms(delta, problem, k, config)
         M = np.asarray(J).reshape(6, -1)
-        closed = np.linalg.solve(M @ M.T + lam * np.eye(6), M @ np.asarray(r).ravel())
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10)
-        np.testing.assert_allclose(np.asarray(got), closed, rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(L @ L.T), M @ M.T,
+                                   atol=1e-6 * np.abs(M @ M.T).max())
+        rng = np.random.default_rng(0)
+        for step in [np.zeros(6)] + [rng.normal(size=6) * 0.01 for _ in range(3)]:
+            want = np.sum((np.asarray(r).ravel() + step @ M) ** 2)
+            got = np.sum((np.asarray(f) + np.r_[np.asarray(L).T @ step, 0.0]) ** 2)
+            np.testing.assert_allclose(got, want, rtol=1e-7)
+
+
+def test_reduced_lm_takes_the_steps_of_the_full_residual_lm_x64():
+    """optimistix LM on the reduced residual and on the 3n robust residuals, both in the
+    whitened tangent y = W delta and run for the same fixed number of steps (tolerances 0):
+    the same iterates to 1e-8 (rejected steps and damping included)."""
+    import dataclasses
+    import functools
+    import optimistix as optx
+    from jaxloc.refine import _lsq_residual, _metric, _solve
+    from jaxloc.warp import residual_and_jacobian
+    with jax.enable_x64(True):
+        problem = _random_problem(n=600)
+        config = dataclasses.replace(RefineConfig(), rtol=0.0, atol=0.0)
+        k = jnp.asarray(0.1)
+        start = jnp.asarray([0.02, -0.01, 0.01, 0.01, -0.01, 0.005])
+        _, J0, valid0 = residual_and_jacobian(start, problem)
+        W = _metric(J0, valid0)
+
+        def full_residual(y, args):
+            delta = jax.scipy.linalg.solve_triangular(W, y, lower=False)
+            return _lsq_residual(delta, args, config)
+
+        moved = []
+        for steps in (1, 4, 8, 12):
+            got, ok, n = _solve(problem, start, config, steps, k)
+            full = optx.least_squares(full_residual, optx.LevenbergMarquardt(rtol=0.0, atol=0.0),
+                                      W @ start, args=(problem, k), max_steps=steps,
+                                      throw=False)
+            want = jax.scipy.linalg.solve_triangular(W, full.value, lower=False)
+            assert bool(ok) and int(n) == steps
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-8)
+            moved.append(float(jnp.max(jnp.abs(got - start))))
+        assert moved[-1] > 1e-4  # the comparison covers accepted steps, not only the start
+
+
+def test_metric_measures_rms_residual_change_x64():
+    """|W s|^2 = |J s|^2 / (3 n_valid): the termination test's step size is the RMS change
+    of the valid residuals to first order."""
+    from jaxloc.refine import _metric
+    from jaxloc.warp import residual_and_jacobian
+    with jax.enable_x64(True):
+        problem = _random_problem()
+        r, J, valid = residual_and_jacobian(jnp.zeros(6), problem)
+        W = _metric(J, valid)
+        step = jnp.asarray([1e-3, 2e-3, -1e-3, 1e-3, 0.0, -2e-3])
+        want = float(jnp.sum(jnp.tensordot(step, J, 1) ** 2) / (3 * jnp.sum(valid)))
+        np.testing.assert_allclose(float(jnp.sum((W @ step) ** 2)), want, rtol=1e-6)
+        assert np.allclose(np.tril(np.asarray(W), -1), 0)
