@@ -94,9 +94,12 @@ class RefineConfig:
     solver: str = "lm"
     """"lm" (optimistix LevenbergMarquardt), "gauss_newton" (optimistix), "jaxopt_lm",
     "adam" (paper's optimiser on the warping loss), "photometric" (iNeRF-style, Adam)."""
-    max_steps: int = 10
+    max_steps: int = 12
     """Iteration cap of one least-squares solve on the sharp image (per robust-scale round).
-    Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose."""
+    Reaching it is not a failure: the acceptance test (cost and valid pixels) judges the pose.
+    Measured on the default scene (56 queries from PnP, 8192 pixels): 10 -> 0.51 mm in 13.5
+    steps, 12 -> 0.45 mm in 14.5, 15 -> 0.46 mm in 16.5 (under a robust loss a solve often
+    runs to the cap; the box from 3-10 cm starts needs 10 steps with any of them)."""
     coarse_max_steps: int = 10
     """Iteration cap of one solve on each blurred pyramid level."""
     coarse_tol_factor: float = 10.0
@@ -118,7 +121,7 @@ class RefineConfig:
     convergence linear on a rendered scene (each step closes ~30 % of the gap: Gauss-Newton
     overrates the curvature of the pixels beyond the robust scale), so the last step still
     says how far the pose is from the optimum. Measured on the default scene, Geman-McClure,
-    8192 pixels, PnP starts (queries 0-24 | 24-56): atol 1e-4 0.52 | 0.49 mm in 15.5 | 18
+    8192 pixels, PnP starts, ``max_steps`` 10 (queries 0-24 | 24-56): atol 1e-4 0.52 | 0.49 mm in 15.5 | 18
     steps, 2e-4 0.52 | 0.47 mm in 13.5 | 12.5, 4e-4 0.51 | 0.51 mm in 12 | 12, 1e-3 0.57 |
     0.65 mm in 10.5 | 8. jaxopt's LM reads ``rtol`` as its step tolerance and
     ``atol * 1e-3`` as its gradient tolerance."""
