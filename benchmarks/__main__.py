@@ -24,9 +24,11 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "neighbour_queries_per_s": (">=", 1e6, "#3"),
     "train_seconds_to_28db": ("<=", 300.0, "#3"),
     "structure_s_per_query": ("<=", 0.3, "#4"),
-    "refine_lm_s": ("<=", 0.1, "#5"),
-    "lm_vs_adam_speedup": (">=", 10.0, "#5"),
-    "lm_vs_photometric_speedup": (">=", 100.0, "#5"),
+    # quick mode's stand-ins for #5 on the textured box (the issue states its targets on the
+    # default scene, below). Not its photometric ratio: the box renders by a texture lookup,
+    # 1/50 of a map's cost, which flatters the re-rendering baseline (~60-80x there).
+    "refine_lm_s": ("<=", 0.1, "#5 box"),
+    "lm_vs_adam_speedup": (">=", 10.0, "#5 box"),
     # full mode: the default synthetic scene's map, from the real pipeline's PnP poses
     "scene_refine_lm_s": ("<=", 0.1, "#5"),
     "scene_lm_vs_adam_speedup": (">=", 10.0, "#5"),
