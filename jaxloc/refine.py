@@ -690,7 +690,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                 # from a good start it is farther off than the start (scene, PnP starts at
                 # 0.7-9 mm: 1-19 mm after the level), so the sharp image starts from it only
                 # if it lowers the sharp cost, on the level's pixels (a quarter of the cost of
-                # all; the choice is rarely close: 10-20 % apart in the scene's trace)
+                # all; the choice is rarely close: 6 of 8 scene queries were 12-51 % apart)
                 r_c, valid_c = residual_and_mask(delta, _first_pixels(base, n_coarse))
                 e2_c = jnp.sum(r_c * r_c, -1)
                 e2_s, valid_s = e2_start[:n_coarse], valid_start[:n_coarse]
