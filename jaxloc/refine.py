@@ -645,6 +645,25 @@ def _mean_costs(e2_a, valid_a, e2_b, valid_b, config: RefineConfig):
     return mean(e2_a), jnp.where(jnp.isfinite(cost_b), cost_b, jnp.inf)
 
 
+def _coarse_or_start(delta, base: WarpProblem, e2_start, valid_start, n: int,
+                     config: RefineConfig):
+    """Where the sharp solve starts: the blurred levels' pose ``delta`` if it lowers the sharp
+    cost on the first ``n`` pixels (the levels' own), else zero (the start), with the squared
+    residual norms and mask there (n,), for the first robust scale.
+
+    The blurred levels' optimum is biased and loose (few pixels, weak gradients): from a good
+    start it is farther off than the start (scene, PnP starts at 0.7-9 mm: 1-19 mm after the
+    level). Judged on the level's pixels, a quarter of the cost of all: the choice is rarely
+    close (6 of 8 scene queries were 12-51 % apart)."""
+    r_c, valid_c = residual_and_mask(delta, _first_pixels(base, n))
+    e2_c = jnp.sum(r_c * r_c, -1)
+    e2_s, valid_s = e2_start[:n], valid_start[:n]
+    cost_start, cost_coarse = _mean_costs(e2_s, valid_s, e2_c, valid_c, config)
+    take = cost_coarse < cost_start
+    return (jnp.where(take, delta, jnp.zeros_like(delta)), jnp.where(take, e2_c, e2_s),
+            jnp.where(take, valid_c, valid_s))
+
+
 def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
                 rendered=None):
     if rendered is None:
@@ -686,18 +705,8 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                                                      config.coarse_max_steps, coarse=True)
                 ok, steps = ok & ok_i, steps + steps_i
             if coarse:
-                # the blurred levels' optimum is biased and loose (few pixels, weak gradients):
-                # from a good start it is farther off than the start (scene, PnP starts at
-                # 0.7-9 mm: 1-19 mm after the level), so the sharp image starts from it only
-                # if it lowers the sharp cost, on the level's pixels (a quarter of the cost of
-                # all; the choice is rarely close: 6 of 8 scene queries were 12-51 % apart)
-                r_c, valid_c = residual_and_mask(delta, _first_pixels(base, n_coarse))
-                e2_c = jnp.sum(r_c * r_c, -1)
-                e2_s, valid_s = e2_start[:n_coarse], valid_start[:n_coarse]
-                cost_start, cost_coarse = _mean_costs(e2_s, valid_s, e2_c, valid_c, config)
-                take = cost_coarse < cost_start
-                delta = jnp.where(take, delta, zero)
-                e2_k, valid_k = jnp.where(take, e2_c, e2_s), jnp.where(take, valid_c, valid_s)
+                delta, e2_k, valid_k = _coarse_or_start(delta, base, e2_start, valid_start,
+                                                        n_coarse, config)
             k0 = _scale_from(e2_k, valid_k, config) if robust else None
             delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust,
                                              _metric(J_start, valid_start), k0)

@@ -340,7 +340,6 @@ def test_reduced_lm_takes_the_steps_of_the_full_residual_lm_x64():
     whitened tangent y = W delta and run for the same fixed number of steps (tolerances 0):
     the same iterates to 1e-8 (rejected steps and damping included)."""
     import dataclasses
-    import functools
     import optimistix as optx
     from jaxloc.refine import _lsq_residual, _metric, _solve
     from jaxloc.warp import residual_and_jacobian
@@ -382,3 +381,32 @@ def test_metric_measures_rms_residual_change_x64():
         want = float(jnp.sum(jnp.tensordot(step, J, 1) ** 2) / (3 * jnp.sum(valid)))
         np.testing.assert_allclose(float(jnp.sum((W @ step) ** 2)), want, rtol=1e-6)
         assert np.allclose(np.tril(np.asarray(W), -1), 0)
+
+
+def test_coarse_pose_is_taken_only_if_it_lowers_the_sharp_cost(plane_case):
+    """The sharp solve starts from the blurred levels' pose only when that pose lowers the
+    sharp cost: from a start 1 cm off, the true correction is taken (with the residuals
+    there), and a pose 2 cm farther off is replaced by zero (with the start's residuals)."""
+    from jaxloc.geometry import se3_log
+    from jaxloc.refine import _coarse_or_start, _problem_from, render_reference
+    from jaxloc.warp import residual_and_mask
+    render_fn, query, T_gt = plane_case
+    T_init = _perturb(T_gt, 0.01, 0.3, seed=3)
+    uv, rgb, depth = render_reference(render_fn, query, CAMERA, T_init, CONFIG)
+    base = _problem_from(jnp.asarray(query), CAMERA, uv, rgb, depth, CONFIG)
+    zero = jnp.zeros(6, jnp.float32)
+    r0, valid0 = residual_and_mask(zero, base)
+    e2_0 = jnp.sum(r0 * r0, -1)
+    n = CONFIG.num_pixels // 4
+    # exp(delta) = T_cam_world_gt @ T_world_cam_init: the correction that reaches the truth
+    good = jnp.asarray(se3_log(jnp.asarray(np.linalg.inv(T_gt) @ T_init, jnp.float32)))
+    bad = good + jnp.asarray([0.02, -0.02, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+    delta, e2, valid = _coarse_or_start(good, base, e2_0, valid0, n, CONFIG)
+    r_good, _ = residual_and_mask(good, base)
+    np.testing.assert_array_equal(np.asarray(delta), np.asarray(good))
+    np.testing.assert_allclose(np.asarray(e2), np.asarray(jnp.sum(r_good * r_good, -1)[:n]),
+                               rtol=1e-5)  # float32, fused differently
+    delta, e2, valid = _coarse_or_start(bad, base, e2_0, valid0, n, CONFIG)
+    np.testing.assert_array_equal(np.asarray(delta), np.zeros(6))
+    np.testing.assert_array_equal(np.asarray(e2), np.asarray(e2_0[:n]))
+    assert e2.shape == valid.shape == (n,)
