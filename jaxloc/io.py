@@ -1,0 +1,172 @@
+"""Files the CLIs write: atomic writes under unique temp names, output folders checked before
+any long work starts, and a lock that keeps one writer per output folder.
+
+Every function here turns an OS error into a one-line :class:`JaxlocError` naming the path,
+so a CLI never prints a traceback for ``--out`` being a file, read-only or full.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import io as _io
+import json
+import os
+import socket
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from jaxloc.errors import JaxlocError
+
+LOCK_FILE = ".jaxloc.lock"
+
+
+def os_error_message(path: Path, err: OSError, doing: str) -> str:
+    """``"<path>: cannot <doing>: <reason>; <fix>"`` for an :class:`OSError`."""
+    reason = err.strerror or str(err)
+    fix = {
+        errno.ENOSPC: "free some disk space or choose another --out",
+        errno.EDQUOT: "free some disk space or choose another --out",
+        errno.EACCES: "choose a folder you can write to",
+        errno.EPERM: "choose a folder you can write to",
+        errno.EROFS: "the file system is read-only; choose another --out",
+        errno.ENOTDIR: "a parent of this path is a file; choose another --out",
+        errno.EEXIST: "a file of that name is in the way; choose another --out",
+    }.get(err.errno, "check the path")
+    return f"{path}: cannot {doing}: {reason}; {fix}"
+
+
+def _json_default(o: Any):
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a unique temp file in the same folder, fsync, rename.
+
+    A reader sees the old file or the new one, never a half-written one; two writers never
+    share a temp name.
+    """
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise JaxlocError(os_error_message(path.parent, e, "write")) from None
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise JaxlocError(os_error_message(path, e, "write")) from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: Path, obj: Any, indent: int | None = 1) -> Path:
+    """JSON with numpy scalars and arrays converted; NaN and inf are refused (not JSON)."""
+    text = json.dumps(obj, indent=indent, default=_json_default, allow_nan=False)
+    return atomic_write_text(path, text)
+
+
+def atomic_savez(path: Path, **arrays: np.ndarray) -> Path:
+    """``np.savez`` to ``path`` (kept exactly as named: no ``.npz`` appended), atomically."""
+    buf = _io.BytesIO()
+    np.savez(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def prepare_out_dir(path: Path, what: str = "--out") -> Path:
+    """Create the output folder ``path`` (and parents) and prove it is writable, before work.
+
+    Raises a one-line :class:`JaxlocError` when ``path`` is a file, cannot be created, or is
+    not writable (read-only, permissions, disk full).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise JaxlocError(f"{path}: {what} names a file, not a folder; choose a folder path")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise JaxlocError(os_error_message(path, e, "create the folder")) from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxloc-write-test.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise JaxlocError(os_error_message(path, e, "write into the folder")) from None
+    return path
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def out_dir_lock(path: Path, command: str = "jaxloc") -> Iterator[Path]:
+    """Hold ``path/.jaxloc.lock`` while the block runs: one writer per output folder.
+
+    The lock file is created with ``O_EXCL`` (atomic); it records the holder's pid, host,
+    command and start time. A lock left by a dead process on this host is taken over; a live
+    holder makes this raise a one-line error that names it.
+    """
+    path = prepare_out_dir(path)
+    lock = path / LOCK_FILE
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command,
+          "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                holder = json.loads(lock.read_text())
+            except (OSError, ValueError):
+                holder = {}
+            pid = holder.get("pid")
+            same_host = holder.get("host") == me["host"]
+            if isinstance(pid, int) and same_host and not _pid_alive(pid):
+                with contextlib.suppress(OSError):
+                    lock.unlink()
+                continue
+            who = (f"pid {pid} on {holder.get('host', '?')} ({holder.get('command', '?')}, "
+                   f"since {holder.get('started', '?')})") if holder else "another process"
+            raise JaxlocError(f"{path}: is in use by {who}; wait for it to finish, choose "
+                              f"another --out, or delete {lock} if that process is gone")
+        except OSError as e:
+            raise JaxlocError(os_error_message(lock, e, "create the lock file")) from None
+        with os.fdopen(fd, "w") as fh:
+            json.dump(me, fh)
+        break
+    else:
+        raise JaxlocError(f"{lock}: could not take the lock; delete it if no jaxloc run is using "
+                          f"{path}")
+    try:
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            lock.unlink()
