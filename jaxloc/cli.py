@@ -3,11 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import traceback
 from typing import Callable, Sequence
 
 from jaxloc.errors import JaxlocError
+
+
+def _number(kind: type, lo: float | None, lo_open: bool, what: str) -> Callable[[str], float]:
+    """An argparse ``type`` that parses ``kind`` and rejects values below ``lo`` (or at it)."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if kind is float and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        if lo is not None and (value < lo or (lo_open and value == lo)):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
+        return value
+
+    parse.__name__ = what  # argparse names the type in its messages
+    return parse
+
+
+positive_int = _number(int, 0, True, "a positive integer")
+nonneg_int = _number(int, 0, False, "a non-negative integer")
+positive_float = _number(float, 0.0, True, "a positive number")
+nonneg_float = _number(float, 0.0, False, "a non-negative number")
+finite_float = _number(float, None, False, "a finite number")
 
 
 def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synthetic") -> None:
@@ -21,11 +47,11 @@ def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synt
     parser.add_argument("--scene", default=None, help="scene folder inside --data-dir")
     parser.add_argument("--depth-dir", default=None,
                         help="Cambridge only: folder of per-image depth maps (see README)")
-    parser.add_argument("--ref-step", type=int, default=None,
+    parser.add_argument("--ref-step", type=positive_int, default=None,
                         help="use every n-th reference frame (dataset default if omitted)")
-    parser.add_argument("--query-step", type=int, default=None,
+    parser.add_argument("--query-step", type=positive_int, default=None,
                         help="use every n-th query frame (dataset default if omitted)")
-    parser.add_argument("--seed", type=int, default=0, help="synthetic only: scene seed")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="synthetic only: scene seed")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
 
 
