@@ -11,8 +11,10 @@ from typing import Callable, Sequence
 from jaxloc.errors import JaxlocError
 
 
-def _number(kind: type, lo: float | None, lo_open: bool, what: str) -> Callable[[str], float]:
-    """An argparse ``type`` that parses ``kind`` and rejects values below ``lo`` (or at it)."""
+def _number(kind: type, lo: float | None, lo_open: bool, what: str,
+            hi: float | None = None) -> Callable[[str], float]:
+    """An argparse ``type`` that parses ``kind`` and rejects values below ``lo`` (or at it, when
+    ``lo_open``) and above ``hi``."""
 
     def parse(text: str):
         try:
@@ -21,7 +23,8 @@ def _number(kind: type, lo: float | None, lo_open: bool, what: str) -> Callable[
             raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
         if kind is float and not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
-        if lo is not None and (value < lo or (lo_open and value == lo)):
+        if ((lo is not None and (value < lo or (lo_open and value == lo)))
+                or (hi is not None and value > hi)):
             raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
         return value
 
@@ -34,6 +37,8 @@ nonneg_int = _number(int, 0, False, "a non-negative integer")
 positive_float = _number(float, 0.0, True, "a positive number")
 nonneg_float = _number(float, 0.0, False, "a non-negative number")
 finite_float = _number(float, None, False, "a finite number")
+unit_float = _number(float, 0.0, False, "a number in [0, 1]", hi=1.0)
+above_one_float = _number(float, 1.0, True, "a number > 1")
 
 
 def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synthetic") -> None:

@@ -23,8 +23,9 @@ from typing import Sequence
 
 import numpy as np
 
-from jaxloc.cli import add_scene_args, main_guard, scene_from_args
-from jaxloc.data._synthetic_cache import map_cache_dir
+from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, positive_float, positive_int,
+                        scene_from_args, unit_float)
+from jaxloc.data import map_cache_dir
 from jaxloc.errors import JaxlocError
 
 STAGES = ("features", "matching", "pnp", "render", "refine")
@@ -107,7 +108,12 @@ class Localiser:
 
         cfg, times = self.config, {}
         t0 = time.perf_counter()
-        rgb = frame.rgb()
+        try:
+            rgb = frame.rgb()
+        except JaxlocError as e:  # one unreadable query fails alone
+            times.update({k: 0.0 for k in STAGES})
+            return ({"name": frame.name, "inliers": 0, "status": "failed: unreadable image",
+                     "error": str(e)}, None, None, times)
         kps = self.extractor.detect(rgb, cfg.max_keypoints)
         times["features"] = time.perf_counter() - t0
 
@@ -362,11 +368,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", default="sift", help="feature extractor (sift, r2d2)")
     p.add_argument("--weights", default=None, help="R2D2 checkpoint (.pt or .npz) for --features r2d2")
     p.add_argument("--preset", default="cpu", help="training preset when a map must be trained")
-    p.add_argument("--score-threshold", type=float, default=EvalConfig.score_threshold, help="S_t")
-    p.add_argument("--max-keypoints", type=int, default=EvalConfig.max_keypoints)
-    p.add_argument("--ransac-iterations", type=int, default=EvalConfig.ransac_iterations)
-    p.add_argument("--ransac-threshold", type=float, default=EvalConfig.ransac_threshold_px)
-    p.add_argument("--ransac-tight-threshold", type=float,
+    p.add_argument("--score-threshold", type=unit_float, default=EvalConfig.score_threshold,
+                   help="S_t")
+    p.add_argument("--max-keypoints", type=positive_int, default=EvalConfig.max_keypoints)
+    p.add_argument("--ransac-iterations", type=positive_int, default=EvalConfig.ransac_iterations)
+    p.add_argument("--ransac-threshold", type=positive_float,
+                   default=EvalConfig.ransac_threshold_px)
+    p.add_argument("--ransac-tight-threshold", type=nonneg_float,
                    default=EvalConfig.ransac_tight_threshold_px,
                    help="second RANSAC at this threshold (px), keep the pose with more "
                         "exact (2 px) matches; 0 = off (one RANSAC, as the paper)")
@@ -377,20 +385,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=SOLVERS, default=d.solver,
                    help="refinement solver: lm / gauss_newton (optimistix), jaxopt_lm, or the "
                         "ablations adam (warping + Adam) and photometric (iNeRF-style)")
-    p.add_argument("--num-pixels", type=int, default=d.num_pixels, help="pixels rendered once")
-    p.add_argument("--rerenders", type=int, default=d.rerenders, help="render + solve rounds")
+    p.add_argument("--num-pixels", type=positive_int, default=d.num_pixels,
+                   help="pixels rendered once")
+    p.add_argument("--rerenders", type=positive_int, default=d.rerenders,
+                   help="render + solve rounds")
     p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss,
                    help="robust loss on each pixel's colour residual, against occluders and "
                         "badly rendered pixels (none = plain least squares)")
     p.add_argument("--no-depth-mask", action="store_true", help="ablation: keep blank pixels")
     p.add_argument("--no-consistency-check", action="store_true",
                    help="keep every refined pose, even one the PnP inliers reject")
-    p.add_argument("--max-queries", type=int, default=None, help="only the first N queries")
+    p.add_argument("--max-queries", type=positive_int, default=None,
+                   help="only the first N queries")
     return p
 
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    from jaxloc.io import out_dir_lock, prepare_out_dir
+
+    with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.eval"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from jaxloc.features import get_extractor
 
     scene = scene_from_args(args)

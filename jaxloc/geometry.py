@@ -16,7 +16,6 @@ dimensions where the docstring says ``...``.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -287,4 +286,3 @@ __all__ = [
     "transform_points", "project", "unproject", "pixel_rays", "rotation_error_deg", "pose_error",
     "rotation_to_quaternion", "quaternion_to_rotation", "is_rigid", "orthonormalize",
 ]
-_ = jax  # jax is imported for users that jit these functions

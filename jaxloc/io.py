@@ -23,19 +23,22 @@ import numpy as np
 from jaxloc.errors import JaxlocError
 
 LOCK_FILE = ".jaxloc.lock"
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once: mkstemp's private 0600 mode is widened to the usual one
 
 
-def os_error_message(path: Path, err: OSError, doing: str) -> str:
-    """``"<path>: cannot <doing>: <reason>; <fix>"`` for an :class:`OSError`."""
+def os_error_message(path: Path, err: OSError, doing: str, what: str = "--out") -> str:
+    """``"<path>: cannot <doing>: <reason>; <fix>"`` for an :class:`OSError`; the fix names
+    the flag ``what`` that chose the path."""
     reason = err.strerror or str(err)
     fix = {
-        errno.ENOSPC: "free some disk space or choose another --out",
-        errno.EDQUOT: "free some disk space or choose another --out",
+        errno.ENOSPC: f"free some disk space or choose another {what}",
+        errno.EDQUOT: f"free some disk space or choose another {what}",
         errno.EACCES: "choose a folder you can write to",
         errno.EPERM: "choose a folder you can write to",
-        errno.EROFS: "the file system is read-only; choose another --out",
-        errno.ENOTDIR: "a parent of this path is a file; choose another --out",
-        errno.EEXIST: "a file of that name is in the way; choose another --out",
+        errno.EROFS: f"the file system is read-only; choose another {what}",
+        errno.ENOTDIR: f"a parent of this path is a file; choose another {what}",
+        errno.EEXIST: f"a file of that name is in the way; choose another {what}",
     }.get(err.errno, "check the path")
     return f"{path}: cannot {doing}: {reason}; {fix}"
 
@@ -62,6 +65,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
     except OSError as e:
         raise JaxlocError(os_error_message(path.parent, e, "write")) from None
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -107,13 +111,13 @@ def prepare_out_dir(path: Path, what: str = "--out") -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise JaxlocError(os_error_message(path, e, "create the folder")) from None
+        raise JaxlocError(os_error_message(path, e, "create the folder", what)) from None
     try:
         fd, probe = tempfile.mkstemp(prefix=".jaxloc-write-test.", dir=path)
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise JaxlocError(os_error_message(path, e, "write into the folder")) from None
+        raise JaxlocError(os_error_message(path, e, "write into the folder", what)) from None
     return path
 
 

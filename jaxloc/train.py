@@ -476,13 +476,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from jaxloc.cli import scene_from_args
     from jaxloc.features import get_extractor
 
+    from jaxloc.io import out_dir_lock, prepare_out_dir
+
     args = _parser().parse_args(argv)
     config = get_preset(args.preset)
     if args.steps is not None:
         config = dataclasses.replace(config, steps=args.steps)
-    extractor = get_extractor(args.features, args.weights)
-    scene = scene_from_args(args)
-    train_map(scene, config, Path(args.out), extractor)
+    with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.train"):
+        extractor = get_extractor(args.features, args.weights)
+        scene = scene_from_args(args)
+        train_map(scene, config, Path(args.out), extractor)
     report = json.loads((Path(args.out) / TRAIN_JSON).read_text())
     print(f"map: {args.out}/map.npz  points {report['num_points']}  steps {report['steps']}  "
           f"psnr_holdout {report['psnr_holdout']:.2f} dB  {report['seconds']:.0f} s")

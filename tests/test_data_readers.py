@@ -393,9 +393,9 @@ def test_7scenes_wrong_size_depth(tmp_path):
     root = tmp_path / "chess"
     _write_7scenes(root, n=1)
     _write_depth(root / "seq-01" / "frame-000000.depth.png", np.ones((240, 320)))
-    s = load_scene("7scenes", data_dir=root)
+    # the first reference's depth is read at load time (its scale is checked there)
     with pytest.raises(JaxlocError, match=r"seq-01/frame-000000.depth.png: depth map is"):
-        s.references[0].depth()
+        load_scene("7scenes", data_dir=root)
 
 
 # ---------------------------------------------------------------- Cambridge

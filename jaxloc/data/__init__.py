@@ -16,7 +16,8 @@ from __future__ import annotations
 
 from typing import Callable, Optional
 
-from jaxloc.data._synthetic_cache import load_synthetic, synthetic_scene_dir
+from jaxloc.data._synthetic_cache import (cache_root, load_synthetic, map_cache_dir,
+                                          synthetic_scene_dir)
 from jaxloc.data.cambridge import load_cambridge
 from jaxloc.data.replica import load_replica
 from jaxloc.data.sevenscenes import load_7scenes
@@ -53,4 +54,4 @@ def load_scene(dataset: str, data_dir=None, scene: Optional[str] = None,
 
 __all__ = ["DATASETS", "load_scene", "Frame", "Scene", "read_image_rgb", "read_depth_png",
            "load_replica", "load_7scenes", "load_cambridge", "load_synthetic",
-           "synthetic_scene_dir"]
+           "synthetic_scene_dir", "cache_root", "map_cache_dir"]

@@ -6,13 +6,14 @@ the offending file on bad input.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 
 from jaxloc.errors import JaxlocError
-from jaxloc.geometry import orthonormalize
+from jaxloc.geometry import Camera, orthonormalize
 
 # A pose whose rotation block is off orthonormal by at most this (max |R^T R - I|) is snapped to
 # the nearest rotation (real datasets, e.g. 7-Scenes, store ~1e-4 errors); beyond it the file is
@@ -20,6 +21,93 @@ from jaxloc.geometry import orthonormalize
 POSE_ORTHO_TOL = 0.05
 # Bottom row must be (0, 0, 0, 1) to within this.
 POSE_ROW_TOL = 1e-3
+# A camera whose horizontal or vertical field of view lies outside this range (degrees) has a
+# focal length in the wrong unit or for another image size.
+FOV_RANGE_DEG = (10.0, 170.0)
+# The median valid depth of the first reference must lie in this range (metres); outside it the
+# depth scale is wrong (millimetres read as metres, or the reverse).
+DEPTH_MEDIAN_RANGE_M = (0.05, 1000.0)
+_TYPICAL_DEPTH_M = 2.0  # to say by which power of ten an implausible depth is off
+
+
+def read_text_file(path: Path, what: str) -> str:
+    """The UTF-8 text of ``path`` (a leading BOM dropped); a missing, unreadable or binary
+    file is a one-line error naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise JaxlocError(f"{path}: {what} not found")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise JaxlocError(f"{path}: cannot read {what}: {e.strerror or e}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise JaxlocError(f"{path}: {what} is not UTF-8 text (byte 0x{data[e.start]:02x} at "
+                          f"offset {e.start}); is it a binary file?") from None
+
+
+def check_intrinsics(camera: Camera, where: str) -> Camera:
+    """Check that ``camera`` is plausible for its image; return it, or raise naming ``where``.
+
+    The image size must be positive, the focal lengths finite and positive with a horizontal
+    and vertical field of view within :data:`FOV_RANGE_DEG`, and the principal point inside
+    the image (pixel centres at integers, so the image spans [-0.5, W - 0.5]).
+    """
+    w, h = int(camera.width), int(camera.height)
+    fx, fy, cx, cy = (float(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))
+    if w < 1 or h < 1:
+        raise JaxlocError(f"{where}: image size {w}x{h} is not positive; fix W and H")
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise JaxlocError(f"{where}: intrinsics are not finite (fx {fx:g}, fy {fy:g}, cx {cx:g}, "
+                          f"cy {cy:g}); fix them")
+    if fx <= 0 or fy <= 0:
+        raise JaxlocError(f"{where}: focal lengths must be positive (fx {fx:g}, fy {fy:g})")
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        raise JaxlocError(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside "
+                          f"the {w}x{h} image; expected about ({(w - 1) / 2:g}, {(h - 1) / 2:g}): "
+                          "fix cx, cy")
+    lo, hi = FOV_RANGE_DEG
+    for name, size, f in (("fx", w, fx), ("fy", h, fy)):
+        fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
+        if not lo <= fov <= hi:
+            raise JaxlocError(f"{where}: {name} = {f:g} px gives a {fov:.3g} deg field of view "
+                              f"across {size} px, outside {lo:g}-{hi:g} deg; give the focal "
+                              "length in pixels of this image size")
+    return camera
+
+
+def check_depth_scale(frame, fix: str) -> None:
+    """Check the depth scale on ``frame`` (the first reference): its median valid depth must
+    lie in :data:`DEPTH_MEDIAN_RANGE_M`, else a one-line error says by how much it is off and
+    ``fix``. A frame without valid depth is not judged."""
+    depth = frame.depth()
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size == 0:
+        return
+    median = float(np.median(valid))
+    lo, hi = DEPTH_MEDIAN_RANGE_M
+    if lo <= median <= hi:
+        return
+    # the loaders are partials of (path, ...): name the depth file when there is one
+    source = next(iter(getattr(frame.load_depth, "args", ())), None) or frame.name
+    factor = 10.0 ** abs(round(math.log10(median / _TYPICAL_DEPTH_M)))
+    if median > hi:
+        raise JaxlocError(f"{source}: depth looks {factor:g}x too large (median valid depth "
+                          f"{median:.4g} m): is it in millimetres? {fix}")
+    raise JaxlocError(f"{source}: depth looks {factor:g}x too small (median valid depth "
+                      f"{median:.3g} m): {fix}")
+
+
+def first_image_size(paths: Iterable[Path]) -> Optional[tuple[int, int]]:
+    """(width, height) of the first image in ``paths`` whose header reads, ``None`` if none
+    does: one unreadable frame must not decide (or stop) a whole sequence's camera."""
+    for p in paths:
+        try:
+            return image_size(p)
+        except JaxlocError:
+            continue
+    return None
 
 
 def validate_pose(T: np.ndarray, where: str) -> np.ndarray:
@@ -37,9 +125,10 @@ def validate_pose(T: np.ndarray, where: str) -> np.ndarray:
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=POSE_ROW_TOL):
         raise JaxlocError(f"{where}: pose bottom row is {T[3].tolist()}, expected [0, 0, 0, 1]")
     R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if err > POSE_ORTHO_TOL or det <= 0.0:
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: err = inf, rejected
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+    if not err <= POSE_ORTHO_TOL or not det > 0.0:
         raise JaxlocError(f"{where}: pose rotation is not a rotation (max |R^T R - I| = {err:.3g}, "
                           f"det = {det:.3g}; expected orthonormal with det +1 to within "
                           f"{POSE_ORTHO_TOL}); fix the pose file")
@@ -49,11 +138,10 @@ def validate_pose(T: np.ndarray, where: str) -> np.ndarray:
 def read_pose_file(path: Path) -> np.ndarray:
     """A text file holding one 4x4 matrix (16 whitespace-separated numbers) -> rigid float64."""
     path = Path(path)
-    if not path.is_file():
-        raise JaxlocError(f"{path}: pose file not found")
+    text = read_text_file(path, "pose file")
     try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
-    except (ValueError, UnicodeDecodeError):
+        values = np.array(text.split(), dtype=np.float64)
+    except ValueError:
         raise JaxlocError(f"{path}: pose file is not numeric; expected 16 numbers (a 4x4 "
                           "camera-to-world matrix)") from None
     if values.size != 16:
@@ -69,7 +157,7 @@ def read_traj_file(path: Path) -> list[np.ndarray]:
         raise JaxlocError(f"{path}: trajectory file not found (expected one row-major 4x4 "
                           "camera-to-world matrix per line)")
     poses = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "trajectory file").splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         where = f"{path}:{lineno}"
@@ -141,9 +229,13 @@ def image_size(path: Path) -> tuple[int, int]:
         raise JaxlocError(f"{path}: image file not found")
     try:
         with Image.open(path) as im:
-            return int(im.size[0]), int(im.size[1])
+            w, h = int(im.size[0]), int(im.size[1])
     except Exception:  # PIL raises several types for corrupt files
-        raise JaxlocError(f"{path}: cannot read image header (corrupt or not an image)") from None
+        raise JaxlocError(f"{path}: cannot read image header (empty, corrupt or not an "
+                          "image)") from None
+    if w < 1 or h < 1:
+        raise JaxlocError(f"{path}: image header gives a size of {w}x{h}")
+    return w, h
 
 
 def require_file(path: Path, what: str) -> Path:

@@ -20,6 +20,7 @@ from typing import Optional
 from jaxloc.data.replica import load_replica
 from jaxloc.data.types import Scene
 from jaxloc.errors import JaxlocError
+from jaxloc.io import prepare_out_dir
 
 
 GENERATOR_VERSION = "2"
@@ -52,7 +53,7 @@ def synthetic_scene_dir(seed: int = 0) -> Path:
             shutil.rmtree(stale, ignore_errors=True)
     from jaxloc.data import synthetic  # lazy: generation pulls in heavier dependencies
 
-    final.parent.mkdir(parents=True, exist_ok=True)
+    prepare_out_dir(final.parent, "the cache folder ($JAXLOC_CACHE)")
     tmp = Path(tempfile.mkdtemp(prefix=f".synthetic-seed{int(seed)}-tmp", dir=final.parent))
     try:
         out = Path(synthetic.generate(tmp / "scene", seed=int(seed)))

@@ -36,8 +36,9 @@ from typing import Optional
 
 import numpy as np
 
-from jaxloc.data._common import (check_step, image_size, read_depth_png_sized, resolve_scene_dir,
-                                 validate_pose)
+from jaxloc.data._common import (check_depth_scale, check_intrinsics, check_step,
+                                 first_image_size, read_depth_png_sized, read_text_file,
+                                 resolve_scene_dir, validate_pose)
 from jaxloc.data.types import Frame, Scene, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
@@ -69,7 +70,7 @@ def read_split(path: Path) -> list[tuple[str, np.ndarray]]:
         raise JaxlocError(f"{path}: split file not found (expected {HEADER_LINES} header lines "
                           "then 'seq/frameNNNNN.png X Y Z W P Q R')")
     names, values, wheres = [], [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "split file").splitlines(), start=1):
         if lineno <= HEADER_LINES or not line.strip():
             continue
         parts = line.split()
@@ -100,7 +101,11 @@ def read_split(path: Path) -> list[tuple[str, np.ndarray]]:
 
 def read_nvm_focals(path: Path) -> dict[str, float]:
     """Per-image focal lengths of an NVM_V3 file, keyed by image path without extension."""
-    lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines()]
+    try:  # image names may be in any encoding; only the numbers matter
+        text = Path(path).read_bytes().decode("utf-8", errors="replace")
+    except OSError as e:
+        raise JaxlocError(f"{path}: cannot read the NVM file: {e.strerror or e}") from None
+    lines = [ln.strip() for ln in text.splitlines()]
     if not lines or not lines[0].startswith("NVM_V3"):
         raise JaxlocError(f"{path}: not an NVM file (expected the header 'NVM_V3')")
     i = 1
@@ -144,6 +149,8 @@ def _read_npy_depth(path: Path, height: int, width: int) -> np.ndarray:
         d = np.load(path, allow_pickle=False)
     except Exception:  # numpy raises several types for corrupt files
         raise JaxlocError(f"{path}: cannot read depth .npy") from None
+    if not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+        raise JaxlocError(f"{path}: depth array has dtype {d.dtype}; expected float metres")
     if d.shape != (height, width):
         raise JaxlocError(f"{path}: depth array has shape {d.shape}, expected "
                           f"{(height, width)} (the colour image's size), metres")
@@ -170,15 +177,15 @@ def load_cambridge(data_dir=None, scene: Optional[str] = None, ref_step: Optiona
     focals = read_nvm_focals(nvm) if nvm.is_file() else {}
     median_focal = float(np.median(list(focals.values()))) if focals else None
     used = {"nvm": 0, "nvm-median": 0, "default": 0}
-    size_cache: dict = {}
+    size = first_image_size(root / rel for rel, _ in train + test)
+    if size is None:
+        raise JaxlocError(f"{root}: none of the images listed in the split files is readable")
+    w, h = size
 
     def make(rel: str, T: np.ndarray, is_reference: bool) -> Frame:
         img = root / rel
         if not img.is_file():
             raise JaxlocError(f"{img}: image listed in the split file not found")
-        if not size_cache:
-            size_cache["wh"] = image_size(img)
-        w, h = size_cache["wh"]
         key = Path(rel).with_suffix("").as_posix()
         if key in focals:
             f, used_key = focals[key] * w / NVM_IMAGE_WIDTH, "nvm"
@@ -187,14 +194,17 @@ def load_cambridge(data_dir=None, scene: Optional[str] = None, ref_step: Optiona
         else:
             f, used_key = DEFAULT_FOCAL_PER_WIDTH * w, "default"
         used[used_key] += 1
-        cam = Camera.create(f, f, (w - 1) / 2.0, (h - 1) / 2.0, w, h)
+        cam = check_intrinsics(Camera.create(f, f, (w - 1) / 2.0, (h - 1) / 2.0, w, h),
+                               f"{rel}: the {used_key} focal length at {w}x{h}")
         return Frame(name=rel, camera=cam, T_world_cam=T,
                      load_rgb=functools.partial(read_image_rgb, img),
                      load_depth=_depth_loader(depth_dir, rel, is_reference, w, h))
 
     refs = [make(rel, T, True) for rel, T in train[::ref_step]]
     queries = [make(rel, T, False) for rel, T in test[::query_step]]
-    w, h = size_cache["wh"]
+    if depth_dir is not None:
+        check_depth_scale(refs[0], "--depth-dir .npy depth must be metres, .png uint16 "
+                                   "millimetres")
     metadata = {
         "dataset": "cambridge", "layout": "cambridge-landmarks",
         "has_depth": depth_dir is not None,

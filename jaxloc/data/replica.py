@@ -41,8 +41,9 @@ from typing import Optional
 
 import numpy as np
 
-from jaxloc.data._common import (check_step, image_size, read_depth_png_sized, read_pose_file,
-                                 read_traj_file, require_file, resolve_scene_dir)
+from jaxloc.data._common import (check_depth_scale, check_intrinsics, check_step,
+                                 first_image_size, read_depth_png_sized, read_pose_file,
+                                 read_text_file, read_traj_file, require_file, resolve_scene_dir)
 from jaxloc.data.types import Frame, Scene, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
@@ -83,7 +84,7 @@ def read_cam_params(path: Path) -> dict:
     """Parse ``cam_params.txt`` (format in the module docstring) -> dict with H, W, fx, fy, cx,
     cy and, when present, png_depth_scale."""
     out: dict = {}
-    for lineno, raw in enumerate(Path(path).read_text().splitlines(), start=1):
+    for lineno, raw in enumerate(read_text_file(path, "cam_params.txt").splitlines(), start=1):
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
@@ -106,20 +107,34 @@ def read_cam_params(path: Path) -> dict:
         raise JaxlocError(f"{path}: missing {', '.join(missing)}; expected lines 'H 680', "
                           "'W 1200', 'fx 600', 'fy 600', 'cx 599.5', 'cy 339.5' "
                           "[, 'png_depth_scale 6553.5']")
-    if out["H"] < 1 or out["W"] < 1 or out["fx"] <= 0 or out["fy"] <= 0:
-        raise JaxlocError(f"{path}: H, W, fx, fy must be positive (got {out})")
+    bad = [k for k, v in out.items() if not np.isfinite(v)]
+    if bad:
+        raise JaxlocError(f"{path}: {', '.join(bad)} not finite; fix the value(s)")
+    if not (out["H"] >= 1 and out["W"] >= 1 and out["H"] == int(out["H"])
+            and out["W"] == int(out["W"])):
+        raise JaxlocError(f"{path}: H and W must be positive whole numbers (got H {out['H']:g}, "
+                          f"W {out['W']:g})")
+    if out["fx"] <= 0 or out["fy"] <= 0:
+        raise JaxlocError(f"{path}: fx and fy must be positive (got {out['fx']:g}, "
+                          f"{out['fy']:g})")
     if out.get("png_depth_scale", 1.0) <= 0:
         raise JaxlocError(f"{path}: png_depth_scale must be positive")
     return out
 
 
-def _camera_for(base: Camera, first_image: Path) -> Camera:
-    w, h = image_size(first_image)
-    return base if (w, h) == (base.width, base.height) else base.scaled(w, h)
+def _camera_for(base: Camera, images: list[Path], where: str) -> Camera:
+    """``base`` scaled to the size of the first readable image of ``images`` (``base`` itself
+    when none reads: each frame then fails on its own), checked for plausibility."""
+    size = first_image_size(images)
+    if size is not None and size != (base.width, base.height):
+        base = base.scaled(*size)
+        where = f"{where} (scaled to the {size[0]}x{size[1]} images)"
+    return check_intrinsics(base, where)
 
 
-def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, depth_scale: float,
-                      step: int, with_depth: bool) -> tuple[list[Frame], int]:
+def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, intr_where: str,
+                      depth_scale: float, step: int,
+                      with_depth: bool) -> tuple[list[Frame], int]:
     """Frames of one ``results/`` + ``traj.txt`` pair, subsampled; also the total count."""
     results = folder / "results"
     if not results.is_dir():
@@ -141,7 +156,7 @@ def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, depth_scale
         raise JaxlocError(f"{results}: frame numbers are not 0..{len(ids) - 1} (first gap after "
                           f"frame {next(a for a, b in zip(ids, range(len(ids))) if a != b)}); "
                           "traj.txt line i must be frame i")
-    camera = _camera_for(camera_base, indexed[0][1])
+    camera = _camera_for(camera_base, [p for _, p in indexed], intr_where)
     frames = []
     for i, img in indexed[::step]:
         load_depth = None
@@ -156,9 +171,9 @@ def _nice_slam_frames(folder: Path, root: Path, camera_base: Camera, depth_scale
 
 
 def _read_intrinsic_matrix(path: Path) -> np.ndarray:
-    require_file(path, "intrinsics file (4x4 or 3x3 K)")
+    text = read_text_file(path, "intrinsics file (4x4 or 3x3 K)")
     try:
-        K = np.array(path.read_text().split(), dtype=np.float64)
+        K = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise JaxlocError(f"{path}: not numeric; expected a 4x4 or 3x3 intrinsic matrix") from None
     if K.size not in (9, 16):
@@ -184,12 +199,17 @@ def _export_frames(exp: Path, root: Path, cam_params: Optional[dict], depth_scal
     if cam_params is not None:
         base = Camera.create(cam_params["fx"], cam_params["fy"], cam_params["cx"],
                              cam_params["cy"], int(cam_params["W"]), int(cam_params["H"]))
-        camera = _camera_for(base, by_id[ids[0]])
+        camera = _camera_for(base, [by_id[i] for i in ids], str(root / "cam_params.txt"))
         intr_source = "cam_params.txt"
     else:
-        K = _read_intrinsic_matrix(exp / "intrinsic" / "intrinsic_color.txt")
-        w, h = image_size(by_id[ids[0]])
-        camera = Camera.create(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h)
+        k_path = exp / "intrinsic" / "intrinsic_color.txt"
+        K = _read_intrinsic_matrix(k_path)
+        size = first_image_size(by_id[i] for i in ids)
+        if size is None:
+            raise JaxlocError(f"{color}: no colour image is readable (empty, corrupt or not "
+                              "images)")
+        camera = check_intrinsics(Camera.create(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *size),
+                                  f"{k_path} (at the {size[0]}x{size[1]} images)")
         intr_source = "intrinsic/intrinsic_color.txt"
 
     def make(i: int, with_depth: bool) -> Frame:
@@ -227,18 +247,21 @@ def load_replica(data_dir=None, scene: Optional[str] = None, ref_step: Optional[
         base = Camera.create(src["fx"], src["fy"], src["cx"], src["cy"],
                              int(src.get("W", src.get("width"))),
                              int(src.get("H", src.get("height"))))
-        refs, n_ref_total = _nice_slam_frames(root, root, base, depth_scale, ref_step, True)
+        where = str(cam_path) if cam_params else "Replica's default intrinsics (no cam_params.txt)"
+        refs, n_ref_total = _nice_slam_frames(root, root, base, where, depth_scale, ref_step,
+                                              True)
         qdir = root / "query"
         if qdir.is_dir():
             with_qdepth = (qdir / "results" / "depth000000.png").is_file()
-            qbase, qscale = base, depth_scale
+            qbase, qscale, qwhere = base, depth_scale, where
             if (qdir / "cam_params.txt").is_file():  # queries may have their own intrinsics
+                qwhere = str(qdir / "cam_params.txt")
                 qp = read_cam_params(qdir / "cam_params.txt")
                 qbase = Camera.create(qp["fx"], qp["fy"], qp["cx"], qp["cy"], int(qp["W"]),
                                       int(qp["H"]))
                 qscale = qp.get("png_depth_scale", depth_scale)
-            queries, n_query_total = _nice_slam_frames(qdir, root, qbase, qscale, query_step,
-                                                       with_qdepth)
+            queries, n_query_total = _nice_slam_frames(qdir, root, qbase, qwhere, qscale,
+                                                       query_step, with_qdepth)
         else:
             queries, n_query_total = [], 0
         intr_source = "cam_params.txt" if cam_params else "replica-default"
@@ -246,6 +269,9 @@ def load_replica(data_dir=None, scene: Optional[str] = None, ref_step: Optional[
         refs, queries, (n_ref_total, n_query_total), intr_source = _export_frames(
             _export_dir(root), root, cam_params, depth_scale, ref_step, query_step)
 
+    if refs:
+        check_depth_scale(refs[0], f"the depth PNGs are read as uint16 / {depth_scale:g} "
+                                   "metres: set png_depth_scale in cam_params.txt")
     cam = refs[0].camera if refs else None
     metadata = {
         "dataset": dataset, "layout": layout, "depth_source": f"depth png (uint16 / {depth_scale})",

@@ -35,8 +35,10 @@ from typing import Optional
 
 import numpy as np
 
-from jaxloc.data._common import check_step, image_size, read_pose_file, resolve_scene_dir
-from jaxloc.data.types import Frame, Scene, read_image_rgb
+from jaxloc.data._common import (check_depth_scale, check_intrinsics, check_step,
+                                 first_image_size, read_pose_file, read_text_file,
+                                 resolve_scene_dir)
+from jaxloc.data.types import Frame, Scene, read_depth_png_raw, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
 
@@ -112,15 +114,8 @@ def _pixel_mapping(key: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def read_7scenes_depth(path: Path, depth_camera: Camera, color_camera: Camera) -> np.ndarray:
     """Read a 7-Scenes ``.depth.png`` (uint16 mm) and register it to the colour camera."""
-    import cv2
-
     path = Path(path)
-    if not path.is_file():
-        raise JaxlocError(f"{path}: depth file not found")
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None or d.ndim != 2 or d.dtype != np.uint16:
-        raise JaxlocError(f"{path}: cannot decode depth (expected a single-channel uint16 PNG "
-                          "in millimetres)")
+    d = read_depth_png_raw(path)
     if d.shape != (depth_camera.height, depth_camera.width):
         raise JaxlocError(f"{path}: depth map is {d.shape}, expected "
                           f"{(depth_camera.height, depth_camera.width)}")
@@ -134,7 +129,7 @@ def read_split(path: Path) -> list[str]:
     if not path.is_file():
         raise JaxlocError(f"{path}: split file not found (expected lines 'sequence1', ...)")
     seqs = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "split file").splitlines(), start=1):
         s = line.strip()
         if not s:
             continue
@@ -164,9 +159,12 @@ def _sequence_frames(root: Path, seq: str, step: int, color_cam_base: Camera,
         raise JaxlocError(f"{folder}: {len(indexed)} colour images but {n_pose} .pose.txt files; "
                           "expected one pose per frame")
     if "camera" not in cache:
-        w, h = image_size(indexed[0][1])
-        cam = color_cam_base
-        cache["camera"] = cam if (w, h) == (cam.width, cam.height) else cam.scaled(w, h)
+        size = first_image_size(p for _, p in indexed)
+        cam, where = color_cam_base, "7-Scenes' colour intrinsics"
+        if size is not None and size != (cam.width, cam.height):
+            cam = cam.scaled(*size)
+            where += f" (scaled to the {size[0]}x{size[1]} images of {folder})"
+        cache["camera"] = check_intrinsics(cam, where)
     camera = cache["camera"]
     frames = []
     for i, img in indexed[::step]:
@@ -202,6 +200,7 @@ def load_7scenes(data_dir=None, scene: Optional[str] = None, ref_step: Optional[
         f, n = _sequence_frames(root, seq, query_step, _camera(COLOR_CAMERA), depth_cam, cache)
         queries += f
         n_query += n
+    check_depth_scale(refs[0], "7-Scenes depth PNGs must be uint16 millimetres")
     cam = cache["camera"]
     metadata = {
         "dataset": "7scenes", "layout": "microsoft",

@@ -26,11 +26,14 @@ CLI: ``python -m jaxloc.data.synthetic OUT --seed N``.
 from __future__ import annotations
 
 import argparse
+import ast
 import concurrent.futures
 import dataclasses
 import json
 import multiprocessing
 import os
+import sys
+import traceback
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -39,6 +42,7 @@ import numpy as np
 from jaxloc.data import _room
 from jaxloc.data._synthetic_cache import GENERATOR_VERSION
 from jaxloc.errors import JaxlocError
+from jaxloc.io import atomic_write_text, prepare_out_dir
 
 PNG_DEPTH_SCALE = 6553.5
 MAX_DEPTH_M = 65535 / PNG_DEPTH_SCALE
@@ -366,7 +370,8 @@ def _write_frame(folder: Path, index: int, rgb: np.ndarray, depth: np.ndarray) -
                        [cv2.IMWRITE_JPEG_QUALITY, 95]):
         raise JaxlocError(f"{folder}: cannot write frame{index:06d}.jpg; check the folder")
     d = np.clip(np.round(depth.astype(np.float64) * PNG_DEPTH_SCALE), 0, 65535).astype(np.uint16)
-    cv2.imwrite(str(folder / f"depth{index:06d}.png"), d)
+    if not cv2.imwrite(str(folder / f"depth{index:06d}.png"), d):
+        raise JaxlocError(f"{folder}: cannot write depth{index:06d}.png; check the folder")
 
 
 def _cam_params(cam: Intrinsics) -> str:
@@ -387,6 +392,33 @@ def _render_task(folder: str, index: int, T_world_cam: np.ndarray) -> int:
     rgb, depth = render_frame(w["world"], w["caster"], w["cam"], T_world_cam, w["antialias"])
     _write_frame(Path(folder), index, rgb, depth)
     return int(rgb.shape[0] * rgb.shape[1] * (len(_RGSS_OFFSETS) if w["antialias"] else 1))
+
+
+def _workers_can_start() -> bool:
+    """Whether spawned worker processes can start here.
+
+    A spawned worker re-imports the main script (as ``__mp_main__``), which re-runs its top
+    level: a call made there outside an ``if __name__ == "__main__":`` block would run again in
+    every worker, which cannot start processes while it bootstraps, and the pool never
+    finishes. So workers are used unless this call comes from such unguarded top-level code of
+    a main *script* (``python -c``, ``python -m`` and interactive sessions re-import nothing
+    that runs it).
+    """
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if path is None or getattr(main, "__spec__", None) is not None:
+        return True
+    top = next((f for f, _ in traceback.walk_stack(None)
+                if f.f_globals is vars(main) and f.f_code.co_name == "<module>"), None)
+    if top is None:
+        return True  # not called from the script's top level
+    try:
+        tree = ast.parse(Path(path).read_bytes())
+    except (OSError, SyntaxError, ValueError):
+        return False
+    return any(isinstance(node, ast.If) and "__main__" in ast.unparse(node.test)
+               and node.lineno <= top.f_lineno <= (node.end_lineno or node.lineno)
+               for node in tree.body)
 
 
 def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
@@ -417,7 +449,7 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
     if num_references < 2 or num_queries < 0:
         raise JaxlocError(f"synthetic: need >= 2 references and >= 0 queries (got "
                           f"{num_references}, {num_queries})")
-    out_dir = Path(out_dir)
+    out_dir = prepare_out_dir(Path(out_dir))
     spec, caster = build_scene(seed, width, height, num_references, num_queries, focal,
                                ray_backend)
     folders = {"ref": out_dir / "results", "query": out_dir / "query" / "results"}
@@ -429,6 +461,11 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
     tasks = [(str(folders["ref"]), i, T) for i, T in enumerate(spec.refs_T)]
     tasks += [(str(folders["query"]), i, T) for i, T in enumerate(spec.queries_T)]
     workers = min(os.cpu_count() or 1, 8) if workers is None else max(1, int(workers))
+    if workers > 1 and not _workers_can_start():
+        print(f"synthetic: rendering in one process: {sys.modules['__main__'].__file__} calls "
+              "this outside an `if __name__ == \"__main__\":` block, so worker processes "
+              "cannot start", file=sys.stderr)
+        workers = 1
     bar = tqdm(total=len(tasks), desc=f"synthetic seed {seed}", unit="frame",
                disable=not progress)
     if workers == 1:
@@ -447,40 +484,47 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
                 bar.update()
     bar.close()
     for name, poses in (("traj.txt", spec.refs_T), ("query/traj.txt", spec.queries_T)):
-        (out_dir / name).write_text("".join(_format_pose(T) + "\n" for T in poses))
-    (out_dir / "cam_params.txt").write_text(_cam_params(spec.camera))
-    (out_dir / "query" / "cam_params.txt").write_text(_cam_params(spec.camera))
+        atomic_write_text(out_dir / name, "".join(_format_pose(T) + "\n" for T in poses))
+    atomic_write_text(out_dir / "cam_params.txt", _cam_params(spec.camera))
+    atomic_write_text(out_dir / "query" / "cam_params.txt", _cam_params(spec.camera))
     facts = {"generator": "jaxloc.data.synthetic", "generator_version": GENERATOR_VERSION,
              "seed": int(seed), "width": width, "height": height,
              "fx": spec.camera.fx, "fy": spec.camera.fy, "cx": spec.camera.cx,
              "cy": spec.camera.cy, "png_depth_scale": PNG_DEPTH_SCALE,
              "num_references": num_references, "num_queries": num_queries,
              "antialias_samples": len(_RGSS_OFFSETS) if antialias else 1, **spec.facts}
-    (out_dir / "scene.json").write_text(json.dumps(facts, indent=2) + "\n")
+    atomic_write_text(out_dir / "scene.json", json.dumps(facts, indent=2) + "\n")
     return out_dir
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m jaxloc.data.synthetic OUT [...]`` (wrap it in :func:`jaxloc.cli.main_guard`
+    for one-line errors, as ``__main__`` does)."""
+    from jaxloc.cli import nonneg_int, positive_int  # CLI plumbing, only for the CLI
+
     parser = argparse.ArgumentParser(
         prog="python -m jaxloc.data.synthetic",
         description="Render the synthetic textured room (Replica NICE-SLAM layout) into OUT.")
     parser.add_argument("out", type=Path, help="output scene folder")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
-    parser.add_argument("--width", type=int, default=600, help="image width (default: %(default)s)")
-    parser.add_argument("--height", type=int, default=340,
+    parser.add_argument("--seed", type=nonneg_int, default=0,
+                        help="scene seed (default: %(default)s)")
+    parser.add_argument("--width", type=positive_int, default=600,
+                        help="image width (default: %(default)s)")
+    parser.add_argument("--height", type=positive_int, default=340,
                         help="image height (default: %(default)s)")
-    parser.add_argument("--num-references", type=int, default=200,
+    parser.add_argument("--num-references", type=positive_int, default=200,
                         help="reference frames (default: %(default)s)")
-    parser.add_argument("--num-queries", type=int, default=60,
+    parser.add_argument("--num-queries", type=nonneg_int, default=60,
                         help="query frames (default: %(default)s)")
     parser.add_argument("--no-antialias", action="store_true",
                         help="one colour sample per pixel instead of 4 (faster, aliased)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="rendering processes (default: CPU count, at most 8)")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     args = parser.parse_args(argv)
     import time
 
+    prepare_out_dir(args.out)  # before any rendering
     t0 = time.perf_counter()
     out = generate(args.out, seed=args.seed, width=args.width, height=args.height,
                    num_references=args.num_references, num_queries=args.num_queries,

@@ -29,7 +29,6 @@ class Frame:
         load_rgb: returns (H, W, 3) float32 RGB in [0, 1].
         load_depth: returns (H, W) float32 depth in metres registered to the colour image,
             0 where invalid; ``None`` when the dataset has no depth.
-        load_mask: returns (H, W) bool, True where pixels are usable; ``None`` = all usable.
     """
 
     name: str
@@ -37,7 +36,6 @@ class Frame:
     T_world_cam: np.ndarray
     load_rgb: Callable[[], np.ndarray]
     load_depth: Optional[Callable[[], np.ndarray]] = None
-    load_mask: Optional[Callable[[], np.ndarray]] = None
 
     def __post_init__(self):
         if not is_rigid(self.T_world_cam):
@@ -66,9 +64,6 @@ class Frame:
                               "(the colour image's size)")
         return d
 
-    def mask(self) -> Optional[np.ndarray]:
-        return None if self.load_mask is None else self.load_mask()
-
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
@@ -95,27 +90,80 @@ class Scene:
         return self
 
 
+_JPEG_SOI, _JPEG_SOS, _JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
+_PNG_SIGNATURE, _PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+
+
+def read_file_bytes(path: Path, what: str) -> bytes:
+    """The bytes of ``path``; one-line errors for a missing, unreadable or empty file."""
+    path = Path(path)
+    if not path.is_file():
+        raise JaxlocError(f"{path}: {what} not found")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise JaxlocError(f"{path}: cannot read {what}: {e.strerror or e}") from None
+    if not data:
+        raise JaxlocError(f"{path}: {what} is empty (0 bytes); re-export or remove it")
+    return data
+
+
+def _check_complete(path: Path, data: bytes, what: str) -> None:
+    """Reject a JPEG or PNG that stops early (a cut-off copy or download).
+
+    Decoders fill a truncated image with grey and only print a warning, so truncation is
+    detected from the file structure: a JPEG's last start-of-scan marker must be followed by
+    the end-of-image marker, and a PNG must contain its ``IEND`` chunk (bytes after either
+    are ignored, as decoders do). Marker bytes cannot occur inside JPEG entropy-coded data
+    (0xFF is stuffed there), so a marker seen after the last scan is a real one.
+    """
+    if data.startswith(_JPEG_SOI):
+        sos = data.rfind(_JPEG_SOS)
+        if sos < 0 or data.find(_JPEG_EOI, sos + 2) < 0:
+            raise JaxlocError(f"{path}: {what} is truncated (JPEG has no end-of-image marker "
+                              "after its last scan); re-copy or re-export it")
+    elif data.startswith(_PNG_SIGNATURE) and data.rfind(_PNG_IEND) < 0:
+        raise JaxlocError(f"{path}: {what} is truncated (PNG has no IEND chunk); re-copy or "
+                          "re-export it")
+
+
+def _decode(path: Path, data: bytes, flags: int, what: str) -> np.ndarray:
+    import cv2
+
+    _check_complete(path, data, what)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if img is None or img.size == 0:
+        raise JaxlocError(f"{path}: cannot decode {what} (corrupt or not an image)")
+    return img
+
+
 def read_image_rgb(path: Path) -> np.ndarray:
-    """(H, W, 3) float32 RGB in [0, 1]; one-line error for a missing or unreadable file."""
+    """(H, W, 3) float32 RGB in [0, 1]; one-line error for a missing, empty, truncated or
+    undecodable file."""
     import cv2
 
     path = Path(path)
-    if not path.is_file():
-        raise JaxlocError(f"{path}: image file not found")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise JaxlocError(f"{path}: cannot decode image (corrupt or not an image)")
+    img = _decode(path, read_file_bytes(path, "image file"), cv2.IMREAD_COLOR, "image")
     return (img[:, :, ::-1].astype(np.float32) / 255.0)
+
+
+def read_depth_png_raw(path: Path) -> np.ndarray:
+    """A single-channel 16-bit depth PNG as its (H, W) uint16 values; an 8-bit, colour,
+    truncated or undecodable file is a one-line error naming it."""
+    import cv2
+
+    path = Path(path)
+    d = _decode(path, read_file_bytes(path, "depth file"), cv2.IMREAD_UNCHANGED, "depth")
+    if d.ndim != 2:
+        raise JaxlocError(f"{path}: depth image has {d.shape[2]} channels; expected a "
+                          "single-channel 16-bit PNG")
+    if d.dtype != np.uint16:
+        bits = 8 * d.dtype.itemsize
+        raise JaxlocError(f"{path}: depth image is {bits}-bit ({d.dtype}); expected a 16-bit "
+                          "(uint16) PNG: re-export the depth as 16-bit")
+    return d
 
 
 def read_depth_png(path: Path, scale: float) -> np.ndarray:
     """uint16 depth PNG -> (H, W) float32 metres (value / scale), 0 where invalid."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise JaxlocError(f"{path}: depth file not found")
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None or d.ndim != 2:
-        raise JaxlocError(f"{path}: cannot decode depth (expected a single-channel 16-bit PNG)")
-    return d.astype(np.float32) / np.float32(scale)
+    return read_depth_png_raw(path).astype(np.float32) / np.float32(scale)

@@ -356,6 +356,9 @@ class R2D2Extractor:
 # --------------------------------------------------------------------------- CLI
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxloc.cli import (above_one_float, nonneg_float, positive_float, positive_int,
+                            unit_float)  # CLI plumbing, only for the CLI
+
     d = R2D2Config()
     p = argparse.ArgumentParser(prog="python -m jaxloc.features.r2d2",
                                 description="R2D2 features of one image (a port of naver/r2d2).")
@@ -365,42 +368,62 @@ def _parser() -> argparse.ArgumentParser:
                    "resolution: descriptors (H,W,128), reliability (H,W), repeatability (H,W)")
     p.add_argument("--keypoints", metavar="OUT.npz", help="write keypoints (N,3: x,y,scale), "
                    "descriptors, scores (ascending), imsize (W,H), as the original extract.py")
-    p.add_argument("--top-k", type=int, default=d.top_k)
-    p.add_argument("--scale-f", type=float, default=d.scale_f)
-    p.add_argument("--min-size", type=int, default=d.min_size)
-    p.add_argument("--max-size", type=int, default=d.max_size)
-    p.add_argument("--min-scale", type=float, default=d.min_scale)
-    p.add_argument("--max-scale", type=float, default=d.max_scale)
-    p.add_argument("--reliability-thr", type=float, default=d.reliability_thr)
-    p.add_argument("--repeatability-thr", type=float, default=d.repeatability_thr)
+    p.add_argument("--top-k", type=positive_int, default=d.top_k)
+    p.add_argument("--scale-f", type=above_one_float, default=d.scale_f)
+    p.add_argument("--min-size", type=positive_int, default=d.min_size)
+    p.add_argument("--max-size", type=positive_int, default=d.max_size)
+    p.add_argument("--min-scale", type=nonneg_float, default=d.min_scale)
+    p.add_argument("--max-scale", type=positive_float, default=d.max_scale)
+    p.add_argument("--reliability-thr", type=unit_float, default=d.reliability_thr)
+    p.add_argument("--repeatability-thr", type=unit_float, default=d.repeatability_thr)
     p.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     return p
 
 
+def _check_output_file(path: Path, flag: str) -> Path:
+    """Fail before any work when ``path`` cannot be written as a file (the exact path is
+    written: no ``.npz`` is appended)."""
+    from jaxloc.io import prepare_out_dir
+
+    if path.is_dir():
+        raise JaxlocError(f"{path}: {flag} names an existing folder; give a file path such as "
+                          f"{path / 'out.npz'}")
+    prepare_out_dir(path.parent, f"{flag}'s folder")
+    return path
+
+
 def _main(argv: Sequence[str] | None) -> int:
     from jaxloc.data.types import read_image_rgb
+    from jaxloc.io import atomic_savez
 
     args = _parser().parse_args(argv)
     if not args.dense and not args.keypoints:
         raise JaxlocError("r2d2: nothing to do; pass --dense OUT.npz and/or --keypoints OUT.npz")
+    dense = args.dense and _check_output_file(Path(args.dense), "--dense")
+    kps_path = args.keypoints and _check_output_file(Path(args.keypoints), "--keypoints")
+    if dense and kps_path and dense.resolve() == kps_path.resolve():
+        raise JaxlocError(f"{dense}: --dense and --keypoints name the same file; give two paths")
+    if args.min_size > args.max_size or args.min_scale > args.max_scale:
+        raise JaxlocError(f"r2d2: --min-size/--min-scale ({args.min_size}, {args.min_scale}) "
+                          f"exceed --max-size/--max-scale ({args.max_size}, {args.max_scale})")
     rgb = read_image_rgb(Path(args.image))
     cfg = R2D2Config(top_k=args.top_k, scale_f=args.scale_f, min_size=args.min_size,
                      max_size=args.max_size, min_scale=args.min_scale, max_scale=args.max_scale,
                      reliability_thr=args.reliability_thr,
                      repeatability_thr=args.repeatability_thr)
     ext = R2D2Extractor.from_checkpoint(args.weights, cfg)
-    if args.dense:
+    if dense:
         out = ext.dense(rgb)
-        np.savez(args.dense, descriptors=np.asarray(out["descriptors"]),
-                 reliability=np.asarray(out["reliability"]),
-                 repeatability=np.asarray(out["repeatability"]))
-        print(f"wrote {args.dense}")
-    if args.keypoints:
+        atomic_savez(dense, descriptors=np.asarray(out["descriptors"]),
+                     reliability=np.asarray(out["reliability"]),
+                     repeatability=np.asarray(out["repeatability"]))
+        print(f"wrote {dense}")
+    if kps_path:
         xys, desc, scores = extract_keypoints(ext.variables, ext.mchan, normalise_rgb(rgb), cfg,
-                                              full_res_out=ext.dense(rgb) if args.dense else None)
-        np.savez(args.keypoints, imsize=np.array([rgb.shape[1], rgb.shape[0]]), keypoints=xys,
-                 descriptors=desc, scores=scores)
-        print(f"wrote {args.keypoints} ({len(scores)} keypoints)")
+                                              full_res_out=ext.dense(rgb) if dense else None)
+        atomic_savez(kps_path, imsize=np.array([rgb.shape[1], rgb.shape[0]]), keypoints=xys,
+                     descriptors=desc, scores=scores)
+        print(f"wrote {kps_path} ({len(scores)} keypoints)")
     return 0
 
 
