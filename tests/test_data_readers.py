@@ -18,54 +18,19 @@ from jaxloc.data.sevenscenes import (COLOR_CAMERA, DEPTH_CAMERA, _camera, regist
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import quaternion_to_rotation
 
+from _scene_files import (CAMB_HEADER, colour, pose, write_7scenes, write_cambridge, write_depth,
+                          write_export, write_nice_slam, write_rgb)
+
 _POSE_TOL = 1e-9   # poses pass through text and orthonormalisation: float64 round trip
 _CAM_TOL = 1e-4    # intrinsics are stored float32
 _JPEG_TOL = 3 / 255  # a constant-colour JPEG decodes to within a few levels
 
 
-def _pose(i: int) -> np.ndarray:
-    """A distinct, exactly rigid camera-to-world pose per index."""
-    a = 0.1 * i
-    T = np.eye(4)
-    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-    T[:3, 3] = [0.5 * i, -0.25 * i, 1.0 + i]
-    return T
-
-
-def _colour(i: int) -> tuple[int, int, int]:
-    i = i % 10
-    return (10 * i + 20, 200 - 10 * i, 128)  # RGB
-
-
-def _write_rgb(path: Path, w: int, h: int, rgb) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img = np.zeros((h, w, 3), np.uint8)
-    img[:] = rgb[::-1]  # OpenCV writes BGR
-    assert cv2.imwrite(str(path), img)
-
-
-def _write_depth(path: Path, values: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), values.astype(np.uint16))
-
-
-def _write_nice_slam(folder: Path, n: int, w: int = 120, h: int = 68, offset: int = 0,
-                     depth_raw: int = 13107) -> None:
-    """results/frame%06d.jpg + depth%06d.png (depth_raw / 6553.5 m) + traj.txt."""
-    for i in range(n):
-        _write_rgb(folder / "results" / f"frame{i:06d}.jpg", w, h, _colour(i + offset))
-        _write_depth(folder / "results" / f"depth{i:06d}.png",
-                     np.full((h, w), depth_raw + i, np.uint16))
-    (folder / "traj.txt").write_text(
-        "".join(" ".join(f"{v:.17g}" for v in _pose(i + offset).ravel()) + "\n"
-                for i in range(n)))
-
-
 @pytest.fixture
 def replica_root(tmp_path) -> Path:
     scene = tmp_path / "replica" / "room0"
-    _write_nice_slam(scene, 5)
-    _write_nice_slam(scene / "query", 3, offset=100)
+    write_nice_slam(scene, 5)
+    write_nice_slam(scene / "query", 3, offset=100)
     (tmp_path / "replica" / "office0").mkdir()  # not a scene: no results/
     return tmp_path / "replica"
 
@@ -80,8 +45,8 @@ def test_replica_nice_slam_poses_intrinsics_depth(replica_root):
     assert [f.name for f in s.references] == [f"results/frame{i:06d}.jpg" for i in range(5)]
     assert s.queries[1].name == "query/results/frame000001.jpg"
     for i, f in enumerate(s.references):
-        np.testing.assert_allclose(f.T_world_cam, _pose(i), atol=_POSE_TOL)
-    np.testing.assert_allclose(s.queries[2].T_world_cam, _pose(102), atol=_POSE_TOL)
+        np.testing.assert_allclose(f.T_world_cam, pose(i), atol=_POSE_TOL)
+    np.testing.assert_allclose(s.queries[2].T_world_cam, pose(102), atol=_POSE_TOL)
     # 1200x680, f = 600, c = (599.5, 339.5) scaled to 120x68 (pixel-centre convention)
     cam = s.references[0].camera
     assert (cam.width, cam.height) == (120, 68)
@@ -94,7 +59,7 @@ def test_replica_nice_slam_poses_intrinsics_depth(replica_root):
     assert np.isclose(d[0, 0], 2.0 + 3 / 6553.5)
     rgb = s.references[2].rgb()
     assert rgb.shape == (68, 120, 3)
-    np.testing.assert_allclose(rgb.mean((0, 1)), np.array(_colour(2)) / 255, atol=_JPEG_TOL)
+    np.testing.assert_allclose(rgb.mean((0, 1)), np.array(colour(2)) / 255, atol=_JPEG_TOL)
     assert s.queries[0].has_depth
     assert json.loads(json.dumps(s.metadata))["dataset"] == "replica"
 
@@ -119,7 +84,7 @@ def test_replica_subsampling(replica_root):
     s = load_scene("replica", data_dir=replica_root / "room0", ref_step=2, query_step=2)
     assert [f.name for f in s.references] == [f"results/frame{i:06d}.jpg" for i in (0, 2, 4)]
     assert [f.name for f in s.queries] == [f"query/results/frame{i:06d}.jpg" for i in (0, 2)]
-    np.testing.assert_allclose(s.references[2].T_world_cam, _pose(4), atol=_POSE_TOL)
+    np.testing.assert_allclose(s.references[2].T_world_cam, pose(4), atol=_POSE_TOL)
     assert s.metadata["ref_step"] == 2 and s.metadata["num_reference_frames_total"] == 5
     with pytest.raises(JaxlocError, match="--ref-step 0"):
         load_scene("replica", data_dir=replica_root / "room0", ref_step=0)
@@ -155,35 +120,23 @@ def test_replica_cam_params_missing_key(replica_root):
 
 
 def test_replica_without_query_folder(tmp_path):
-    _write_nice_slam(tmp_path / "s", 3)
+    write_nice_slam(tmp_path / "s", 3)
     s = load_scene("replica", data_dir=tmp_path / "s")
     assert len(s.references) == 3 and s.queries == ()
 
 
 # ---------------------------------------------------------------- replica (PNeRFLoc export)
 
-def _write_export(exp: Path, ref_ids, query_ids, w=60, h=34):
-    K = np.eye(4)
-    K[:3, :3] = [[30.0, 0, 29.5], [0, 31.0, 16.5], [0, 0, 1]]
-    (exp / "intrinsic").mkdir(parents=True)
-    np.savetxt(exp / "intrinsic" / "intrinsic_color.txt", K)
-    np.savetxt(exp / "intrinsic" / "intrinsic_depth.txt", K)
-    (exp / "pose").mkdir()
-    for i in list(ref_ids) + list(query_ids):
-        _write_rgb(exp / "color" / f"{i}.jpg", w, h, _colour(i % 7))
-        _write_depth(exp / "depth" / f"{i}.png", np.full((h, w), 6553 + (i % 3)))
-        np.savetxt(exp / "pose" / f"{i}.txt", _pose(i % 50))
-
 
 def test_replica_pnerfloc_export_detected(tmp_path):
-    _write_export(tmp_path / "office2" / "exported", range(25), range(2000, 2004))
+    write_export(tmp_path / "office2" / "exported", range(25), range(2000, 2004))
     s = load_scene("replica", data_dir=tmp_path, scene="office2")
     assert s.metadata["layout"] == "pnerfloc-export" and s.name == "office2"
     # every 10th id < 2000 by default, all ids >= 2000
     assert [f.name for f in s.references] == [f"exported/color/{i}.jpg" for i in (0, 10, 20)]
     assert [f.name for f in s.queries] == [f"exported/color/{i}.jpg" for i in range(2000, 2004)]
-    np.testing.assert_allclose(s.references[1].T_world_cam, _pose(10), atol=1e-8)
-    np.testing.assert_allclose(s.queries[3].T_world_cam, _pose(2003 % 50), atol=1e-8)
+    np.testing.assert_allclose(s.references[1].T_world_cam, pose(10), atol=1e-8)
+    np.testing.assert_allclose(s.queries[3].T_world_cam, pose(2003 % 50), atol=1e-8)
     cam = s.references[0].camera
     assert (cam.width, cam.height) == (60, 34)
     np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [30, 31, 29.5, 16.5],
@@ -198,7 +151,7 @@ def test_replica_pnerfloc_export_detected(tmp_path):
 
 def test_replica_export_missing_intrinsics(tmp_path):
     exp = tmp_path / "s" / "exported"
-    _write_export(exp, range(3), [2000])
+    write_export(exp, range(3), [2000])
     (exp / "intrinsic" / "intrinsic_color.txt").unlink()
     with pytest.raises(JaxlocError, match=r"intrinsic_color.txt: intrinsics file .* not found"):
         load_scene("replica", data_dir=tmp_path / "s", ref_step=1)
@@ -232,12 +185,12 @@ def test_non_rigid_pose_rejected_slightly_off_pose_orthonormalised(replica_root)
     s = load_scene("replica", data_dir=replica_root / "room0")
     R = s.references[1].T_world_cam[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(R, _pose(1)[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(R, pose(1)[:3, :3], atol=1e-9)
     poses[1][:3, :3] *= 2.0  # grossly non-rigid
     traj.write_text("".join(" ".join(f"{v:.17g}" for v in p.ravel()) + "\n" for p in poses))
     with pytest.raises(JaxlocError, match=r"traj.txt:2: pose rotation is not a rotation"):
         load_scene("replica", data_dir=replica_root / "room0")
-    poses[1] = _pose(1)
+    poses[1] = pose(1)
     poses[1][0, 3] = np.inf
     traj.write_text("".join(" ".join(f"{v:.17g}" for v in p.ravel()) + "\n" for p in poses))
     with pytest.raises(JaxlocError, match=r"traj.txt:2: pose contains non-finite"):
@@ -254,13 +207,13 @@ def test_pose_count_mismatch(replica_root):
 def test_missing_depth_and_bad_images(replica_root):
     scene = replica_root / "room0"
     (scene / "results" / "frame000001.jpg").write_bytes(b"not a jpeg")
-    _write_depth(scene / "results" / "depth000002.png", np.ones((10, 10)))
+    write_depth(scene / "results" / "depth000002.png", np.ones((10, 10)))
     s = load_scene("replica", data_dir=scene)
     with pytest.raises(JaxlocError, match=r"frame000001.jpg: cannot decode image"):
         s.references[1].rgb()
     with pytest.raises(JaxlocError, match=r"depth000002.png: depth map is 10x10, expected 120x68"):
         s.references[2].depth()
-    _write_rgb(scene / "results" / "frame000003.jpg", 60, 34, (0, 0, 0))
+    write_rgb(scene / "results" / "frame000003.jpg", 60, 34, (0, 0, 0))
     with pytest.raises(JaxlocError,
                        match=r"results/frame000003.jpg: colour image is \(34, 60, 3\)"):
         s.references[3].rgb()
@@ -323,32 +276,16 @@ def test_register_depth_matches_brute_force():
     np.testing.assert_array_equal(register_depth(d, dcam, ccam), ref.astype(np.float32))
 
 
-def _write_7scenes(root: Path, train=(1, 2), test=(3,), n=4, ext="png"):
-    root.mkdir(parents=True)
-    (root / "TrainSplit.txt").write_text("".join(f"sequence{s}\r\n" for s in train))
-    (root / "TestSplit.txt").write_text("".join(f"sequence{s}\n" for s in test))
-    for s in (*train, *test):
-        seq = root / f"seq-{s:02d}"
-        for i in range(n):
-            stem = seq / f"frame-{i:06d}"
-            _write_rgb(Path(f"{stem}.color.{ext}"), 640, 480, _colour(i))
-            d = np.full((480, 640), 1500, np.uint16)
-            d[:, 320:] = 65535   # invalid half
-            d[0:240, 0:320] = 0  # invalid quarter
-            _write_depth(Path(f"{stem}.depth.png"), d)
-            np.savetxt(f"{stem}.pose.txt", _pose(10 * s + i))
-
-
 @pytest.mark.parametrize("ext", ["png", "jpg"])
 def test_7scenes_reader(tmp_path, ext):
-    _write_7scenes(tmp_path / "7scenes" / "chess", ext=ext)
+    write_7scenes(tmp_path / "7scenes" / "chess", ext=ext)
     s = load_scene("7scenes", data_dir=tmp_path / "7scenes", scene="chess", ref_step=1,
                    query_step=2)
     assert len(s.references) == 8 and len(s.queries) == 2
     assert s.references[5].name == f"seq-02/frame-000001.color.{ext}"
     assert [f.name for f in s.queries] == [f"seq-03/frame-{i:06d}.color.{ext}" for i in (0, 2)]
-    np.testing.assert_allclose(s.references[5].T_world_cam, _pose(21), atol=_POSE_TOL)
-    np.testing.assert_allclose(s.queries[1].T_world_cam, _pose(32), atol=_POSE_TOL)
+    np.testing.assert_allclose(s.references[5].T_world_cam, pose(21), atol=_POSE_TOL)
+    np.testing.assert_allclose(s.queries[1].T_world_cam, pose(32), atol=_POSE_TOL)
     cam = s.references[0].camera
     np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [525, 525, 320, 240])
     d = s.references[0].depth()
@@ -368,8 +305,8 @@ def test_7scenes_reader(tmp_path, ext):
 
 def test_7scenes_bad_pose_and_missing_files(tmp_path):
     root = tmp_path / "chess"
-    _write_7scenes(root, n=2)
-    T = _pose(0)
+    write_7scenes(root, n=2)
+    T = pose(0)
     T[:3, :3] *= 1.5
     np.savetxt(root / "seq-02" / "frame-000001.pose.txt", T)
     with pytest.raises(JaxlocError, match=r"seq-02/frame-000001.pose.txt: pose rotation is not"):
@@ -380,7 +317,7 @@ def test_7scenes_bad_pose_and_missing_files(tmp_path):
     (root / "seq-02" / "frame-000001.pose.txt").unlink()
     with pytest.raises(JaxlocError, match=r"seq-02: 2 colour images but 1 .pose.txt"):
         load_scene("7scenes", data_dir=root, ref_step=1)
-    np.savetxt(root / "seq-02" / "frame-000001.pose.txt", _pose(0))
+    np.savetxt(root / "seq-02" / "frame-000001.pose.txt", pose(0))
     (root / "TestSplit.txt").write_text("sequence9\n")
     with pytest.raises(JaxlocError, match=r"seq-09: sequence folder not found"):
         load_scene("7scenes", data_dir=root)
@@ -391,8 +328,8 @@ def test_7scenes_bad_pose_and_missing_files(tmp_path):
 
 def test_7scenes_wrong_size_depth(tmp_path):
     root = tmp_path / "chess"
-    _write_7scenes(root, n=1)
-    _write_depth(root / "seq-01" / "frame-000000.depth.png", np.ones((240, 320)))
+    write_7scenes(root, n=1)
+    write_depth(root / "seq-01" / "frame-000000.depth.png", np.ones((240, 320)))
     # the first reference's depth is read at load time (its scale is checked there)
     with pytest.raises(JaxlocError, match=r"seq-01/frame-000000.depth.png: depth map is"):
         load_scene("7scenes", data_dir=root)
@@ -400,39 +337,9 @@ def test_7scenes_wrong_size_depth(tmp_path):
 
 # ---------------------------------------------------------------- Cambridge
 
-_CAMB_HEADER = "Visual Landmark Dataset V1\nImageFile, Camera Position [X Y Z W P Q R]\n\n"
-
-
-def _camb_pose_line(rel: str, i: int) -> tuple[str, np.ndarray]:
-    T_world_cam = _pose(i)
-    R_cam_world = T_world_cam[:3, :3].T
-    from jaxloc.geometry import rotation_to_quaternion
-    q = np.asarray(rotation_to_quaternion(R_cam_world), np.float64)
-    c = T_world_cam[:3, 3]
-    return f"{rel} {' '.join(f'{v:.12f}' for v in (*c, *q))}\n", T_world_cam
-
-
-def _write_cambridge(root: Path, n_train=3, n_test=2, w=96, h=54, nvm=True):
-    expected = {}
-    for split, ids in (("train", range(n_train)), ("test", range(10, 10 + n_test))):
-        lines = _CAMB_HEADER
-        for i in ids:
-            rel = f"seq{1 + i // 10}/frame{i:05d}.png"
-            _write_rgb(root / rel, w, h, _colour(i % 7))
-            line, T = _camb_pose_line(rel, i)
-            lines += line
-            expected[rel] = T
-        (root / f"dataset_{split}.txt").write_text(lines)
-    if nvm:
-        cams = [f"seq1/frame{i:05d}.jpg {1600.0 + 10 * i} 1 0 0 0 0 0 0 0 0\n"
-                for i in range(n_train)]
-        (root / "reconstruction.nvm").write_text(f"NVM_V3\n\n{len(cams)}\n" + "".join(cams)
-                                                 + "0\n\n0\n")
-    return expected
-
 
 def test_cambridge_poses_and_nvm_intrinsics(tmp_path):
-    expected = _write_cambridge(tmp_path / "KingsCollege")
+    expected = write_cambridge(tmp_path / "KingsCollege")
     s = load_scene("cambridge", data_dir=tmp_path, scene="KingsCollege")
     assert len(s.references) == 3 and len(s.queries) == 2
     for f in (*s.references, *s.queries):
@@ -464,12 +371,12 @@ def test_cambridge_poses_and_nvm_intrinsics(tmp_path):
 
 def test_cambridge_default_focal_and_depth_dir(tmp_path):
     root = tmp_path / "ShopFacade"
-    _write_cambridge(root, nvm=False)
+    write_cambridge(root, nvm=False)
     ddir = tmp_path / "depth"
     (ddir / "seq1").mkdir(parents=True)
     np.save(ddir / "seq1" / "frame00000.npy", np.full((54, 96), 7.25, np.float32))
-    _write_depth(ddir / "seq1" / "frame00001.png", np.full((54, 96), 2500))
-    _write_depth(ddir / "seq1" / "frame00002.png", np.full((54, 96), 0))
+    write_depth(ddir / "seq1" / "frame00001.png", np.full((54, 96), 2500))
+    write_depth(ddir / "seq1" / "frame00002.png", np.full((54, 96), 0))
     s = load_scene("cambridge", data_dir=root, depth_dir=ddir)
     np.testing.assert_allclose(float(s.references[0].camera.fx), DEFAULT_FOCAL_PER_WIDTH * 96,
                                atol=_CAM_TOL)
@@ -485,15 +392,15 @@ def test_cambridge_default_focal_and_depth_dir(tmp_path):
 
 def test_cambridge_malformed_line(tmp_path):
     root = tmp_path / "OldHospital"
-    _write_cambridge(root)
+    write_cambridge(root)
     txt = root / "dataset_test.txt"
     txt.write_text(txt.read_text() + "seq2/frame00099.png 1 2 3 1 0\n")
     with pytest.raises(JaxlocError, match=r"dataset_test.txt:6: malformed pose line"):
         load_scene("cambridge", data_dir=root)
-    txt.write_text(_CAMB_HEADER + "seq2/frame00010.png 1 2 3 2 0 0 0\n")
+    txt.write_text(CAMB_HEADER + "seq2/frame00010.png 1 2 3 2 0 0 0\n")
     with pytest.raises(JaxlocError, match=r"dataset_test.txt:4: .*quaternion of norm 2"):
         load_scene("cambridge", data_dir=root)
-    txt.write_text(_CAMB_HEADER + "seq2/frame00077.png 1 2 3 1 0 0 0\n")
+    txt.write_text(CAMB_HEADER + "seq2/frame00077.png 1 2 3 1 0 0 0\n")
     with pytest.raises(JaxlocError, match=r"seq2/frame00077.png: image listed in the split"):
         load_scene("cambridge", data_dir=root)
 
@@ -506,8 +413,8 @@ def _fake_generator(monkeypatch, fail=False):
     def generate(out_dir, seed=0, **_):
         calls.append(seed)
         out_dir = Path(out_dir)
-        _write_nice_slam(out_dir, 4, w=60, h=34)
-        _write_nice_slam(out_dir / "query", 2, w=60, h=34, offset=50)
+        write_nice_slam(out_dir, 4, w=60, h=34)
+        write_nice_slam(out_dir / "query", 2, w=60, h=34, offset=50)
         (out_dir / "cam_params.txt").write_text(
             "H 340\nW 600\nfx 300\nfy 300\ncx 299.5\ncy 169.5\npng_depth_scale 6553.5\n")
         (out_dir / "scene.json").write_text(json.dumps({"generator_version": GENERATOR_VERSION}))
@@ -577,8 +484,8 @@ def test_cam_params_value_forms(tmp_path):
 
 def test_7scenes_png_and_jpg_of_one_frame_counted_once(tmp_path):
     root = tmp_path / "chess"
-    _write_7scenes(root, n=2, ext="jpg")
-    _write_rgb(root / "seq-01" / "frame-000001.color.png", 640, 480, (1, 2, 3))
+    write_7scenes(root, n=2, ext="jpg")
+    write_rgb(root / "seq-01" / "frame-000001.color.png", 640, 480, (1, 2, 3))
     s = load_scene("7scenes", data_dir=root, ref_step=1)
     assert [f.name for f in s.references[:2]] == ["seq-01/frame-000000.color.jpg",
                                                   "seq-01/frame-000001.color.png"]
