@@ -294,10 +294,11 @@ def test_cli_writes_dense_and_keypoints(tmp_path):
 
     img = tmp_path / "small.png"
     cv2.imwrite(str(img), cv2.resize(cv2.imread(str(R2D2_DIR / "reference" / "boat.png")), (96, 64)))
-    dense, kps = tmp_path / "dense.npz", tmp_path / "kps.npz"
+    dense, kps = tmp_path / "dense.maps", tmp_path / "kps.npz"  # written as named: no .npz added
     assert r2d2.main([str(img), "--weights", str(_weights("N16", "npz")), "--dense", str(dense),
                       "--keypoints", str(kps), "--top-k", "50", "--scale-f", "5",
                       "--min-size", "32"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dense.maps", "kps.npz", "small.png"]
     d = np.load(dense)
     assert d["descriptors"].shape == (64, 96, 128)
     assert d["reliability"].shape == d["repeatability"].shape == (64, 96)

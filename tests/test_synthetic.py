@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -218,6 +221,34 @@ def test_bad_sizes_raise_one_line_errors(tmp_path):
         synthetic.generate(tmp_path / "x", width=8, height=8)
     with pytest.raises(JaxlocError, match="references"):
         synthetic.generate(tmp_path / "x", num_references=1)
+
+
+_UNGUARDED_SCRIPT = """
+import sys
+from jaxloc.data import load_scene, synthetic
+
+print("top level:", synthetic._workers_can_start())
+if __name__ == "__main__":
+    print("guarded:", synthetic._workers_can_start())
+out = synthetic.generate(sys.argv[1], width=64, height=48, num_references=6, num_queries=3,
+                         workers=2, progress=False)
+print("queries:", len(load_scene("replica", data_dir=out).queries))
+"""
+
+
+def test_script_without_main_guard_generates_in_one_process(tmp_path):
+    """Spawned workers would re-run an unguarded script's top level (and hang); the generator
+    sees that and renders in-process; under the guard it may use workers."""
+    script = tmp_path / "make_scene.py"
+    script.write_text(_UNGUARDED_SCRIPT)
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "scene")], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[:3] == ["top level: False", "guarded: True", "queries: 3"]
+    assert "rendering in one process" in proc.stderr and "Traceback" not in proc.stderr
+    assert (tmp_path / "scene" / "scene.json").is_file()
 
 
 def test_cli_help(capsys):

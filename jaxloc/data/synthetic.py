@@ -33,7 +33,6 @@ import json
 import multiprocessing
 import os
 import sys
-import traceback
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -408,8 +407,10 @@ def _workers_can_start() -> bool:
     path = getattr(main, "__file__", None)
     if path is None or getattr(main, "__spec__", None) is not None:
         return True
-    top = next((f for f, _ in traceback.walk_stack(None)
-                if f.f_globals is vars(main) and f.f_code.co_name == "<module>"), None)
+    top = sys._getframe()
+    while top is not None and not (top.f_globals is vars(main)
+                                   and top.f_code.co_name == "<module>"):
+        top = top.f_back
     if top is None:
         return True  # not called from the script's top level
     try:
