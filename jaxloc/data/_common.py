@@ -1,4 +1,5 @@
-"""Helpers shared by the dataset readers: scene-folder resolution, pose files, steps, sizes.
+"""Helpers shared by the dataset readers: scene folders, text and pose files, steps, image sizes,
+and the plausibility checks of intrinsics and depth scale.
 
 Private to :mod:`jaxloc.data`; every function raises a one-line :class:`JaxlocError` that names
 the offending file on bad input.
@@ -12,6 +13,7 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
+from jaxloc.data.types import read_depth_png, read_file_bytes
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, orthonormalize
 
@@ -33,13 +35,7 @@ _TYPICAL_DEPTH_M = 2.0  # to say by which power of ten an implausible depth is o
 def read_text_file(path: Path, what: str) -> str:
     """The UTF-8 text of ``path`` (a leading BOM dropped); a missing, unreadable or binary
     file is a one-line error naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise JaxlocError(f"{path}: {what} not found")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise JaxlocError(f"{path}: cannot read {what}: {e.strerror or e}") from None
+    data = read_file_bytes(path, what, allow_empty=True)
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
@@ -246,8 +242,6 @@ def require_file(path: Path, what: str) -> Path:
 
 def read_depth_png_sized(path: Path, scale: float, height: int, width: int) -> np.ndarray:
     """:func:`read_depth_png` that also checks the size, naming the depth file when it is off."""
-    from jaxloc.data.types import read_depth_png
-
     d = read_depth_png(path, scale)
     if d.shape != (height, width):
         raise JaxlocError(f"{path}: depth map is {d.shape[1]}x{d.shape[0]}, expected "

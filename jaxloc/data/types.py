@@ -94,8 +94,9 @@ _JPEG_SOI, _JPEG_SOS, _JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 _PNG_SIGNATURE, _PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
 
 
-def read_file_bytes(path: Path, what: str) -> bytes:
-    """The bytes of ``path``; one-line errors for a missing, unreadable or empty file."""
+def read_file_bytes(path: Path, what: str, allow_empty: bool = False) -> bytes:
+    """The bytes of ``path``; one-line errors for a missing, unreadable or (unless
+    ``allow_empty``) empty file."""
     path = Path(path)
     if not path.is_file():
         raise JaxlocError(f"{path}: {what} not found")
@@ -103,7 +104,7 @@ def read_file_bytes(path: Path, what: str) -> bytes:
         data = path.read_bytes()
     except OSError as e:
         raise JaxlocError(f"{path}: cannot read {what}: {e.strerror or e}") from None
-    if not data:
+    if not data and not allow_empty:
         raise JaxlocError(f"{path}: {what} is empty (0 bytes); re-export or remove it")
     return data
 
