@@ -37,7 +37,8 @@ finite_float = _number(float, None, False, "a finite number")
 
 
 def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synthetic") -> None:
-    """``--dataset``, ``--data-dir D``, ``--scene S`` and ``--debug``, the same in every CLI."""
+    """``--dataset``, ``--data-dir D``, ``--scene S``, frame selection and ``--debug``, the same
+    in every CLI."""
     from jaxloc.data import DATASETS
 
     parser.add_argument("--dataset", choices=sorted(DATASETS), default=default_dataset,
@@ -51,17 +52,23 @@ def add_scene_args(parser: argparse.ArgumentParser, default_dataset: str = "synt
                         help="use every n-th reference frame (dataset default if omitted)")
     parser.add_argument("--query-step", type=positive_int, default=None,
                         help="use every n-th query frame (dataset default if omitted)")
+    parser.add_argument("--split", default=None,
+                        help="tum only: which frames map and which are queries: 'alternate' "
+                             "(default: even frames map, odd ones are queries), 'half' (first "
+                             "half maps), or a file naming the query frames")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="synthetic only: scene seed")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
 
 
 def scene_from_args(args: argparse.Namespace):
     """Load the :class:`~jaxloc.data.types.Scene` selected by :func:`add_scene_args` flags."""
-    from jaxloc.data import load_scene
+    from jaxloc.data import load_scene, selection_summary
 
-    return load_scene(args.dataset, data_dir=args.data_dir, scene=args.scene,
-                      ref_step=args.ref_step, query_step=args.query_step,
-                      depth_dir=args.depth_dir, seed=args.seed)
+    scene = load_scene(args.dataset, data_dir=args.data_dir, scene=args.scene,
+                       ref_step=args.ref_step, query_step=args.query_step,
+                       depth_dir=args.depth_dir, seed=args.seed, split=args.split)
+    print(selection_summary(scene))
+    return scene
 
 
 def main_guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
