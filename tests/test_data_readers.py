@@ -270,7 +270,7 @@ def test_missing_depth_and_bad_images(replica_root):
 
 
 def test_registry_errors(replica_root):
-    assert set(DATASETS) == {"replica", "7scenes", "cambridge", "synthetic"}
+    assert set(DATASETS) == {"replica", "7scenes", "cambridge", "tum", "synthetic"}
     with pytest.raises(JaxlocError, match="unknown dataset 'scannet'"):
         load_scene("scannet", data_dir=replica_root)
     with pytest.raises(JaxlocError, match="--depth-dir is only used by the cambridge"):

@@ -168,7 +168,7 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gt = gt[order]
     dup = np.flatnonzero(np.diff(gt[:, 0]) <= 0)
     if dup.size:
-        raise JaxlocError(f"{path}:{linenos[order[dup[0] + 1]]}: timestamp {gt[dup[0], 0]!r} "
+        raise JaxlocError(f"{path}:{linenos[order[dup[0] + 1]]}: timestamp {float(gt[dup[0], 0])!r} "
                           "appears twice; remove the duplicate line")
     return gt[:, 0], gt[:, 1:4], gt[:, 4:]
 
@@ -292,10 +292,10 @@ def undistort(image: np.ndarray, key: tuple, nearest: bool) -> np.ndarray:
 
     if not any(key[6:]):
         return image
-    map_x, map_y, _ = _undistort_maps(key)
+    map_x, map_y, valid = _undistort_maps(key)
     if nearest:
-        return cv2.remap(image, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
+        out = cv2.remap(image, map_x, map_y, cv2.INTER_NEAREST)
+        return np.where(valid, out, 0).astype(image.dtype)
     return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
