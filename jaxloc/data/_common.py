@@ -106,6 +106,16 @@ def first_image_size(paths: Iterable[Path]) -> Optional[tuple[int, int]]:
     return None
 
 
+def quat_wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) rotations (numpy float64)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
 def validate_pose(T: np.ndarray, where: str) -> np.ndarray:
     """Check a camera-to-world matrix read from ``where``; return it as a float64 rigid (4, 4).
 

@@ -37,8 +37,8 @@ from typing import Optional
 import numpy as np
 
 from jaxloc.data._common import (check_depth_scale, check_intrinsics, check_step,
-                                 first_image_size, read_depth_png_sized, read_text_file,
-                                 resolve_scene_dir, validate_pose)
+                                 first_image_size, quat_wxyz_to_rotation, read_depth_png_sized,
+                                 read_text_file, resolve_scene_dir, validate_pose)
 from jaxloc.data.types import Frame, Scene, read_image_rgb
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
@@ -52,16 +52,6 @@ DEPTH_SCALE_MM = 1000.0
 def is_cambridge_scene(root: Path) -> bool:
     root = Path(root)
     return (root / "dataset_train.txt").is_file() or (root / "dataset_test.txt").is_file()
-
-
-def _quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
-    """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) rotations (numpy float64)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 def read_split(path: Path) -> list[tuple[str, np.ndarray]]:
@@ -92,7 +82,7 @@ def read_split(path: Path) -> list[tuple[str, np.ndarray]]:
     if not names:
         return []
     v = np.stack(values)
-    R_cam_world = _quat_wxyz_to_R(v[:, 3:] / np.linalg.norm(v[:, 3:], axis=1, keepdims=True))
+    R_cam_world = quat_wxyz_to_rotation(v[:, 3:] / np.linalg.norm(v[:, 3:], axis=1, keepdims=True))
     T = np.tile(np.eye(4), (len(names), 1, 1))
     T[:, :3, :3] = np.swapaxes(R_cam_world, 1, 2)
     T[:, :3, 3] = v[:, :3]
