@@ -1,20 +1,20 @@
 """Train a neural point map: ``python -m jaxloc.train --dataset D --out RUN [--preset cpu|paper]``.
 
-Pipeline (resumable, all stages cached in RUN/):
+Stages (:func:`train_map` calls them in order; resumable, every stage's output cached in RUN/):
 
-1. Split the references: every ``holdout_every``-th frame is held out. Held-out frames feed
-   neither the training rays nor the point cloud, so ``psnr_holdout`` is a novel-view score.
-2. Build the neural point cloud (:mod:`jaxloc.pointcloud`) and the cross-view matchability
-   labels of the score (:func:`jaxloc.adapt.matchability_labels`) -> ``RUN/points.npz``.
-3. Optimise jointly, with one JIT-compiled optax step on random rays drawn over all training
-   pixels: the radiance field (:mod:`jaxloc.field`), the adaptation module (:mod:`jaxloc.adapt`,
-   whose features feed the field, "fine-tuned with the field" as in Sec. 3.2), per-point colour
-   and confidence. Loss = photometric (Eq. 6, mean squared error) + ``depth_weight`` * L1
-   camera-z depth on pixels with valid depth + ``score_weight`` * BCE(score, label).
+1. :func:`load_references`: every ``holdout_every``-th reference is held out. Held-out frames
+   feed neither the training rays nor the point cloud, so ``psnr_holdout`` is a novel-view score.
+2. :func:`build_cloud`: the neural point cloud (:mod:`jaxloc.pointcloud`) and the cross-view
+   matchability labels of the score (:func:`jaxloc.adapt.matchability_labels`) ->
+   ``RUN/points.npz``.
+3. :func:`jaxloc.train_state.init_state`, then :func:`fit`: one JIT-compiled optax step
+   (:func:`jaxloc.train_state.make_train_step`, the loss is described there) per iteration.
    Non-finite steps are skipped (parameters unchanged) and counted; too many in a row abort.
-   A checkpoint is written atomically every ``checkpoint_every`` steps -> ``RUN/checkpoint.msgpack``.
-4. Bake the map (per-point neural features, colours, confidences, scores for all points) ->
-   ``RUN/map.npz``; render the held-out frames -> ``RUN/train.json``.
+   A checkpoint is written atomically every ``checkpoint_every`` steps ->
+   ``RUN/checkpoint.msgpack``; a rerun resumes from it.
+4. :func:`bake`: per-point neural features, colours, confidences and scores -> ``RUN/map.npz``.
+5. :func:`evaluate`: the held-out frames rendered and the held-out score labels ranked ->
+   ``RUN/train.json``.
 """
 
 from __future__ import annotations
@@ -23,51 +23,33 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import time
 from functools import partial
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import serialization, struct
 
-from jaxloc.adapt import Adaptation, bce_with_logits, matchability_labels, roc_auc
+from jaxloc.adapt import matchability_labels, roc_auc
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
-from jaxloc.neighbours import HashGrid, build_grid
-from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
-                               render_pixels_chunked, render_rays, save_map)
+from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
+from jaxloc.neural_map import NeuralMap, render_pixels_chunked, save_map
 from jaxloc.pointcloud import PointCloud, build_point_cloud
+from jaxloc.train_state import (RayData, Sampling, TrainState, far_for_depths, init_state,
+                                make_train_step, n_field_points, networks, ray_data, scene_box)
 
 POINTS_FILE = "points.npz"
 CHECKPOINT_FILE = "checkpoint.msgpack"
 TRAIN_JSON = "train.json"
 _LABEL_HOLDOUT_MOD = 5       # labelled points with index % 5 == 0 are held out for the score AUC
+_CLI_FIELDS = ("steps", "rays_per_step", "lr_mlp", "lr_points", "holdout_every",
+               "checkpoint_every")
 
 
-# ----------------------------------------------------------------------------- data on device
-
-@struct.dataclass
-class RayData:
-    """Training frames and per-point inputs, device arrays (an argument of the jitted step)."""
-
-    images: jax.Array        # (N, H, W, 3) uint8
-    depths: jax.Array        # (N, H, W) float16 camera z, 0 = invalid
-    intrinsics: jax.Array    # (N, 4) fx, fy, cx, cy
-    T_world_cam: jax.Array   # (N, 4, 4) float32
-    descriptors: jax.Array   # (P, D) float16, all points
-    xyz_unit: jax.Array      # (P, 3) float32 positions normalised to [-1, 1] (scene box)
-    label_idx: jax.Array     # (L,) int32 training labels of the score
-    label: jax.Array         # (L,) float32
-    patch: jax.Array         # (P_f, n, n, 3) uint8 source patches of the field points
-    patch_A: jax.Array       # (P_f, 2, 3) float32
-    normal: jax.Array        # (P_f, 3) float32 unit normals
-    patch_mask: jax.Array    # (P_f, w) uint32 own-surface texel bits
-
+# ----------------------------------------------------------------------------- 1. references
 
 def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
     """(training, held-out) reference indices: frame i is held out when
@@ -84,244 +66,175 @@ def split_references(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
     return train, held
 
 
-def _load_frames(frames, what: str, need_depth: bool):
+@dataclasses.dataclass(frozen=True)
+class References:
+    """The training references in memory and the held-out reference frames (not loaded)."""
+
+    rgbs: list[np.ndarray]          # (H, W, 3) uint8 per training frame
+    depths: list[np.ndarray]        # (H, W) float32 camera z, 0 = invalid
+    cameras: list
+    T_world_cams: list[np.ndarray]  # (4, 4) float64
+    holdout: list                   # held-out :class:`~jaxloc.data.types.Frame` s
+
+
+def load_references(scene, config: TrainConfig) -> References:
+    """Check the scene's references (depth on each, one image size), split and read them."""
     from tqdm import tqdm
 
-    rgbs, depths = [], []
-    for f in tqdm(frames, desc=f"reading {what}", leave=False, disable=None):
-        rgbs.append(np.clip(np.rint(f.rgb() * 255), 0, 255).astype(np.uint8))
-        if need_depth:
-            d = np.asarray(f.depth(), np.float32)
-            depths.append(np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32))
-    return rgbs, depths
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-# ----------------------------------------------------------------------------- the step
-
-def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: TrainConfig,
-             near: float, far: float, n_candidates: int, step_len: float):
-    patch_half = data.patch.shape[1] // 2
-    fc = cfg.field
-    k_f, k_u, k_v, k_s, k_l = jax.random.split(key, 5)
-    n_img, H, W = data.images.shape[:3]
-    R = cfg.rays_per_step
-    fi = jax.random.randint(k_f, (R,), 0, n_img)
-    ui = jax.random.randint(k_u, (R,), 0, W)
-    vi = jax.random.randint(k_v, (R,), 0, H)
-    rgb_gt = data.images[fi, vi, ui].astype(jnp.float32) / 255.0
-    depth_gt = data.depths[fi, vi, ui].astype(jnp.float32)
-    fx, fy, cx, cy = (data.intrinsics[fi, i] for i in range(4))
-    d_cam = jnp.stack([(ui - cx) / fx, (vi - cy) / fy, jnp.ones_like(fx)], -1)
-    norm = jnp.linalg.norm(d_cam, axis=-1)
-    T = data.T_world_cam[fi]
-    dirs = jnp.einsum("rij,rj->ri", T[:, :3, :3], d_cam / norm[:, None])
-    origins = T[:, :3, 3]
-    pts = params["points"]
-    inv_voxel = field.sigma_scale  # = 1 / voxel size; colour_grad is stored per voxel
-
-    def attrs(idx):
-        feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
-                              data.xyz_unit[idx])
-        return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
-                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx],
-                data.normal[idx], data.patch_mask[idx])
-
-    rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
-                                    fc.n_samples, n_candidates, k_s, step_len=step_len,
-                                    patch_half=patch_half)
-    mse = jnp.mean((rgb - rgb_gt) ** 2)
-    dvalid = depth_gt > 0
-    depth_l1 = jnp.sum(jnp.where(dvalid, jnp.abs(depth_t / norm - depth_gt), 0.0)) / jnp.maximum(
-        jnp.sum(dvalid), 1)
-    li = jax.random.randint(k_l, (cfg.score_batch,), 0, data.label_idx.shape[0])
-    pidx = data.label_idx[li]
-    _, logit = adapt.apply(params["adapt"], data.descriptors[pidx].astype(jnp.float32),
-                           data.xyz_unit[pidx])
-    bce = bce_with_logits(logit, data.label[li])
-    loss = mse + cfg.depth_weight * depth_l1 + cfg.score_weight * bce
-    return loss, {"mse": mse, "depth_l1": depth_l1, "bce": bce}
-
-
-def make_train_step(cfg: TrainConfig, field, adapt, optimiser, near: float, far: float,
-                    n_candidates: int, step_len: float, jit: bool = True):
-    """``step(params, opt_state, data, grid, key) -> (params, opt_state, loss, aux, finite)``.
-
-    A step whose loss or gradient is non-finite leaves params and optimiser state unchanged
-    (``finite`` False). ``jit=False`` runs the same code eagerly for debugging.
-    """
-    loss_fn = partial(_loss_fn, field=field, adapt=adapt, cfg=cfg, near=near, far=far,
-                      n_candidates=n_candidates, step_len=step_len)
-
-    def step(params, opt_state, data, grid, key):
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, data, grid, key)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree.norm(grads))
-        grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, 0.0), grads)
-        updates, new_opt = optimiser.update(grads, opt_state, params)
-        new_params = optax.apply_updates(params, updates)
-        keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
-            lambda a, b: jnp.where(finite, a, b), new, old)
-        return keep(new_params, params), keep(new_opt, opt_state), loss, aux, finite
-
-    return jax.jit(step) if jit else step
-
-
-def make_optimiser(cfg: TrainConfig):
-    def sched(lr):
-        return optax.cosine_decay_schedule(lr, max(cfg.steps, 1), alpha=cfg.lr_decay)
-
-    def labels(params):
-        out = {k: jax.tree_util.tree_map(lambda _: "mlp", v) for k, v in params.items()
-               if k != "points"}
-        out["points"] = {k: "grads" if k == "colour_grad" else "points" for k in params["points"]}
-        return out
-
-    return optax.multi_transform(
-        {"mlp": optax.adam(sched(cfg.lr_mlp)), "points": optax.adam(sched(cfg.lr_points)),
-         "grads": optax.adam(sched(cfg.lr_points * cfg.lr_grad_factor))}, labels)
-
-
-# ----------------------------------------------------------------------------- train_map
-
-def _scene_box(xyz: np.ndarray) -> tuple[np.ndarray, float]:
-    lo, hi = xyz.min(0), xyz.max(0)
-    return ((lo + hi) / 2).astype(np.float32), float(max((hi - lo).max() / 2, 1e-3))
-
-
-def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress: bool = True,
-              jit: bool = True, max_steps: int | None = None) -> NeuralMap:
-    """Build, train and save the map of ``scene`` into ``out_dir``; resumes from RUN/ caches.
-
-    ``max_steps`` stops early after that many steps in total (for tests of resumption); the
-    map and train.json are then still written.
-    """
-    from tqdm import tqdm
-
-    t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     scene.validate()
     refs = scene.references
     if not all(f.has_depth for f in refs):
         raise JaxlocError(f"{scene.root}: some reference frames have no depth; the map needs "
                           "depth for every reference (pass --depth-dir for Cambridge)")
     tr_idx, ho_idx = split_references(len(refs), config.holdout_every)
-    train_frames = [refs[i] for i in tr_idx]
     sizes = {(f.camera.height, f.camera.width) for f in refs}
     if len(sizes) != 1:
         raise JaxlocError(f"{scene.root}: reference images have different sizes {sorted(sizes)}; "
                           "resize them to one size")
-    rgbs, depths = _load_frames(train_frames, "training references", True)
-    cams = [f.camera for f in train_frames]
-    poses = [np.asarray(f.T_world_cam, np.float64) for f in train_frames]
+    train = [refs[i] for i in tr_idx]
+    rgbs, depths = [], []
+    for f in tqdm(train, desc="reading training references", leave=False, disable=None):
+        rgbs.append(np.clip(np.rint(f.rgb() * 255), 0, 255).astype(np.uint8))
+        d = np.asarray(f.depth(), np.float32)
+        depths.append(np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32))
+    return References(rgbs=rgbs, depths=depths, cameras=[f.camera for f in train],
+                      T_world_cams=[np.asarray(f.T_world_cam, np.float64) for f in train],
+                      holdout=[refs[i] for i in ho_idx])
 
-    # --- point cloud + score labels (cached)
-    pc_path = out_dir / POINTS_FILE
-    t_build = time.perf_counter()
-    if pc_path.is_file():
-        cloud = PointCloud.load(pc_path)
-        with np.load(pc_path) as z:
-            n_dense = int(z["n_dense"]) if "n_dense" in z else int((~cloud.is_keypoint).sum())
-            lab_idx, lab = z["label_idx"], z["label"]
+
+# ----------------------------------------------------------------------------- 2. point cloud
+
+@dataclasses.dataclass(frozen=True)
+class ScoreLabels:
+    """Cross-view matchability labels: point indices into the cloud and success fractions."""
+
+    idx: np.ndarray     # (L,) int64
+    value: np.ndarray   # (L,) float32 in [0, 1]
+
+    def holdout_mask(self) -> np.ndarray:
+        """(L,) bool, the labels held out of training for the score AUC (none if that is all)."""
+        held = (self.idx % _LABEL_HOLDOUT_MOD) == 0
+        return held if not held.all() else np.zeros_like(held)
+
+
+def save_cloud_cache(path: Path, cloud: PointCloud, labels: ScoreLabels) -> None:
+    """``RUN/points.npz``: the cloud's fields, ``n_dense``, ``label_idx`` and ``label``."""
+    atomic_savez(path, **{f.name: np.asarray(getattr(cloud, f.name))
+                          for f in dataclasses.fields(cloud)},
+                 n_dense=n_field_points(cloud), label_idx=labels.idx, label=labels.value)
+
+
+def load_cloud_cache(path: Path) -> tuple[PointCloud, ScoreLabels]:
+    cloud = PointCloud.load(path)
+    try:
+        with np.load(path) as z:
+            labels = ScoreLabels(idx=z["label_idx"], value=z["label"])
+    except KeyError:
+        raise JaxlocError(f"{path}: point cloud cache has no score labels; delete it to "
+                          "rebuild") from None
+    return cloud, labels
+
+
+def build_cloud(refs: References, config: TrainConfig, out_dir: Path,
+                extractor) -> tuple[PointCloud, ScoreLabels]:
+    """The point cloud of the training references and its score labels (``config.seed``
+    picks the labelled points), read from ``out_dir/points.npz`` when it is there."""
+    from tqdm import tqdm
+
+    path = Path(out_dir) / POINTS_FILE
+    if path.is_file():
+        cloud, labels = load_cloud_cache(path)
     else:
         kps = None
         if config.points.keypoints_per_frame > 0:
             kps = [extractor.detect(r.astype(np.float32) / 255.0, config.points.keypoints_per_frame)
-                   for r in tqdm(rgbs, desc="detecting keypoints", leave=False, disable=None)]
-        cloud = build_point_cloud(rgbs, depths, cams, poses, extractor, config.points,
-                                  keypoints=kps)
-        n_dense = int((~cloud.is_keypoint).sum())
+                   for r in tqdm(refs.rgbs, desc="detecting keypoints", leave=False, disable=None)]
+        cloud = build_point_cloud(refs.rgbs, refs.depths, refs.cameras, refs.T_world_cams,
+                                  extractor, config.points, keypoints=kps)
         rng = np.random.default_rng(config.seed)
         n_lab = min(config.label_points, cloud.num_points)
         cand = np.sort(rng.choice(cloud.num_points, n_lab, replace=False))
         if kps is None:  # no keypoints to match against: every point is "unmatchable"
-            lab_idx, lab = cand, np.zeros(len(cand), np.float32)
+            labels = ScoreLabels(cand, np.zeros(len(cand), np.float32))
         else:
-            lab_idx, lab = matchability_labels(cloud.xyz_world, cloud.descriptors, cloud.source,
-                                               kps, depths, cams, poses, cand,
-                                               n_views=config.label_views,
-                                               label_px=config.label_px, seed=config.seed)
-        tmp = pc_path.with_name("points.tmp.npz")
-        np.savez(tmp, **{f.name: np.asarray(getattr(cloud, f.name))
-                         for f in dataclasses.fields(cloud)},
-                 n_dense=n_dense, label_idx=lab_idx, label=lab)
-        os.replace(tmp, pc_path)
-    seconds_build = time.perf_counter() - t_build
-    if n_dense == 0:
-        raise JaxlocError(f"{scene.root}: the point cloud has no dense depth points; check depth")
-    if len(lab_idx) == 0:
-        lab_idx, lab = np.zeros(1, np.int64), np.zeros(1, np.float32)
+            labels = ScoreLabels(*matchability_labels(
+                cloud.xyz_world, cloud.descriptors, cloud.source, kps, refs.depths, refs.cameras,
+                refs.T_world_cams, cand, n_views=config.label_views, label_px=config.label_px,
+                seed=config.seed))
+        save_cloud_cache(path, cloud, labels)
+    if n_field_points(cloud) == 0:
+        raise JaxlocError(f"{path}: the point cloud has no dense depth points; check depth")
+    if len(labels.idx) == 0:
+        labels = ScoreLabels(np.zeros(1, np.int64), np.zeros(1, np.float32))
+    return cloud, labels
 
-    # --- grid, sampling range
-    fc = config.field
+
+def sampling_for(cloud: PointCloud, refs: References, config: TrainConfig) -> Sampling:
+    """Neighbour grid of the field points and the ray range that the training depths need."""
     voxel = cloud.voxel_size
-    radius = fc.radius_voxels * voxel
-    grid = build_grid(cloud.xyz_world[:n_dense], radius, fc.k)
-    max_depth = max(float(np.percentile(d[d > 0], 99.9)) if (d > 0).any() else 0.0 for d in depths)
-    near = fc.near
-    far = float(min(fc.far, max_depth * 1.8 + 2 * radius))   # ray length <= z * |d_cam| (corner)
-    n_cand = n_candidates_for(fc, voxel, near, far)
-    step_len = (far - near) / n_cand
-    field = make_field(fc, voxel)
-    adapt = Adaptation(feature_dim=fc.feature_dim, width=fc.adapt_width)
-    centre, half = _scene_box(cloud.xyz_world)
+    return Sampling.create(cloud.xyz_world[:n_field_points(cloud)], voxel, config.field,
+                           far_for_depths(refs.depths, config.field, voxel))
 
-    label_hold = (lab_idx % _LABEL_HOLDOUT_MOD) == 0
-    if label_hold.all():
-        label_hold[:] = False
-    data = RayData(
-        images=jnp.asarray(np.stack(rgbs)), depths=jnp.asarray(np.stack(depths), jnp.float16),
-        intrinsics=jnp.asarray([[c.fx, c.fy, c.cx, c.cy] for c in cams], jnp.float32),
-        T_world_cam=jnp.asarray(np.stack(poses), jnp.float32),
-        descriptors=jnp.asarray(cloud.descriptors, jnp.float16),
-        xyz_unit=jnp.asarray((cloud.xyz_world - centre) / half, jnp.float32),
-        label_idx=jnp.asarray(lab_idx[~label_hold], jnp.int32),
-        label=jnp.asarray(lab[~label_hold], jnp.float32),
-        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
-        normal=jnp.asarray(cloud.normal[:n_dense]),
-        patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]))
 
-    # --- parameters
-    key = jax.random.PRNGKey(config.seed)
-    k_field, k_adapt = jax.random.split(key)
-    D = cloud.descriptors.shape[1]
-    f_params = init_field_params(field, k_field)
-    a_params = adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3)))
-    rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)
-    params = {"field": f_params, "adapt": a_params,
-              "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
-                         "colour_grad": jnp.asarray(cloud.rgb_grad[:n_dense] * voxel, jnp.float32),
-                         "confidence": jnp.full((n_dense,), 2.0, jnp.float32)}}
-    optimiser = make_optimiser(config)
-    opt_state = optimiser.init(params)
-    state = {"params": params, "opt_state": opt_state, "step": 0, "bad_total": 0,
-             "seconds": 0.0, "num_points": int(cloud.num_points)}
-    ck_path = out_dir / CHECKPOINT_FILE
-    if ck_path.is_file():
-        state = _restore_checkpoint(ck_path, state)
-    params, opt_state = state["params"], state["opt_state"]
-    start_step, bad_total = int(state["step"]), int(state["bad_total"])
+# ----------------------------------------------------------------------------- 3. fit
 
-    step_fn = make_train_step(config, field, adapt, optimiser, near, far, n_cand, step_len, jit=jit)
-    end_step = config.steps if max_steps is None else min(config.steps, max_steps)
-    bad_run = 0
+def save_checkpoint(path: Path, state: TrainState) -> None:
+    """``RUN/checkpoint.msgpack``: flax msgpack of :meth:`TrainState.to_state_dict`."""
+    from flax import serialization
+
+    atomic_write_bytes(path, serialization.to_bytes(jax.device_get(state.to_state_dict())))
+
+
+def load_checkpoint(path: Path, template: TrainState) -> TrainState:
+    """The state saved in ``path``; ``template`` gives the tree structure and the cloud size."""
+    from flax import serialization
+
+    try:
+        d = serialization.from_bytes(template.to_state_dict(), path.read_bytes())
+    except Exception as e:  # truncated / corrupt / from a different configuration
+        raise JaxlocError(f"{path}: checkpoint is truncated, corrupt or from another "
+                          f"configuration ({type(e).__name__}); delete it to restart training"
+                          ) from None
+    if int(d["num_points"]) != template.num_points:
+        raise JaxlocError(f"{path}: checkpoint is for a cloud of {d['num_points']} points, "
+                          f"not {template.num_points}; delete it to restart training")
+    return TrainState.from_state_dict(d)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitLog:
+    """What :func:`fit` measured in this call (train.json's history and timings)."""
+
+    history: list[dict]        # every 50 steps: step, psnr_train (running), seconds
+    compile_s: float | None    # the first step of this call (trace + compile + run)
+    loop_s: float              # wall-clock of this call's loop
+    start_step: int
+
+
+def fit(state: TrainState, data: RayData, sampling: Sampling, config: TrainConfig, key,
+        *, end_step: int | None = None,
+        checkpoint_fn: Callable[[TrainState], None] | None = None, progress: bool = True,
+        jit: bool = True) -> tuple[TrainState, FitLog]:
+    """Run steps ``state.step .. end_step`` (default ``config.steps``); step i draws its rays
+    from ``fold_in(key, i)``, so a resumed run repeats an uninterrupted one. ``checkpoint_fn``
+    gets the state every ``checkpoint_every`` steps and at the end."""
+    from tqdm import tqdm
+
+    end_step = config.steps if end_step is None else end_step
+    step_fn = make_train_step(config, sampling, jit=jit)
+    params, opt_state = state.params, state.opt_state
+    start_step, bad_total = state.step, state.bad_total
+    bad_run, compile_s, history, mse_avg = 0, None, [], None
     t_loop = time.perf_counter()
-    compile_s = None
-    history = []
+
+    def elapsed() -> float:
+        return state.seconds + time.perf_counter() - t_loop
+
     bar = tqdm(range(start_step, end_step), initial=start_step, total=config.steps,
                desc="training", disable=not progress or None, leave=True)
-    mse_avg = None
     for step in bar:
         ts = time.perf_counter()
-        new = step_fn(params, opt_state, data, grid, jax.random.fold_in(key, step))
+        new = step_fn(params, opt_state, data, sampling.grid, jax.random.fold_in(key, step))
         finite = bool(new[4])
         if compile_s is None:
             jax.block_until_ready(new[2])
@@ -338,59 +251,35 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         bad_run = 0
         mse = float(new[3]["mse"])
         mse_avg = mse if mse_avg is None else 0.9 * mse_avg + 0.1 * mse
+        psnr = -10 * math.log10(max(mse_avg, 1e-10))
         if step % 10 == 0:
-            bar.set_postfix(loss=f"{float(new[2]):.4f}", psnr=f"{-10 * math.log10(max(mse_avg, 1e-10)):.2f}")
+            bar.set_postfix(loss=f"{float(new[2]):.4f}", psnr=f"{psnr:.2f}")
         if step % 50 == 0 or step == end_step - 1:
-            history.append({"step": step + 1, "psnr_train": -10 * math.log10(max(mse_avg, 1e-10)),
-                            "seconds": state["seconds"] + time.perf_counter() - t_loop})
-        if (step + 1) % config.checkpoint_every == 0 and step + 1 < end_step:
-            _save_checkpoint(ck_path, params, opt_state, step + 1, bad_total,
-                             state["seconds"] + time.perf_counter() - t_loop, cloud.num_points)
+            history.append({"step": step + 1, "psnr_train": psnr, "seconds": elapsed()})
+        if checkpoint_fn and (step + 1) % config.checkpoint_every == 0 and step + 1 < end_step:
+            checkpoint_fn(state.replace(params=params, opt_state=opt_state, step=step + 1,
+                                        bad_total=bad_total, seconds=elapsed()))
     bar.close()
-    seconds_steps = state["seconds"] + time.perf_counter() - t_loop
-    done_steps = max(end_step, start_step)
-    _save_checkpoint(ck_path, params, opt_state, done_steps, bad_total, seconds_steps,
-                     cloud.num_points)
-
-    # --- bake the map
-    nmap = bake_map(params, adapt, cloud, n_dense, centre, half, grid, config, voxel, near, far,
-                    n_cand, getattr(extractor, "name", "unknown"))
-    map_path = save_map(nmap, out_dir)
-
-    # --- evaluation on held-out references and held-out score labels
-    psnr_ho, depth_err = float("nan"), float("nan")
-    if ho_idx:
-        psnr_ho, depth_err = holdout_metrics(nmap, [refs[i] for i in ho_idx],
-                                             config.holdout_pixels, config.seed)
-    auc = float("nan")
-    if label_hold.any():
-        s = np.asarray(nmap.scores)[lab_idx[label_hold]]
-        auc = roc_auc(s, lab[label_hold] >= 0.5)
-    report = {
-        "preset": config.name, "steps": int(done_steps), "num_points": int(cloud.num_points),
-        "num_field_points": int(n_dense), "num_keypoint_points": int(cloud.num_points - n_dense),
-        "voxel_size": voxel, "psnr_holdout": psnr_ho, "depth_abs_err_holdout_median": depth_err,
-        "holdout_frames": [refs[i].name for i in ho_idx], "holdout_feeds_points": False,
-        "seconds": time.perf_counter() - t_start, "seconds_build": seconds_build,
-        "seconds_steps": seconds_steps, "compile_s": compile_s,
-        "steps_per_s": (done_steps - start_step) / max(time.perf_counter() - t_loop, 1e-9),
-        "nonfinite_steps": bad_total, "map_bytes": map_path.stat().st_size,
-        "score_auc_holdout": auc, "score_labels": int(len(lab_idx)),
-        "score_label_positive_rate": float(np.mean(lab >= 0.5)),
-        "score_mean": float(np.mean(np.asarray(nmap.scores))),
-        "score_keep_rate_0.7": float(np.mean(np.asarray(nmap.scores) >= 0.7)),
-        "history": history, "extractor": getattr(extractor, "name", "unknown"),
-        "config": dataclasses.asdict(config),
-    }
-    _atomic_write(out_dir / TRAIN_JSON, json.dumps(report, indent=1, default=float).encode())
-    return nmap
+    state = state.replace(params=params, opt_state=opt_state, step=max(end_step, start_step),
+                          bad_total=bad_total, seconds=elapsed())
+    if checkpoint_fn:
+        checkpoint_fn(state)
+    return state, FitLog(history=history, compile_s=compile_s,
+                         loop_s=time.perf_counter() - t_loop, start_step=start_step)
 
 
-def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid, config,
-             voxel, near, far, n_cand, extractor_name: str, chunk: int = 65536) -> NeuralMap:
-    """Run the adaptation module over all points -> features (field points) and scores (all)."""
+# ----------------------------------------------------------------------------- 4. bake
+
+def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: TrainConfig,
+         extractor_name: str, chunk: int = 65536) -> NeuralMap:
+    """The map: the adaptation module run over all points -> features (field points) and
+    scores (all points), with the trained point attributes and field parameters."""
+    params = state.params
+    _, adapt = networks(config, sampling.voxel_size)
+    n_dense = n_field_points(cloud)
     fn = jax.jit(lambda p, d, x: adapt.apply(p, d, x))
     feats, logits = [], []
+    centre, half = scene_box(cloud.xyz_world)
     xyz_unit = (cloud.xyz_world - centre) / half
     for s in range(0, cloud.num_points, chunk):
         d = jnp.asarray(cloud.descriptors[s:s + chunk].astype(np.float16), jnp.float32)
@@ -404,14 +293,18 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
-        rgb_grad=pts["colour_grad"] / voxel,
+        rgb_grad=pts["colour_grad"] / sampling.voxel_size,
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
         normal=jnp.asarray(cloud.normal[:n_dense]),
         patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
-        confidence=jax.nn.sigmoid(pts["confidence"]), grid=grid,
-        field_params=params["field"], field_config=config.field, voxel_size=float(voxel),
-        near=float(near), far=float(far), n_candidates=int(n_cand), extractor=extractor_name)
+        confidence=jax.nn.sigmoid(pts["confidence"]), grid=sampling.grid,
+        field_params=params["field"], field_config=config.field,
+        voxel_size=float(sampling.voxel_size), near=float(sampling.near),
+        far=float(sampling.far), n_candidates=int(sampling.n_candidates),
+        extractor=extractor_name)
 
+
+# ----------------------------------------------------------------------------- 5. evaluate
 
 def holdout_metrics(nmap: NeuralMap, frames, n_pixels: int, seed: int = 0) -> tuple[float, float]:
     """(PSNR in dB over ``n_pixels`` random pixels of each frame, median |depth error| in m)."""
@@ -436,31 +329,83 @@ def holdout_metrics(nmap: NeuralMap, frames, n_pixels: int, seed: int = 0) -> tu
     return psnr, float(np.median(np.concatenate(derr))) if derr else float("nan")
 
 
-# ----------------------------------------------------------------------------- checkpoints
+def evaluate(nmap: NeuralMap, holdout_frames, labels: ScoreLabels,
+             config: TrainConfig) -> dict[str, float]:
+    """Held-out PSNR and median depth error (nan without held-out frames) and the score's
+    ROC AUC on the held-out labels (nan without them)."""
+    psnr, depth_err = float("nan"), float("nan")
+    if holdout_frames:
+        psnr, depth_err = holdout_metrics(nmap, holdout_frames, config.holdout_pixels, config.seed)
+    held = labels.holdout_mask()
+    auc = float("nan")
+    if held.any():
+        auc = roc_auc(np.asarray(nmap.scores)[labels.idx[held]], labels.value[held] >= 0.5)
+    return {"psnr_holdout": psnr, "depth_abs_err_holdout_median": depth_err,
+            "score_auc_holdout": auc}
 
-def _save_checkpoint(path: Path, params, opt_state, step, bad_total, seconds, num_points):
-    state = {"params": params, "opt_state": opt_state, "step": int(step),
-             "bad_total": int(bad_total), "seconds": float(seconds), "num_points": int(num_points)}
-    _atomic_write(path, serialization.to_bytes(jax.device_get(state)))
 
+# ----------------------------------------------------------------------------- train_map
 
-def _restore_checkpoint(path: Path, template: dict) -> dict:
-    try:
-        state = serialization.from_bytes(template, path.read_bytes())
-    except Exception as e:  # truncated / corrupt / from a different configuration
-        raise JaxlocError(f"{path}: checkpoint is truncated, corrupt or from another "
-                          f"configuration ({type(e).__name__}); delete it to restart training"
-                          ) from None
-    if int(state["num_points"]) != int(template["num_points"]):
-        raise JaxlocError(f"{path}: checkpoint is for a cloud of {state['num_points']} points, "
-                          f"not {template['num_points']}; delete it to restart training")
-    return state
+def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress: bool = True,
+              jit: bool = True, max_steps: int | None = None) -> NeuralMap:
+    """Build, train and save the map of ``scene`` into ``out_dir``; resumes from RUN/ caches.
+
+    ``max_steps`` stops early after that many steps in total (for tests of resumption); the
+    map and train.json are then still written.
+    """
+    t_start = time.perf_counter()
+    out_dir = prepare_out_dir(Path(out_dir))
+    extractor_name = getattr(extractor, "name", "unknown")
+    refs = load_references(scene, config)
+    t_build = time.perf_counter()
+    cloud, labels = build_cloud(refs, config, out_dir, extractor)
+    seconds_build = time.perf_counter() - t_build
+    sampling = sampling_for(cloud, refs, config)
+    train_labels = ~labels.holdout_mask()
+    data = ray_data(cloud, refs.rgbs, refs.depths, refs.cameras, refs.T_world_cams,
+                    labels.idx[train_labels], labels.value[train_labels])
+
+    key = jax.random.PRNGKey(config.seed)
+    state = init_state(cloud, config, key)
+    ck_path = out_dir / CHECKPOINT_FILE
+    if ck_path.is_file():
+        state = load_checkpoint(ck_path, state)
+    end_step = config.steps if max_steps is None else min(config.steps, max_steps)
+    state, log = fit(state, data, sampling, config, key, end_step=end_step,
+                     checkpoint_fn=partial(save_checkpoint, ck_path), progress=progress, jit=jit)
+
+    nmap = bake(state, cloud, sampling, config, extractor_name)
+    map_path = save_map(nmap, out_dir)
+    metrics = evaluate(nmap, refs.holdout, labels, config)
+    n_dense = n_field_points(cloud)
+    scores = np.asarray(nmap.scores)
+    report = {
+        "preset": config.name, "steps": int(state.step), "num_points": int(cloud.num_points),
+        "num_field_points": int(n_dense), "num_keypoint_points": int(cloud.num_points - n_dense),
+        "voxel_size": cloud.voxel_size, "psnr_holdout": metrics["psnr_holdout"],
+        "depth_abs_err_holdout_median": metrics["depth_abs_err_holdout_median"],
+        "holdout_frames": [f.name for f in refs.holdout], "holdout_feeds_points": False,
+        "seconds": time.perf_counter() - t_start, "seconds_build": seconds_build,
+        "seconds_steps": state.seconds, "compile_s": log.compile_s,
+        "steps_per_s": (state.step - log.start_step) / max(log.loop_s, 1e-9),
+        "nonfinite_steps": state.bad_total, "map_bytes": map_path.stat().st_size,
+        "score_auc_holdout": metrics["score_auc_holdout"], "score_labels": int(len(labels.idx)),
+        "score_label_positive_rate": float(np.mean(labels.value >= 0.5)),
+        "score_mean": float(np.mean(scores)),
+        "score_keep_rate_0.7": float(np.mean(scores >= 0.7)),
+        "history": log.history, "extractor": extractor_name,
+        "config": dataclasses.asdict(config),
+    }
+    # not atomic_write_json: the held-out metrics are NaN where a scene has none to score
+    atomic_write_text(out_dir / TRAIN_JSON, json.dumps(report, indent=1, default=float))
+    return nmap
 
 
 # ----------------------------------------------------------------------------- CLI
 
 def _parser() -> argparse.ArgumentParser:
-    from jaxloc.cli import add_scene_args
+    from jaxloc.cli import add_scene_args, nonneg_int
+    from jaxloc.config_cli import add_config_args
 
     p = argparse.ArgumentParser(prog="python -m jaxloc.train", description=__doc__.split("\n")[0])
     add_scene_args(p)
@@ -468,18 +413,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", help="training preset: cpu (default) or paper")
     p.add_argument("--features", default="sift", help="feature extractor: sift (default) or r2d2")
     p.add_argument("--weights", default=None, help="extractor weights (r2d2)")
-    p.add_argument("--steps", type=int, default=None, help="override the preset's step count")
+    add_config_args(p, TrainConfig, _CLI_FIELDS, types={"steps": nonneg_int},
+                    title="training overrides (default: the preset's value)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from jaxloc.cli import scene_from_args
+    from jaxloc.config_cli import config_from_args
     from jaxloc.features import get_extractor
 
     args = _parser().parse_args(argv)
-    config = get_preset(args.preset)
-    if args.steps is not None:
-        config = dataclasses.replace(config, steps=args.steps)
+    config = config_from_args(get_preset(args.preset), args, _CLI_FIELDS)
     extractor = get_extractor(args.features, args.weights)
     scene = scene_from_args(args)
     train_map(scene, config, Path(args.out), extractor)
