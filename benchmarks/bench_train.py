@@ -43,54 +43,52 @@ def _room_points(voxel: float, size=(4.0, 3.0, 2.5)) -> np.ndarray:
     return (np.concatenate(pts) - np.array([sx, sy, sz]) / 2).astype(np.float32)
 
 
+def _room_cloud(voxel: float, patch_half: int, size, rng) -> "PointCloud":
+    """A :class:`~jaxloc.pointcloud.PointCloud` of dense points on the room's walls with random
+    descriptors, colours and patches (fronto-parallel patch maps, all texels own-surface)."""
+    from jaxloc.pointcloud import PointCloud
+
+    xyz = _room_points(voxel, size)
+    P, D, n_patch = len(xyz), 128, 2 * patch_half + 1
+    desc = rng.normal(size=(P, D)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    return PointCloud(
+        xyz_world=xyz, descriptors=desc, rgb=rng.uniform(size=(P, 3)).astype(np.float32),
+        rgb_grad=np.zeros((P, 3, 3), np.float32),
+        patch=rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8),
+        patch_A=(rng.normal(size=(P, 2, 3)) * 100).astype(np.float32),
+        patch_mask=np.full((P, -(-n_patch ** 2 // 32)), 0xFFFFFFFF, np.uint32),
+        normal=np.tile(np.float32([0.0, 0.0, -1.0]), (P, 1)), source=np.zeros(P, np.int32),
+        uv_source=np.zeros((P, 2), np.float32), is_keypoint=np.zeros(P, bool),
+        voxel_size=voxel)
+
+
 def run(quick: bool = False) -> dict[str, float]:
-    from jaxloc.adapt import Adaptation
     from jaxloc.configs import cpu_preset
     from jaxloc.geometry import Camera
-    from jaxloc.neighbours import build_grid
-    from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
-                                   render_pixels)
-    from jaxloc.train import RayData, make_optimiser, make_train_step
+    from jaxloc.neural_map import NeuralMap, render_pixels
+    from jaxloc.train_state import Sampling, init_state, make_train_step, ray_data
 
     cfg = cpu_preset()
     fc = cfg.field
     voxel = cfg.points.voxel_size
-    xyz = _room_points(voxel, (2.0, 1.5, 1.5) if quick else (4.0, 3.0, 2.5))
-    P, D = len(xyz), 128
     rng = np.random.default_rng(0)
-    desc = rng.normal(size=(P, D)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-    radius = fc.radius_voxels * voxel
-    grid = build_grid(xyz, radius, fc.k)
-    near, far = fc.near, 4.0
-    n_cand = n_candidates_for(fc, voxel, near, far)
-    step_len = (far - near) / n_cand
-    field = make_field(fc, voxel)
-    adapt = Adaptation(feature_dim=fc.feature_dim, width=fc.adapt_width)
-    f_params = init_field_params(field, jax.random.PRNGKey(0))
-    a_params = adapt.init(jax.random.PRNGKey(1), jnp.zeros((1, D)), jnp.zeros((1, 3)))
-    params = {"field": f_params, "adapt": a_params,
-              "points": {"colour": jnp.zeros((P, 3)), "colour_grad": jnp.zeros((P, 3, 3)),
-                         "confidence": jnp.full((P,), 2.0)}}
+    cloud = _room_cloud(voxel, cfg.points.patch_half,
+                        (2.0, 1.5, 1.5) if quick else (4.0, 3.0, 2.5), rng)
+    P = cloud.num_points
+    sampling = Sampling.create(cloud.xyz_world, voxel, fc, far=4.0)
     n_img, H, W = 8, 340, 600
-    n_patch = 2 * cfg.points.patch_half + 1
+    cam = Camera.create(300.0, 300.0, 299.5, 169.5, W, H)
     T = np.tile(np.eye(4, dtype=np.float32), (n_img, 1, 1))
     T[:, :3, 3] = rng.uniform(-0.5, 0.5, (n_img, 3))
-    data = RayData(
-        images=jnp.asarray(rng.integers(0, 255, (n_img, H, W, 3), dtype=np.uint8)),
-        depths=jnp.ones((n_img, H, W), jnp.float16),
-        intrinsics=jnp.asarray(np.tile([300.0, 300.0, 299.5, 169.5], (n_img, 1)), jnp.float32),
-        T_world_cam=jnp.asarray(T), descriptors=jnp.asarray(desc, jnp.float16),
-        xyz_unit=jnp.asarray(xyz / np.abs(xyz).max()), label_idx=jnp.arange(1000, dtype=jnp.int32),
-        label=jnp.asarray(rng.uniform(size=1000), jnp.float32),
-        patch=jnp.asarray(rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8)),
-        patch_A=jnp.asarray(rng.normal(size=(P, 2, 3)) * 100, jnp.float32),
-        normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
-        patch_mask=jnp.full((P, -(-n_patch ** 2 // 32)), 0xFFFFFFFF, jnp.uint32))
-    opt = make_optimiser(cfg)
-    opt_state = opt.init(params)
-    step = make_train_step(cfg, field, adapt, opt, near, far, n_cand, step_len)
+    data = ray_data(cloud, rng.integers(0, 255, (n_img, H, W, 3), dtype=np.uint8),
+                    np.ones((n_img, H, W), np.float32), [cam] * n_img, T,
+                    label_idx=np.arange(1000), label=rng.uniform(size=1000))
     key = jax.random.PRNGKey(0)
+    state = init_state(cloud, cfg, key)
+    params, opt_state = state.params, state.opt_state
+    step = make_train_step(cfg, sampling)
+    grid = sampling.grid
 
     t0 = time.perf_counter()
     out = step(params, opt_state, data, grid, key)
@@ -106,13 +104,14 @@ def run(quick: bool = False) -> dict[str, float]:
         params, opt_state = out[0], out[1]
 
     nmap = NeuralMap(
-        xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
+        xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors),
+        scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
         rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
         patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_mask=data.patch_mask, patch_half=cfg.points.patch_half,
-        confidence=jnp.ones(P), grid=grid, field_params=f_params,
-        field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)
-    cam = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
+        confidence=jnp.ones(P), grid=grid, field_params=state.params["field"],
+        field_config=fc, voxel_size=voxel, near=sampling.near, far=sampling.far,
+        n_candidates=sampling.n_candidates)
     n_rays = 8192
     uv = jnp.asarray(np.stack([rng.uniform(0, 599, n_rays), rng.uniform(0, 339, n_rays)], -1),
                      jnp.float32)

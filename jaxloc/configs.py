@@ -45,9 +45,9 @@ class FieldConfig:
     candidate_step_voxels: float = 1.0
     """Spacing (in voxel sizes) of the candidate depths along a ray from which the occupied
     samples are chosen (the code: 400 candidates between near and far). One voxel leaves
-    samples for a second surface behind a foreground edge (at 0.5 the 8 samples were all
-    spent in the band around the first surface, so edges were fattened); depth and colour come
-    from where the ray meets the points' planes, so they do not need denser samples."""
+    samples for a second surface behind a foreground edge (at half a voxel the samples were
+    all spent in the band around the first surface, so edges were fattened); depth and colour
+    come from where the ray meets the points' planes, so they do not need denser samples."""
     feature_dim: int = 16
     """Scene-specific neural feature size produced by the adaptation module."""
     width: int = 64
@@ -78,8 +78,8 @@ class TrainConfig:
     points: PointCloudConfig = PointCloudConfig()
     field: FieldConfig = FieldConfig()
     steps: int = 1000
-    """Optimiser steps (cpu, default scene, before the patch masks: held-out 27.4 dB at 600,
-    27.9 at 1000, 27.9 at 1400 with the cosine decay)."""
+    """Optimiser steps; with the cosine decay the cpu preset's held-out PSNR on the default
+    scene has levelled off by this count."""
     rays_per_step: int = 1024
     """Random rays per step, drawn uniformly over all training pixels."""
     lr_mlp: float = 5e-3
@@ -116,14 +116,13 @@ class TrainConfig:
 
 
 def cpu_preset() -> TrainConfig:
-    """The default, sized for a 2-core CPU.
+    """The default, sized for a 2-core CPU: the whole run on the default synthetic scene takes
+    minutes there.
 
-    Measured on the default synthetic scene (600x340, 200 references, generator version 2) on
-    the idle 2-core CPU: 2 cm voxels (297k field points, 94k keypoint points), 7x7 patches with
-    own-surface masks, 1000 steps; held-out PSNR 28.1 dB, 81.5 MB map, 206 s for the whole run.
-    Before the patches were read where the ray meets each point's tangent plane (and edges
-    stopped being fattened) the first-order point colours at 2.5 cm gave 21.4 dB. What is left
-    is mostly at object edges: ~2 % of the held-out pixels carry ~30 % of the squared error.
+    Most of its held-out quality comes from reading each point's source patch where the ray
+    meets the point's tangent plane, with own-surface masks so edges are not fattened; the
+    first-order point colours alone score far lower. What error is left sits mostly at object
+    edges, in a small fraction of the pixels. Figures: the README and benchmarks/.
     """
     return TrainConfig()
 
