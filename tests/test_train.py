@@ -1,5 +1,6 @@
-"""Training: a tiny run improves PSNR, resumes from its checkpoint, bad input fails in one line,
-non-finite steps are skipped and persistent ones abort."""
+"""Training: a tiny run lowers the held-out loss and moves every parameter group that gets a
+gradient, resumes from its checkpoint, bad input fails in one line, non-finite steps are skipped
+and persistent ones abort; the CLI's flags are range-checked."""
 
 import dataclasses
 import json
@@ -10,7 +11,9 @@ import pytest
 from jaxloc.configs import FieldConfig, PointCloudConfig, TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import load_map
-from jaxloc.train import CHECKPOINT_FILE, TRAIN_JSON, split_references, train_map
+from jaxloc.train import (CHECKPOINT_FILE, TRAIN_JSON, build_cloud, load_checkpoint,
+                          load_references, sampling_for, split_references, train_map)
+from jaxloc.train_state import init_state, make_loss, ray_data
 
 from _map_fixtures import PatchExtractor, plane_scene
 
@@ -36,10 +39,10 @@ def resumed_run(tmp_path_factory):
     return out, untrained, first, second, nmap
 
 
-def test_training_improves_psnr_and_writes_map(resumed_run):
+def test_training_writes_map(resumed_run):
     out, untrained, first, second, nmap = resumed_run
     assert untrained["steps"] == 0
-    assert second["psnr_holdout"] > untrained["psnr_holdout"] + 0.1
+    assert second["psnr_holdout"] > untrained["psnr_holdout"]
     assert second["psnr_holdout"] > 22.0
     assert second["depth_abs_err_holdout_median"] < 0.03   # m, plane at 2 m, 6 cm voxels
     for key in ("psnr_holdout", "seconds", "steps", "num_points"):
@@ -50,6 +53,69 @@ def test_training_improves_psnr_and_writes_map(resumed_run):
     assert back.num_points == nmap.num_points
     s = np.asarray(back.scores)
     assert np.all((s >= 0) & (s <= 1)) and s.std() > 0.01  # learned, not constant
+
+
+# Held-out loss of the trained state as a fraction of the initial state's (same rays). The patch
+# field already copies the texture, so the photometric term moves least; a no-op optimiser
+# leaves every ratio at 1.
+_MAX_LOSS_RATIO = {"loss": 0.5, "mse": 0.97, "depth_l1": 0.6, "bce": 0.5}
+_MIN_REL_CHANGE = {"field": 0.1, "adapt": 0.1, "points/confidence": 0.01}
+
+
+def test_training_lowers_heldout_loss_and_moves_every_group(resumed_run):
+    import jax
+    import jax.numpy as jnp
+
+    out, *_ = resumed_run
+    scene = plane_scene(9)
+    refs = load_references(scene, TINY)
+    cloud, labels = build_cloud(refs, TINY, out, PatchExtractor())   # the run's cached cloud
+    sampling = sampling_for(cloud, refs, TINY)
+    initial = init_state(cloud, TINY, jax.random.PRNGKey(TINY.seed))
+    trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
+    assert trained.step == TINY.steps
+    ho = refs.holdout
+    held = ray_data(cloud, [np.rint(f.rgb() * 255).astype(np.uint8) for f in ho],
+                    [f.depth() for f in ho], [f.camera for f in ho],
+                    [np.asarray(f.T_world_cam) for f in ho], labels.idx, labels.value)
+    loss = jax.jit(make_loss(dataclasses.replace(TINY, rays_per_step=2048), sampling))
+
+    def heldout(params):
+        runs = [loss(params, held, sampling.grid, jax.random.PRNGKey(100 + i)) for i in range(4)]
+        return {k: float(np.mean([aux[k] for _, aux in runs])) for k in ("mse", "depth_l1", "bce")
+                } | {"loss": float(np.mean([v for v, _ in runs]))}
+
+    before, after = heldout(initial.params), heldout(trained.params)
+    for k, ratio in _MAX_LOSS_RATIO.items():
+        assert after[k] < ratio * before[k], (k, before[k], after[k])
+
+    def rel_change(a, b):
+        d = sum(float(jnp.sum((x - y) ** 2)) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                               jax.tree_util.tree_leaves(b)))
+        n = sum(float(jnp.sum(x ** 2)) for x in jax.tree_util.tree_leaves(a))
+        return (d / n) ** 0.5
+
+    p0, p1 = initial.params, trained.params
+    for group, least in _MIN_REL_CHANGE.items():
+        a, b = p0, p1
+        for part in group.split("/"):
+            a, b = a[part], b[part]
+        assert rel_change(a, b) > least, group
+    # with source patches (TINY's patch_half > 0) the colour comes from the patch texels, so
+    # the first-order colour and its gradient get no gradient and stay as initialised
+    assert TINY.points.patch_half > 0
+    for k in ("colour", "colour_grad"):
+        np.testing.assert_array_equal(p1["points"][k], p0["points"][k])
+
+
+def test_cli_rejects_out_of_range_steps(capsys):
+    from jaxloc.train import _parser
+
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--out", "run", "--steps", "-5"])
+    assert "--steps" in capsys.readouterr().err
+    assert _parser().parse_args(["--out", "run"]).steps is None    # the preset's step count
+    assert _parser().parse_args(["--out", "run", "--steps", "0"]).steps == 0
 
 
 def test_resume_continues_step_count(resumed_run):
