@@ -17,7 +17,7 @@ the surfaces like real ray samples: a random surface point moved along the norma
 * ``neighbour_topk_queries_per_s`` and ``neighbour_rounds_vs_topk``: the same query with the
   K smallest taken by ``lax.top_k`` (the previous selection), measured in the same run.
 * ``neighbour_build_s``: host-side :func:`build_grid` time.
-* ``sample_rays_per_s``: :func:`jaxloc.neighbours.sample_rays` with 400 candidates and 24
+* ``sample_rays_per_s``: :func:`jaxloc.render.sample_rays` with 400 candidates and 24
   samples per ray from cameras inside the room.
 """
 
@@ -34,6 +34,7 @@ import numpy as np
 
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
+from jaxloc.render import sample_rays
 
 ROOM = np.array([4.0, 3.0, 2.5], np.float32)
 
@@ -174,7 +175,7 @@ def run(quick: bool = False) -> dict:
     origins = jnp.asarray(rng.uniform([1, 1, 0.8], [3, 2, 1.7], (n_rays, 3)), jnp.float32)
     dirs = rng.normal(size=(n_rays, 3))
     dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=1, keepdims=True), jnp.float32)
-    sample = jax.jit(lambda g, o, d: nb.sample_rays(g, o, d, 0.1, 6.0, 24, 400))
+    sample = jax.jit(lambda g, o, d: sample_rays(g, o, d, 0.1, 6.0, 24, 400))
     _, ray_s = compile_and_time(sample, grid, origins, dirs, repeats=repeats)
 
     rate = n_queries / run_s

@@ -139,7 +139,7 @@ def scene_queries(num_queries: int):
     from jaxloc.data import load_scene
     from jaxloc.eval import EvalConfig, Localiser, cached_map
     from jaxloc.features import get_extractor
-    from jaxloc.neural_map import render_pixels
+    from jaxloc.render import render_pixels
 
     scene = load_scene("synthetic")
     extractor = get_extractor("sift")

@@ -1,7 +1,7 @@
 """Rendering speed at 24 samples per ray (jitted, run time only, median of repeats).
 
 * ``render_rays_per_s``: the whole MLP-free point rendering of a ray: occupancy sampling
-  (:func:`jaxloc.neighbours.sample_rays`, 400 candidates -> 24 samples), the K = 8 neighbour
+  (:func:`jaxloc.render.sample_rays`, 400 candidates -> 24 samples), the K = 8 neighbour
   query of each sample, an inverse-distance aggregation of per-point density and colour (the
   stand-in for the field MLP) and the compositing (:func:`jaxloc.render.composite`).
   Scene: the 200k-point room of ``bench_neighbours``, rays from cameras inside the room.
@@ -19,7 +19,7 @@ import numpy as np
 from benchmarks.bench_neighbours import room_points
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
-from jaxloc.render import composite
+from jaxloc.render import composite, sample_rays
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -31,7 +31,7 @@ def make_render(grid: nb.HashGrid):
 
     @jax.jit
     def render(grid, point_sigma, point_rgb, origins, dirs):
-        t, valid = nb.sample_rays(grid, origins, dirs, NEAR, FAR, N_SAMPLES, N_CANDIDATES)
+        t, valid = sample_rays(grid, origins, dirs, NEAR, FAR, N_SAMPLES, N_CANDIDATES)
         x = origins[:, None] + t[..., None] * dirs[:, None]
         idx, dist, nvalid = nb.query_neighbours(grid, x)               # (R, S, K)
         w = jnp.where(nvalid & valid[..., None], 1.0 / (dist + 1e-3), 0.0)

@@ -5,7 +5,7 @@
 * ``train_step_s``: median seconds of one jitted optimiser step (default preset sizes:
   rays per step, samples per ray, K, MLP widths), after warm-up, ``block_until_ready``;
 * ``train_compile_s``: the first call (trace + compile + run) of the step;
-* ``render_rays_per_s``: rays per second of :func:`jaxloc.neural_map.render_pixels` (full field
+* ``render_rays_per_s``: rays per second of :func:`jaxloc.render.render_pixels` (full field
   rendering at the preset's samples per ray), jitted, 8192 rays per call.
 
 The scene is a synthetic box room of dense points (``quick``: a small room, fewer repeats) so the
@@ -48,8 +48,9 @@ def run(quick: bool = False) -> dict[str, float]:
     from jaxloc.configs import cpu_preset
     from jaxloc.geometry import Camera
     from jaxloc.neighbours import build_grid
-    from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
-                                   render_pixels)
+    from jaxloc.field import init_field_params, make_field
+    from jaxloc.neural_map import NeuralMap
+    from jaxloc.render import n_candidates_for, render_pixels
     from jaxloc.train import RayData, make_optimiser, make_train_step
 
     cfg = cpu_preset()
@@ -70,8 +71,7 @@ def run(quick: bool = False) -> dict[str, float]:
     f_params = init_field_params(field, jax.random.PRNGKey(0))
     a_params = adapt.init(jax.random.PRNGKey(1), jnp.zeros((1, D)), jnp.zeros((1, 3)))
     params = {"field": f_params, "adapt": a_params,
-              "points": {"colour": jnp.zeros((P, 3)), "colour_grad": jnp.zeros((P, 3, 3)),
-                         "confidence": jnp.full((P,), 2.0)}}
+              "points": {"colour": jnp.zeros((P, 3)), "confidence": jnp.full((P,), 2.0)}}
     n_img, H, W = 8, 340, 600
     n_patch = 2 * cfg.points.patch_half + 1
     T = np.tile(np.eye(4, dtype=np.float32), (n_img, 1, 1))
@@ -108,7 +108,7 @@ def run(quick: bool = False) -> dict[str, float]:
     nmap = NeuralMap(
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc), scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
-        rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
+        rgb=jnp.full((P, 3), 0.5),
         patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_mask=data.patch_mask, patch_half=cfg.points.patch_half,
         confidence=jnp.ones(P), grid=grid, field_params=f_params,
         field_config=fc, voxel_size=voxel, near=near, far=far, n_candidates=n_cand)

@@ -28,8 +28,8 @@ class PointCloudConfig:
     patch_half: int = 3
     """> 0: each dense point keeps a (2h+1)^2 pixel patch of its source image (uint8) that the
     field's base colour reads where the ray meets the point's tangent plane (a point-local
-    affine texture map, :func:`jaxloc.neural_map.point_colours`); 0 = first-order colour model
-    (``rgb + rgb_grad @ (x - p)``) only."""
+    affine texture map, :func:`jaxloc.field.point_colours`); 0 = each point's constant
+    colour ``rgb``."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -83,7 +83,7 @@ class Localiser:
     def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None):
         import jax
 
-        from jaxloc import match, neural_map, pnp, refine
+        from jaxloc import match, pnp, refine, render
 
         self.nmap, self.extractor, self.config = nmap, extractor, config
         self._match, self._pnp, self._refine = match, pnp, refine
@@ -98,7 +98,7 @@ class Localiser:
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
         self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
         self.refine_config = refine_config or refine.RefineConfig()
-        self.render_fn = jax.tree_util.Partial(neural_map.render_pixels, nmap)
+        self.render_fn = jax.tree_util.Partial(render.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
 
     def localise(self, frame) -> tuple[dict, np.ndarray | None, np.ndarray | None, dict]:
@@ -204,7 +204,7 @@ def obtain_map(args, scene, extractor):
 
 def render_image(nmap, camera, T_world_cam, scale: float = 0.5) -> np.ndarray:
     """Full image rendered at a reduced resolution (for the strips figure)."""
-    from jaxloc.neural_map import render_pixels_chunked
+    from jaxloc.render import render_pixels_chunked
 
     cam = camera.scaled(max(int(camera.width * scale), 1), max(int(camera.height * scale), 1))
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))

@@ -6,6 +6,8 @@ At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search
                  distance of x to p_k's tangent plane, distance along it) / r when the points
                  carry normals n_k (they let the density head carve sharp surfaces and edges)
 * weights        w_k = gamma_k / ||x - p_k||,  normalised over the valid neighbours
+                 (:func:`idw_weights`; the caller computes them once, Eq. 2's depth blend
+                 uses the same weights)
 * feature        h = sum_k w_k h_k
 * density        sigma = softplus(Dense(h) - 1) * sigma_scale   (the code's softplus(x - 1);
   ``sigma_scale`` = 1 / voxel size puts it in per-metre units of the cloud's resolution),
@@ -21,6 +23,10 @@ At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search
 
 A sample with no valid neighbour has sigma = 0 (and colour 0), so a ray that meets no point
 renders depth 0 in :func:`jaxloc.render.composite`.
+
+Each neighbour's colour c_k comes from the point's own colour model (:func:`point_colours`):
+its source-image patch read where the sample's ray crosses the point's tangent plane
+(:func:`plane_shift`), or, for a map without patches, the point's constant colour.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, UInt8, UInt32
 
 from jaxloc.configs import FieldConfig
 
@@ -37,6 +43,9 @@ _EPS_DIST = 1e-4       # m, floor of the inverse-distance weights
 _COVERAGE_RADIUS = 1.0  # voxels: a ray meeting a point's plane within ~1 voxel of it is covered
 _COVERAGE_SLOPE = 6.0   # 1 / voxels: coverage 0.7 at 0.87 voxel (the widest in-surface gap)
 _DENSITY_BIAS = 4.0    # initial softplus(4 - 1) ~ 3 -> sigma ~ 3 / voxel: opaque after ~2 samples
+_PATCH_FALLOFF = 2.0   # colour weight exp(-2 e^2), e = pixels by which a read falls outside a patch
+_MIN_OWN = 0.02        # colour weight floor of a texel read entirely off the point's surface
+_MIN_COS = 0.1         # rays more grazing than this to a point's plane read the patch at x itself
 
 
 def positional_encoding(x: Float[Array, "... c"], n_freqs: int) -> Float[Array, "... e"]:
@@ -68,19 +77,23 @@ class PointField(nn.Module):
     @nn.compact
     def __call__(self, x: Float[Array, "r s 3"], view_dir: Float[Array, "r 3"],
                  p: Float[Array, "r s k 3"], f: Float[Array, "r s k f"],
-                 gamma: Float[Array, "r s k"], c_point: Float[Array, "r s k 3"],
-                 valid: Bool[Array, "r s k"], colour_weight=None,
+                 weights: Float[Array, "r s k"], c_point: Float[Array, "r s k 3"],
+                 valid: Bool[Array, "r s k"],
+                 colour_weight: Float[Array, "r s k"] | None = None,
                  normal: Float[Array, "r s k 3"] | None = None,
                  shift: Float[Array, "r s k"] | None = None,
-                 own: Float[Array, "r s k"] | None = None):
+                 own: Float[Array, "r s k"] | None = None
+                 ) -> tuple[Float[Array, "r s"], Float[Array, "r s 3"]]:
+        """(sigma (r, s) per metre, colour (r, s, 3)) at the samples x; ``weights`` are the
+        neighbours' :func:`idw_weights` (0 for invalid ones), ``shift`` their
+        :func:`plane_shift`, ``own`` the own-surface share of :func:`point_colours`."""
         cfg = self.config
         act = nn.leaky_relu
-        rel_m = x[..., None, :] - p
-        rel = rel_m / self.radius
+        rel = (x[..., None, :] - p) / self.radius
         parts = [f, positional_encoding(rel, cfg.pos_freqs)]
         if normal is not None:
             # signed distance of x to p's tangent plane; distance from p to where the ray meets
-            # that plane (x + d shift, :func:`jaxloc.neural_map.plane_shift`), both / radius
+            # that plane (x + d shift, :func:`plane_shift`), both / radius
             off = jnp.sum(rel * normal, -1, keepdims=True)
             hit = rel + (shift / self.radius)[..., None] * view_dir[:, None, None, :]
             along = jnp.sqrt(jnp.sum(hit * hit, -1, keepdims=True) + 1e-12)
@@ -88,8 +101,8 @@ class PointField(nn.Module):
         h = jnp.concatenate(parts, -1)
         for _ in range(cfg.point_layers):
             h = act(nn.Dense(cfg.width)(h))
-        wn = idw_weights(rel_m, gamma, valid)
-        any_valid = jnp.any(valid & (gamma > 0), -1)
+        wn = weights
+        any_valid = jnp.any(weights > 0, -1)
         agg = jnp.sum(wn[..., None] * h, -2)                       # (r, s, width)
         raw = nn.Dense(1, bias_init=nn.initializers.constant(_DENSITY_BIAS))(agg)[..., 0]
         sigma = jax.nn.softplus(raw - 1.0) * self.sigma_scale
@@ -116,3 +129,97 @@ class PointField(nn.Module):
             rgb = jax.nn.sigmoid(nn.Dense(3)(g))
         rgb = jnp.where(any_valid[..., None], rgb, 0.0)
         return sigma, rgb
+
+
+def make_field(config: FieldConfig, voxel_size: float) -> PointField:
+    """The field module for a cloud of resolution ``voxel_size``."""
+    return PointField(config=config, radius=config.radius_voxels * voxel_size,
+                      sigma_scale=1.0 / voxel_size)
+
+
+def init_field_params(field: PointField, key: jax.Array) -> dict:
+    """Fresh flax parameters of ``field`` (the map's points carry normals, so its inputs do)."""
+    cfg = field.config
+    S, K = cfg.n_samples, cfg.k
+    return field.init(key, jnp.zeros((1, S, 3)), jnp.zeros((1, 3)), jnp.zeros((1, S, K, 3)),
+                      jnp.zeros((1, S, K, cfg.feature_dim)), jnp.full((1, S, K), 1.0 / K),
+                      jnp.full((1, S, K, 3), 0.5), jnp.ones((1, S, K), bool),
+                      normal=jnp.zeros((1, S, K, 3)), shift=jnp.zeros((1, S, K)),
+                      own=jnp.ones((1, S, K)))
+
+
+# ----------------------------------------------------------------------------- point colours
+
+def plane_shift(rel: Float[Array, "r s k 3"], normal: Float[Array, "r s k 3"],
+                dirs: Float[Array, "r 3"], max_shift: float | None = None
+                ) -> tuple[Float[Array, "r s k"], Bool[Array, "r s k"]]:
+    """Distance along each sample's ray to each neighbour point's tangent plane.
+
+    ``x + d s`` lies on the plane of point p (normal n) for ``s = -((x - p).n) / (d.n)``,
+    clipped to ``max_shift``; ``rel = x - p``, ``dirs`` unit. Returns the shift and ``facing``:
+    the ray is more than ~6 deg off the plane (for a grazing ray the crossing is ill-defined;
+    callers read at x itself).
+    """
+    dn = jnp.sum(dirs[:, None, None, :] * normal, -1)
+    facing = jnp.abs(dn) >= _MIN_COS
+    dn = jnp.where(dn < 0, jnp.minimum(dn, -1e-6), jnp.maximum(dn, 1e-6))
+    shift = -jnp.sum(rel * normal, -1) / dn
+    if max_shift is not None:
+        shift = jnp.clip(shift, -max_shift, max_shift)
+    return shift, facing
+
+
+def point_colours(offset: Float[Array, "r s k 3"], patch: UInt8[Array, "r s k n n 3"],
+                  patch_A: Float[Array, "r s k 2 3"],
+                  patch_mask: UInt32[Array, "r s k w"] | None = None
+                  ) -> tuple[Float[Array, "r s k 3"], Float[Array, "r s k"],
+                             Float[Array, "r s k"]]:
+    """Each neighbour point's patch colour at ``p + offset``, and its weight in the colour blend.
+
+    The point's source-image patch (n = 2h + 1 texels a side, texel ``[row v, col u]``) is read
+    (bilinear) at ``(u, v) = (h, h) + patch_A @ offset``, clamped to the patch, with weight
+    ``exp(-2 e^2)`` where e is how many pixels the read falls outside the patch (so the
+    neighbours whose patch covers it dominate). The caller passes as ``offset`` where the
+    sample's ray crosses the point's tangent plane (``x + d shift - p``, :func:`plane_shift`),
+    so a sample reads the texel its ray actually meets whatever its depth along the ray: the
+    colour does not depend on how sharp the learned density is.
+
+    ``patch_mask`` holds the bits of the texels on the point's own surface (bit ``v n + u`` in
+    word ``(v n + u) // 32``, :func:`jaxloc.pointcloud.extract_patches`): the texels of other
+    surfaces are (bilinearly) left out of the blend, down to a weight floor, and ``own``
+    reports the share of the read on the point's own surface. Outside the patch ``own`` is 1
+    (no evidence): reading the border texel's bits there instead leaves holes on slanted
+    surfaces.
+
+    Returns colour in [0, 1], weight, own in [0, 1].
+    """
+    n = patch.shape[-2]
+    half = n // 2
+    q = jnp.einsum("rskax,rskx->rska", patch_A, offset) + half          # (u, v) in the patch
+    e2 = jnp.sum(jnp.maximum(jnp.abs(q - half) - half, 0.0) ** 2, -1)
+    q = jnp.clip(q, 0.0, n - 1.0)
+    i0 = jnp.clip(jnp.floor(q), 0, n - 2).astype(jnp.int32)
+    fu, fv = (q - i0)[..., 0], (q - i0)[..., 1]
+    flat = patch.reshape(patch.shape[:3] + (n * n, 3))
+
+    def bilinear(read, fu, fv):  # read(texel index) blended over the 4 texels around q
+        def at(du, dv):
+            return read((i0[..., 1] + dv) * n + (i0[..., 0] + du))
+        return ((at(0, 0) * (1 - fu) + at(1, 0) * fu) * (1 - fv)
+                + (at(0, 1) * (1 - fu) + at(1, 1) * fu) * fv)
+
+    def texel(j):
+        return jnp.take_along_axis(flat, j[..., None, None], axis=-2)[..., 0, :].astype(
+            jnp.float32)
+
+    c = bilinear(texel, fu[..., None], fv[..., None]) / 255.0
+    weight = jnp.exp(-_PATCH_FALLOFF * e2)
+    own = jnp.ones_like(weight)
+    if patch_mask is not None:
+        def bit(j):
+            word = jnp.take_along_axis(patch_mask, (j // 32)[..., None], axis=-1)[..., 0]
+            return ((word >> (j % 32).astype(jnp.uint32)) & 1).astype(jnp.float32)
+
+        own = jnp.where(e2 > 0, 1.0, bilinear(bit, fu, fv))
+        weight = weight * jnp.maximum(own, _MIN_OWN)
+    return c, weight, own

@@ -1,4 +1,4 @@
-"""K nearest neural points within a radius, by grid hashing, and occupancy-aware ray sampling.
+"""K nearest neural points within a radius, by grid hashing, and cell occupancy.
 
 The point-based radiance field (paper Sec. 3.1, after PointNeRF) needs, at every ray sample
 ``x``, the ``K`` nearest points ``p_i`` with ``|p_i - x| <= radius``. This module answers that
@@ -22,23 +22,23 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
 * Every query pays for the longest list (fixed shapes), and a few cells (room edges and
   corners, clutter) have lists 2-3x the median; those cells are split into 8 octants with
   their own (shorter, still exact) lists, found by the query's octant bits without another
-  hash lookup. On the 200k-point room benchmark this cuts ``L`` from 151 to 96.
+  hash lookup.
 * The sentinel is one extra point far away (``1e18`` m), so padded slots fail the radius test
   without extra masking; cells that are not in the table map to an all-sentinel row.
-* A second, smaller table holds only the occupied cells (those containing a point) for
-  :func:`sample_rays`.
+* A second, smaller table (or, for a small bounding box, a dense mask) holds only the
+  occupied cells (those containing a point) for :func:`cell_occupied`.
 
 Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
 distances -> the ``K`` smallest by ``K`` rounds of (row min, lowest column at it, mask it)
 (ties: lower point index first, because the candidate lists are sorted by index). Returned
-sorted by distance. Queries run in chunks of 16384 (``lax.map``): big enough for XLA CPU to
-split each chunk's loops over both cores, small enough for the intermediates to stay in cache. Measured alternatives that lost on this CPU (benchmarks in the commit log):
-``lax.top_k`` (a scalar partial sort per row; 0.6x the rounds at K = 8, still used above
-K = 16), full ``argsort`` (~8x slower than ``top_k``), a bitonic block sort + merge of
-(distance, column) keys packed in float64 (0.4x the rounds), a Batcher sorting network
-over the candidates (>10x slower and long compiles), storing candidate coordinates per cell
-(one contiguous row gather; no faster, 4x the memory), splitting recursively to depth 2-3
-(L 96 -> 83 -> 75; no measurable gain, the extra descent gathers eat it).
+sorted by distance. Queries run in fixed-size chunks (``lax.map``): big enough for XLA CPU to
+split each chunk's loops over the cores, small enough for the intermediates to stay in cache.
+Alternatives that were slower on CPU (``benchmarks/bench_neighbours.py`` compares the first):
+``lax.top_k`` (a scalar partial sort per row; still used above K = 16), a full ``argsort``,
+a bitonic block sort + merge of (distance, column) keys packed in float64, a Batcher sorting
+network over the candidates (also long compiles), storing candidate coordinates per cell
+(one contiguous row gather, no faster for more memory), and splitting cells recursively (the
+shorter lists do not pay for the extra descent gathers).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class HashGrid:
         cell_size: cell side ``s`` (m), static.
         k: number of neighbours returned, static.
         occupied_keys: (To, 3) int32 hash table (same scheme) of the occupied cells only,
-            smaller and so faster for :func:`sample_rays`.
+            smaller and so faster for :func:`cell_occupied`.
         occupied_dense: (nx ny nz,) bool dense occupancy over the bounding box when it has at
             most ``_MAX_DENSE_CELLS`` cells (one gather per ray candidate), else (1,) unused.
         max_probe, occupied_probe: longest probe distance of any key in each table, static.
@@ -283,7 +283,7 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     pts = np.concatenate(pt_list)
     cells = np.concatenate(cell_list)
     # A point's own cell, computed exactly as the query computes cells (float32 ops), so that
-    # ``occupied`` agrees with what :func:`sample_rays` looks up.
+    # ``occupied`` agrees with what :func:`cell_occupied` looks up.
     own = np.floor((xyz - origin) * np.float32(1.0 / s)).astype(np.int64)
 
     dims = cells.max(0) + 2
@@ -322,7 +322,8 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
         dense_dims, occupied_dense = None, np.zeros(1, bool)
     table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
-    return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()), origin=jnp.asarray(origin, jnp.float32),
+    return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()),
+                    origin=jnp.asarray(origin, jnp.float32),
                     table_keys=jnp.asarray(table_keys), table_rows=jnp.asarray(table_rows),
                     cell_row=jnp.asarray(cell_row), cell_split=jnp.asarray(cell_split),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
@@ -402,7 +403,7 @@ def _smallest_k(d2: Float[Array, "n l"], k: int) -> tuple[Float[Array, "n k"], I
 
     For small ``k``: ``k`` rounds of (row min, lowest column holding it, mask that column).
     Each round is two vectorised reductions and a select over the row, where XLA CPU's
-    ``top_k`` is a scalar partial sort: 1.6-1.8x the rate at K = 8, L = 85-96
+    ``top_k`` is a scalar partial sort, slower at the K and L of the maps
     (benchmarks/bench_neighbours.py). Same result as ``lax.top_k(-d2, k)`` for finite rows.
     """
     if k > _ROUNDS_MAX_K:
@@ -448,9 +449,8 @@ def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int =
     Args:
         grid: from :func:`build_grid`.
         xyz: (..., 3) query positions (world frame). NaN/inf queries get no neighbours.
-        chunk: queries are processed ``chunk`` at a time (``lax.map``). Measured on the
-            200k-point benchmark (262k queries, 2 cores, two sweeps): 2048: 0.94-1.19 M/s,
-            4096: 1.09-1.29, 8192: 1.35-1.41, 16384: 1.46-1.55, 32768: 1.26-1.36.
+        chunk: queries are processed ``chunk`` at a time (``lax.map``); the default was the
+            fastest of the powers of two on the 2-core CPU of ``bench_neighbours``.
 
     Returns:
         idx: (..., K) int32 point indices sorted by increasing distance (ties: lower index
@@ -465,46 +465,12 @@ def query_neighbours(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int =
     return idx.reshape(shape), dist.reshape(shape), valid.reshape(shape)
 
 
-@partial(jax.jit, static_argnames=("n_samples", "n_candidates"))
-def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
-                near: float, far: float, n_samples: int, n_candidates: int,
-                key: jax.Array | None = None
-                ) -> tuple[Float[Array, "r s"], Bool[Array, "r s"]]:
-    """Ray samples placed only inside occupied grid cells (PNeRFLoc / PointNeRF policy).
-
-    Policy: ``n_candidates`` candidate distances ``t_j = near + (j + u_j) (far - near) /
-    n_candidates``, ``j = 0 .. n_candidates - 1``, with ``u_j = 1/2`` (deterministic) or
-    ``u_j ~ U[0, 1)`` per ray and candidate when ``key`` is given (stratified jitter). A
-    candidate is kept when its position ``o + t_j d`` falls in a grid cell that contains at
-    least one point (cells of side ``grid.cell_size``); the first ``n_samples`` kept
-    candidates in order along the ray are returned, so ``t`` increases along each row.
-
-    Args:
-        grid: from :func:`build_grid`.
-        origins: (R, 3) ray origins (world). dirs: (R, 3) unit directions (world).
-        near, far: distance range along the ray (``t`` is the distance for unit ``dirs``).
-        n_samples: ``S`` samples per ray returned (static).
-        n_candidates: candidate positions per ray (static), e.g. 128-400.
-        key: optional PRNG key for the stratified jitter.
-
-    Returns:
-        t: (R, S) float32 sample distances; ``far`` in invalid slots.
-        valid: (R, S) bool; valid samples come first in each row.
-    """
-    n_rays = origins.shape[0]
-    step = (far - near) / n_candidates
-    if key is None:
-        u = jnp.full((n_rays, n_candidates), 0.5, jnp.float32)
-    else:
-        u = jax.random.uniform(key, (n_rays, n_candidates), jnp.float32)
-    t_cand = near + (jnp.arange(n_candidates, dtype=jnp.float32) + u) * step  # (R, N)
-    x = origins[:, None, :] + t_cand[..., None] * dirs[:, None, :]
-    occ = _chunked(partial(_is_occupied, grid), x.reshape(-1, 3), 16384)
-    occ = occ.reshape(n_rays, n_candidates)
-    rank = jnp.cumsum(occ, -1) - 1
-    slot = jnp.where(occ & (rank < n_samples), rank, n_samples)
-    t = jnp.full((n_rays, n_samples + 1), far, jnp.float32)
-    t = t.at[jnp.arange(n_rays)[:, None], slot].set(t_cand)[:, :n_samples]
-    count = jnp.minimum(jnp.sum(occ, -1), n_samples)
-    valid = jnp.arange(n_samples)[None, :] < count[:, None]
-    return t, valid
+@partial(jax.jit, static_argnames=("chunk",))
+def cell_occupied(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int = 16384
+                  ) -> Bool[Array, "..."]:
+    """True where the grid cell of each position (side ``grid.cell_size``) contains at least one
+    point: the occupancy by which :func:`jaxloc.render.sample_rays` skips empty space. NaN/inf
+    positions are not occupied."""
+    batch = xyz.shape[:-1]
+    x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
+    return _chunked(partial(_is_occupied, grid), x, chunk).reshape(batch)

@@ -32,14 +32,12 @@ class PointCloud:
         xyz_world: (P, 3) float32 positions.
         descriptors: (P, D) float32 scene-agnostic descriptors, L2-normalised rows.
         rgb: (P, 3) float32 colour in [0, 1] at the source pixel.
-        rgb_grad: (P, 3, 3) float32 d colour / d x_world around the point, least-squares fit on
-            the source frame's pixels within about half a voxel (:func:`fit_colour_gradients`);
-            the field colours a sample x near point p as ``rgb + rgb_grad @ (x - p)``.
         patch: (P, 2h+1, 2h+1, 3) uint8 source-image pixels around ``uv_source`` (h =
             ``patch_half``; all zero for keypoint points).
         patch_A: (P, 2, 3) float32 d(u, v)/d x_world of the source camera at the point, so
             that a sample x reads the patch at ``(h, h) + patch_A @ (x - p)`` (a point-local
-            affine texture map; :func:`extract_patches`).
+            affine texture map; :func:`extract_patches`, read by
+            :func:`jaxloc.field.point_colours`).
         patch_mask: (P, ceil(n^2 / 32)) uint32 bits: which texels of the patch lie on the
             point's own surface (:func:`extract_patches`); the field neither colours from nor
             covers with the others, so edges stay where the source image saw them.
@@ -55,7 +53,6 @@ class PointCloud:
     xyz_world: np.ndarray
     descriptors: np.ndarray
     rgb: np.ndarray
-    rgb_grad: np.ndarray
     patch: np.ndarray
     patch_A: np.ndarray
     patch_mask: np.ndarray
@@ -75,6 +72,8 @@ class PointCloud:
 
     @staticmethod
     def load(path) -> "PointCloud":
+        """Read a cloud written by :meth:`save` (arrays it no longer has, such as the colour
+        gradients of older caches, are ignored)."""
         try:
             with np.load(path) as z:
                 kw = {f.name: z[f.name] for f in dataclasses.fields(PointCloud)}
@@ -156,17 +155,17 @@ def keypoint_depth(depth: np.ndarray, uv: np.ndarray, rel_tol: float = 0.05) -> 
     return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
 
 
-_GRAD_HALF = 2          # the gradient fit uses a (2 * 2 + 1)^2 pixel grid around the point
-_GRAD_SAME_SURFACE = 0.05   # neighbour pixels whose depth differs by > 5 % are another surface
-_GRAD_RIDGE = 0.05     # ridge, in units of (voxel / 2)^2 per sample
+_NEIGHBOURHOOD_HALF = 2  # normals are fitted on a (2 * 2 + 1)^2 pixel grid around the point
+_SAME_SURFACE = 0.05     # pixels whose depth differs by > 5 % are another surface
 
 
-def _surface_neighbourhood(depth: np.ndarray, camera: Camera, uv: np.ndarray, voxel_size: float):
+def _surface_neighbourhood(depth: np.ndarray, camera: Camera, uv: np.ndarray, voxel_size: float
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The 5x5 pixel grid around each pixel (spacing ~ a quarter voxel's footprint) and which
     of its pixels lie on the same surface (valid depth within 5 %).
 
-    Returns (ui, vi, zi) (M,) centre pixels and depths, (uj, vj, zj) (M, 25) grid pixels and
-    depths, ok (M, 25) bool, and the camera-frame back-projections xi (M, 3), xj (M, 25, 3).
+    Returns (ui, vi) (M,) centre pixels, ok (M, 25) bool and the grid pixels' camera-frame
+    back-projections xj (M, 25, 3).
     """
     H, W = depth.shape
     fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
@@ -175,50 +174,14 @@ def _surface_neighbourhood(depth: np.ndarray, camera: Camera, uv: np.ndarray, vo
     zi = depth[vi, ui].astype(np.float64)
     zi = np.where(zi > 0, zi, 1.0)
     step = np.clip(np.round(0.25 * voxel_size * fx / zi), 1, 8).astype(np.int64)
-    offs = np.arange(-_GRAD_HALF, _GRAD_HALF + 1)
+    offs = np.arange(-_NEIGHBOURHOOD_HALF, _NEIGHBOURHOOD_HALF + 1)
     du, dv = [a.ravel() for a in np.meshgrid(offs, offs)]
     uj = np.clip(ui[:, None] + du[None] * step[:, None], 0, W - 1)
     vj = np.clip(vi[:, None] + dv[None] * step[:, None], 0, H - 1)
     zj = depth[vj, uj].astype(np.float64)
-    ok = (zj > 0) & (np.abs(zj - zi[:, None]) <= _GRAD_SAME_SURFACE * zi[:, None])
+    ok = (zj > 0) & (np.abs(zj - zi[:, None]) <= _SAME_SURFACE * zi[:, None])
     xj = np.stack([(uj - cx) / fx * zj, (vj - cy) / fy * zj, zj], -1)
-    xi = np.stack([(ui - cx) / fx * zi, (vi - cy) / fy * zi, zi], -1)
-    return ui, vi, zi, uj, vj, zj, ok, xi, xj
-
-
-def fit_colour_gradients(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
-                         T_world_cam: np.ndarray, uv: np.ndarray, voxel_size: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """First-order colour model around each point, fitted on its source frame.
-
-    For the point at pixel ``uv_i`` (depth z_i) the pixels ``uv_i + s (a, b)``,
-    a, b in [-2, 2], with s ~ half a voxel's footprint / 2, that lie on the same surface are
-    back-projected to x_j; ``(c_i, G_i) = argmin sum_j |c_i + G_i (x_j - x_i) - c_j|^2 +
-    ridge |G_i|^2`` (ridge against degenerate, e.g. planar, neighbourhoods).
-
-    Returns:
-        rgb (M, 3) fitted colours c_i, grad (M, 3, 3) G_i (world units, per metre).
-    """
-    ui, vi, _, uj, vj, _, ok, xi, xj = _surface_neighbourhood(depth, camera, uv, voxel_size)
-    R = np.asarray(T_world_cam, np.float64)[:3, :3]
-    rel = (xj - xi[:, None]) @ R.T                                     # (M, 25, 3) world
-    img = rgb.astype(np.float64)
-    cj = img[vj, uj]                                                   # (M, 25, 3)
-    w = ok.astype(np.float64)
-    # affine least squares in [1, rel] per point: (M, 4, 4) normal equations
-    X = np.concatenate([np.ones(rel.shape[:-1] + (1,)), rel], -1)
-    A = np.einsum("mj,mja,mjb->mab", w, X, X)
-    lam = _GRAD_RIDGE * (0.5 * voxel_size) ** 2 * np.maximum(w.sum(1), 1.0)
-    A[:, 1:, 1:] += lam[:, None, None] * np.eye(3)
-    A[:, 0, 0] += 1e-9
-    B = np.einsum("mj,mja,mjc->mac", w, X, cj)                        # (M, 4, 3)
-    sol = np.linalg.solve(A, B)
-    c = np.clip(sol[:, 0], 0.0, 1.0)
-    grad = np.swapaxes(sol[:, 1:], 1, 2)                              # (M, 3 colour, 3 xyz)
-    few = w.sum(1) < 4
-    c[few] = img[vi[few], ui[few]]
-    grad[few] = 0.0
-    return c.astype(np.float32), grad.astype(np.float32)
+    return ui, vi, ok, xj
 
 
 def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
@@ -227,7 +190,7 @@ def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: 
     back-projected same-surface pixels of the 5x5 grid (spacing ~ a quarter voxel's footprint)
     around each pixel, oriented towards the camera; the reversed viewing ray where fewer than 3
     such pixels exist (depth edges)."""
-    ui, vi, _, _, _, _, ok, _, xj = _surface_neighbourhood(depth, camera, uv, voxel_size)
+    ui, vi, ok, xj = _surface_neighbourhood(depth, camera, uv, voxel_size)
     fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
     w = ok.astype(np.float64)
     mean = np.einsum("mj,mja->ma", w, xj) / np.maximum(w.sum(1), 1.0)[:, None]
@@ -281,7 +244,7 @@ def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv
             den = np.einsum("mc,mjc->mj", n_cam, ray)
             z_pl = np.sum(n_cam * pc, -1)[:, None] / np.where(np.abs(den) > 1e-6, den, 1e-6)
             z_ref = np.where((z_pl > 0) & (z_pl < 2 * z[:, None]), z_pl, z_ref)
-        same = inside & (zt > 0) & (np.abs(zt - z_ref) <= _GRAD_SAME_SURFACE * z[:, None])
+        same = inside & (zt > 0) & (np.abs(zt - z_ref) <= _SAME_SURFACE * z[:, None])
     return patch, (J @ T_cw[:3, :3]).astype(np.float32), pack_bits(same)
 
 
@@ -330,7 +293,6 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     xyz, uv, src = xyz[keep], uv[keep], src[keep]
 
     rgb = np.zeros((len(xyz), 3), np.float32)
-    rgb_grad = np.zeros((len(xyz), 3, 3), np.float32)
     h = int(config.patch_half)
     patch = np.zeros((len(xyz), 2 * h + 1, 2 * h + 1, 3), np.uint8)
     patch_A = np.zeros((len(xyz), 2, 3), np.float32)
@@ -343,8 +305,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         sel = np.nonzero(src == k)[0]
         if sel.size:
             parts_desc[k] = (sel, np.asarray(extractor.describe(img, uv[sel]), np.float32))
-            rgb[sel], rgb_grad[sel] = fit_colour_gradients(img, depths[k], cameras[k],
-                                                           T_world_cams[k], uv[sel], voxel)
+            rgb[sel] = sample_bilinear(img, uv[sel])
             normal[sel] = fit_normals(depths[k], cameras[k], T_world_cams[k], uv[sel], voxel)
             patch[sel], patch_A[sel], patch_mask[sel] = extract_patches(
                 img, cameras[k], T_world_cams[k], uv[sel], xyz[sel], h, depths[k], normal[sel])
@@ -374,8 +335,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         xyz = np.concatenate([xyz] + kp_xyz)
         desc = np.concatenate([desc] + kp_desc)
         rgb = np.concatenate([rgb] + kp_rgb)
-        n_kp = len(xyz) - len(rgb_grad)
-        rgb_grad = np.concatenate([rgb_grad, np.zeros((n_kp, 3, 3), np.float32)])
+        n_kp = len(xyz) - len(patch)
         patch = np.concatenate([patch, np.zeros((n_kp,) + patch.shape[1:], np.uint8)])
         patch_A = np.concatenate([patch_A, np.zeros((n_kp, 2, 3), np.float32)])
         normal = np.concatenate([normal, np.zeros((n_kp, 3), np.float32)])
@@ -385,8 +345,8 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         src = np.concatenate([src] + kp_src)
         is_kp = np.concatenate([is_kp, np.ones(len(xyz) - len(is_kp), bool)])
     return PointCloud(xyz_world=xyz.astype(np.float32), descriptors=desc,
-                      rgb=np.clip(rgb, 0, 1).astype(np.float32), rgb_grad=rgb_grad,
-                      patch=patch, patch_A=patch_A, patch_mask=patch_mask, normal=normal, source=src.astype(np.int32),
+                      rgb=np.clip(rgb, 0, 1).astype(np.float32), patch=patch, patch_A=patch_A,
+                      patch_mask=patch_mask, normal=normal, source=src.astype(np.int32),
                       uv_source=uv.astype(np.float32), is_keypoint=is_kp, voxel_size=voxel)
 
 

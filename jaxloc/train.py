@@ -39,8 +39,9 @@ from jaxloc.adapt import Adaptation, bce_with_logits, matchability_labels, roc_a
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.neighbours import HashGrid, build_grid
-from jaxloc.neural_map import (NeuralMap, init_field_params, make_field, n_candidates_for,
-                               render_pixels_chunked, render_rays, save_map)
+from jaxloc.field import init_field_params, make_field
+from jaxloc.neural_map import NeuralMap, save_map
+from jaxloc.render import n_candidates_for, render_pixels_chunked, render_rays
 from jaxloc.pointcloud import PointCloud, build_point_cloud
 
 POINTS_FILE = "points.npz"
@@ -126,14 +127,12 @@ def _loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: T
     dirs = jnp.einsum("rij,rj->ri", T[:, :3, :3], d_cam / norm[:, None])
     origins = T[:, :3, 3]
     pts = params["points"]
-    inv_voxel = field.sigma_scale  # = 1 / voxel size; colour_grad is stored per voxel
 
     def attrs(idx):
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
-                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx],
-                data.normal[idx], data.patch_mask[idx])
+                data.patch[idx], data.patch_A[idx], data.normal[idx], data.patch_mask[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len,
@@ -298,7 +297,6 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)
     params = {"field": f_params, "adapt": a_params,
               "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
-                         "colour_grad": jnp.asarray(cloud.rgb_grad[:n_dense] * voxel, jnp.float32),
                          "confidence": jnp.full((n_dense,), 2.0, jnp.float32)}}
     optimiser = make_optimiser(config)
     opt_state = optimiser.init(params)
@@ -404,7 +402,6 @@ def bake_map(params, adapt, cloud: PointCloud, n_dense: int, centre, half, grid,
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
-        rgb_grad=pts["colour_grad"] / voxel,
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
         normal=jnp.asarray(cloud.normal[:n_dense]),
         patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),

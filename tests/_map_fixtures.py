@@ -88,13 +88,16 @@ class PatchExtractor:
 
 
 def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
-    """An untrained NeuralMap of a square plane patch |x|, |y| <= half at z = PLANE_Z."""
+    """An untrained NeuralMap of a square plane patch |x|, |y| <= half at z = PLANE_Z (no
+    patches: each point has the texture's colour at its position)."""
     import jax
     import jax.numpy as jnp
 
     from jaxloc.configs import FieldConfig
+    from jaxloc.field import init_field_params, make_field
     from jaxloc.neighbours import build_grid
-    from jaxloc.neural_map import NeuralMap, init_field_params, make_field, n_candidates_for
+    from jaxloc.neural_map import NeuralMap
+    from jaxloc.render import n_candidates_for
 
     g = np.arange(-half, half + 1e-9, voxel)
     x, y = np.meshgrid(g, g)
@@ -111,7 +114,7 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc),
         scores=jnp.asarray(rng.uniform(size=P), jnp.float32), is_keypoint=jnp.zeros(P, bool),
         features=jnp.asarray(rng.normal(size=(P, cfg.feature_dim)) * 0.1, jnp.float32),
-        rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])), rgb_grad=jnp.zeros((P, 3, 3)),
+        rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])),
         patch=jnp.zeros((P, 1, 1, 3), jnp.uint8), patch_A=jnp.zeros((P, 2, 3)),
         normal=jnp.asarray(np.tile([0.0, 0.0, -1.0], (P, 1)), jnp.float32),
         patch_mask=jnp.ones((P, 1), jnp.uint32),

@@ -1,4 +1,4 @@
-"""Hashed-grid K-NN against brute force; occupancy ray sampling against a numpy reference."""
+"""Hashed-grid K-NN and cell occupancy against brute force."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.neighbours import build_grid, query_neighbours, sample_rays
+from jaxloc.neighbours import build_grid, cell_occupied, query_neighbours
 
 DIST_TOL = 1e-6  # metres, float32 distances vs the numpy reference
 
@@ -135,74 +135,21 @@ def test_bad_input_raises():
         build_grid(np.zeros((5, 3)), 0.0)
 
 
-def reference_samples(grid, xyz, origins, dirs, near, far, n_samples, n_candidates, u):
-    """numpy: candidates at near + (j + u) step, kept when their cell holds a point."""
+def test_cell_occupied_matches_the_cells_of_the_points():
+    rng = np.random.default_rng(8)
+    xyz = rng.uniform(0, 1, (300, 3)).astype(np.float32)
+    grid = build_grid(xyz, 0.1, cell_size=0.05)
+    q = np.concatenate([rng.uniform(-0.2, 1.2, (2000, 3)), xyz[:50],
+                        [[np.nan, 0, 0], [np.inf, 0, 0]]]).astype(np.float32)
     origin, inv = np.asarray(grid.origin), np.float32(1.0 / grid.cell_size)
-    occupied_cells = {tuple(c) for c in np.floor((xyz - origin) * inv).astype(np.int64)}
-    step = (far - near) / n_candidates
-    ts, vs = [], []
-    for r in range(len(origins)):
-        t_c = near + (np.arange(n_candidates) + u[r]) * step
-        x = origins[r] + t_c[:, None] * dirs[r]
-        cells = np.floor((x.astype(np.float32) - origin) * inv).astype(np.int64)
-        keep = t_c[[tuple(c) in occupied_cells for c in cells]][:n_samples]
-        t = np.full(n_samples, far, np.float32)
-        t[: len(keep)] = keep
-        ts.append(t)
-        vs.append(np.arange(n_samples) < len(keep))
-    return np.array(ts), np.array(vs)
-
-
-def _wall_scene():
-    rng = np.random.default_rng(6)
-    xyz = np.concatenate([  # two walls, x = 1.013 and x = 2.027, 1 m x 1 m
-        np.column_stack([np.full(2000, 1.013), rng.uniform(0, 1, (2000, 2))]),
-        np.column_stack([np.full(2000, 2.027), rng.uniform(0, 1, (2000, 2))])]).astype(np.float32)
-    n_rays = 64
-    origins = np.column_stack([np.zeros(n_rays), rng.uniform(0.2, 0.8, (n_rays, 2))])
-    dirs = np.column_stack([np.ones(n_rays), rng.normal(0, 0.1, (n_rays, 2))])
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    dirs[-1] = [-1, 0, 0]  # looks away: no samples
-    return xyz, origins.astype(np.float32), dirs.astype(np.float32)
-
-
-def test_sample_rays_matches_reference():
-    xyz, origins, dirs = _wall_scene()
-    grid = build_grid(xyz, 0.05)
-    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), 0.1, 3.0, 16, 200)
-    t, valid = np.asarray(t), np.asarray(valid)
-    assert grid.dense_dims is not None  # small box: dense occupancy mask; the hash agrees
-    t_h, v_h = sample_rays(grid.replace(dense_dims=None), jnp.asarray(origins),
-                           jnp.asarray(dirs), 0.1, 3.0, 16, 200)
-    np.testing.assert_array_equal(np.asarray(t_h), t)
-    np.testing.assert_array_equal(np.asarray(v_h), valid)
-    t_ref, v_ref = reference_samples(grid, xyz, origins, dirs, 0.1, 3.0, 16, 200,
-                                     np.full((len(origins), 200), 0.5))
-    # a candidate exactly on a cell boundary may round differently in float32: allow 1 ray
-    agree = np.all((valid == v_ref) & (np.abs(t - t_ref) < 1e-4), 1)
-    assert agree.mean() > 0.98, agree.mean()
-    assert not valid[-1].any() and np.all(t[-1] == 3.0)
-    assert valid[:-1, 0].mean() > 0.9  # nearly every other ray hits the first wall
-    tv = np.where(valid, t, 1e9)
-    assert np.all(np.diff(tv, axis=1)[valid[:, 1:]] > 0)  # increasing along the ray
-
-
-def test_sample_rays_jitter_stays_in_strata():
-    xyz, origins, dirs = _wall_scene()
-    grid = build_grid(xyz, 0.05)
-    near, far, n_c = 0.1, 3.0, 100
-    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c,
-                           key=jax.random.PRNGKey(0))
-    t0, _ = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c)
-    t, valid = np.asarray(t), np.asarray(valid)
-    assert valid.sum() > 0
-    assert not np.allclose(t[valid], np.asarray(t0)[valid])
-    s = (t[valid] - near) / ((far - near) / n_c)
-    assert np.all((s >= 0) & (s < n_c))
-    # every jittered sample lies in an occupied cell: it has a point within sqrt(3) cell sizes
-    x = origins[:, None] + t[..., None] * dirs[:, None]
-    d = np.sqrt(((x[valid][:, None] - xyz[None]) ** 2).sum(-1)).min(1)
-    assert np.all(d <= np.sqrt(3) * 0.05 + 1e-5)
+    cells = {tuple(c) for c in np.floor((xyz - origin) * inv).astype(np.int64)}
+    with np.errstate(invalid="ignore"):
+        qc = np.floor((q - origin) * inv)
+    want = np.array([np.all(np.isfinite(c)) and tuple(c.astype(np.int64)) in cells for c in qc])
+    assert grid.dense_dims is not None  # small box: the dense mask; the hash table agrees
+    for g in (grid, grid.replace(dense_dims=None)):
+        got = np.asarray(cell_occupied(g, jnp.asarray(q.reshape(2, -1, 3)))).reshape(-1)
+        np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.parametrize("k", [1, 8, 20])

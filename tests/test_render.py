@@ -1,13 +1,25 @@
-"""Volume rendering (Eq. 1-2): closed forms, weight bounds, masking, extreme-value finiteness."""
+"""Rendering: compositing (Eq. 1-2) closed forms, weight bounds, masking, extreme-value
+finiteness; occupancy ray sampling against a numpy reference; the map rendered at pixels
+(closed-form plane depth, blank rays, pose gradient against finite differences)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxloc.render import composite, sample_deltas
+from jaxloc.geometry import pixel_rays, se3_exp
+from jaxloc.neighbours import build_grid, query_neighbours
+from jaxloc.render import composite, render_pixels, sample_deltas, sample_rays
+
+from _map_fixtures import PLANE_Z, camera, plane_map
 
 CLOSED_FORM_RTOL = 1e-4  # float32 sums of S terms vs the analytic slab integral
+_DEPTH_TOL_VOXELS = 2.5   # untrained field (opaque from its first sample, which lies up to one
+# radius = 2 voxels before the surface): depth within 2.5 voxels of the plane; the trained tiny map
+# in test_train.py is held to a tighter median error
+_FD_STEP = 5e-5  # pose step (m, rad) of the central differences of the float32 rendering
+_FD_ATOL = 0.03  # their rounding noise ulp(2 m) / (2 step) ~ 2.4e-3, plus the kinks of the
+_FD_RTOL = 0.02  # clipped plane shifts inside +-step; the Jacobian's entries reach ~1.5
 
 
 def slab(sigma: float, a: float, b: float, n: int):
@@ -118,3 +130,148 @@ def test_gradient_matches_finite_differences():
         fd = (f(s0.at[idx].add(eps)) - f(s0.at[idx].add(-eps))) / (2 * eps)
         np.testing.assert_allclose(g[idx], float(fd), rtol=1e-2, atol=1e-4)
     assert np.all(g[1, 5:] == 0)
+
+
+def reference_samples(grid, xyz, origins, dirs, near, far, n_samples, n_candidates, u):
+    """numpy: candidates at near + (j + u) step, kept when their cell holds a point."""
+    origin, inv = np.asarray(grid.origin), np.float32(1.0 / grid.cell_size)
+    occupied_cells = {tuple(c) for c in np.floor((xyz - origin) * inv).astype(np.int64)}
+    step = (far - near) / n_candidates
+    ts, vs = [], []
+    for r in range(len(origins)):
+        t_c = near + (np.arange(n_candidates) + u[r]) * step
+        x = origins[r] + t_c[:, None] * dirs[r]
+        cells = np.floor((x.astype(np.float32) - origin) * inv).astype(np.int64)
+        keep = t_c[[tuple(c) in occupied_cells for c in cells]][:n_samples]
+        t = np.full(n_samples, far, np.float32)
+        t[: len(keep)] = keep
+        ts.append(t)
+        vs.append(np.arange(n_samples) < len(keep))
+    return np.array(ts), np.array(vs)
+
+
+def _wall_scene():
+    rng = np.random.default_rng(6)
+    xyz = np.concatenate([  # two walls, x = 1.013 and x = 2.027, 1 m x 1 m
+        np.column_stack([np.full(2000, 1.013), rng.uniform(0, 1, (2000, 2))]),
+        np.column_stack([np.full(2000, 2.027), rng.uniform(0, 1, (2000, 2))])]).astype(np.float32)
+    n_rays = 64
+    origins = np.column_stack([np.zeros(n_rays), rng.uniform(0.2, 0.8, (n_rays, 2))])
+    dirs = np.column_stack([np.ones(n_rays), rng.normal(0, 0.1, (n_rays, 2))])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs[-1] = [-1, 0, 0]  # looks away: no samples
+    return xyz, origins.astype(np.float32), dirs.astype(np.float32)
+
+
+def test_sample_rays_matches_reference():
+    xyz, origins, dirs = _wall_scene()
+    grid = build_grid(xyz, 0.05)
+    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), 0.1, 3.0, 16, 200)
+    t, valid = np.asarray(t), np.asarray(valid)
+    assert grid.dense_dims is not None  # small box: dense occupancy mask; the hash agrees
+    t_h, v_h = sample_rays(grid.replace(dense_dims=None), jnp.asarray(origins),
+                           jnp.asarray(dirs), 0.1, 3.0, 16, 200)
+    np.testing.assert_array_equal(np.asarray(t_h), t)
+    np.testing.assert_array_equal(np.asarray(v_h), valid)
+    t_ref, v_ref = reference_samples(grid, xyz, origins, dirs, 0.1, 3.0, 16, 200,
+                                     np.full((len(origins), 200), 0.5))
+    # a candidate exactly on a cell boundary may round differently in float32: allow 1 ray
+    agree = np.all((valid == v_ref) & (np.abs(t - t_ref) < 1e-4), 1)
+    assert agree.mean() > 0.98, agree.mean()
+    assert not valid[-1].any() and np.all(t[-1] == 3.0)
+    assert valid[:-1, 0].mean() > 0.9  # nearly every other ray hits the first wall
+    tv = np.where(valid, t, 1e9)
+    assert np.all(np.diff(tv, axis=1)[valid[:, 1:]] > 0)  # increasing along the ray
+
+
+def test_sample_rays_jitter_stays_in_strata():
+    xyz, origins, dirs = _wall_scene()
+    grid = build_grid(xyz, 0.05)
+    near, far, n_c = 0.1, 3.0, 100
+    t, valid = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c,
+                           key=jax.random.PRNGKey(0))
+    t0, _ = sample_rays(grid, jnp.asarray(origins), jnp.asarray(dirs), near, far, 24, n_c)
+    t, valid = np.asarray(t), np.asarray(valid)
+    assert valid.sum() > 0
+    assert not np.allclose(t[valid], np.asarray(t0)[valid])
+    s = (t[valid] - near) / ((far - near) / n_c)
+    assert np.all((s >= 0) & (s < n_c))
+    # every jittered sample lies in an occupied cell: it has a point within sqrt(3) cell sizes
+    x = origins[:, None] + t[..., None] * dirs[:, None]
+    d = np.sqrt(((x[valid][:, None] - xyz[None]) ** 2).sum(-1)).min(1)
+    assert np.all(d <= np.sqrt(3) * 0.05 + 1e-5)
+
+
+def _pose(x, y):
+    T = np.eye(4, dtype=np.float32)
+    T[:3, 3] = [x, y, 0.0]
+    return jnp.asarray(T)
+
+
+def test_render_pixels_plane_depth_and_blank():
+    nmap = plane_map(voxel=0.01, half=0.3)
+    cam = camera()
+    # pixels looking at the patch (|x|, |y| < 0.3 at z = 2 -> within ~ +-6 px of the centre)
+    uv_on = jnp.asarray([[23.5, 17.5], [20.0, 15.0], [27.0, 20.0]], jnp.float32)
+    uv_off = jnp.asarray([[1.0, 1.0], [46.0, 34.0]], jnp.float32)  # far outside the patch
+    rgb, depth = jax.jit(render_pixels)(nmap, cam, _pose(0.0, 0.0), jnp.concatenate([uv_on, uv_off]))
+    depth = np.asarray(depth)
+    np.testing.assert_allclose(depth[:3], PLANE_Z, atol=_DEPTH_TOL_VOXELS * nmap.voxel_size)
+    np.testing.assert_array_equal(depth[3:], 0.0)
+    np.testing.assert_array_equal(np.asarray(rgb)[3:], 0.0)
+    assert np.all(np.asarray(rgb)[:3] > 0.05)
+
+
+def test_render_pixels_jacobian_wrt_pose_matches_finite_differences():
+    # The derivative holds sample placement and neighbour sets fixed; central differences of
+    # the float32 rendering agree with it where the +-step poses keep that placement (checked
+    # first). Pose and pixels are generic: off the grid's ties and cell boundaries.
+    nmap = plane_map(voxel=0.02, half=0.4)
+    cam = camera()
+    uv = jnp.asarray([[23.3, 17.6], [20.2, 15.1], [26.1, 19.4], [1.0, 1.0]], jnp.float32)
+    T0 = _pose(0.0137, -0.0171)
+
+    @jax.jit
+    def render(xi):
+        rgb, depth = render_pixels(nmap, cam, T0 @ se3_exp(xi), uv)
+        return jnp.concatenate([rgb.reshape(-1), depth])
+
+    @jax.jit
+    def placement(xi):
+        o, d, _ = pixel_rays(cam, T0 @ se3_exp(xi), uv)
+        t, valid = sample_rays(nmap.grid, o, d, nmap.near, nmap.far,
+                               nmap.field_config.n_samples, nmap.n_candidates)
+        idx, _, nvalid = query_neighbours(nmap.grid, o[:, None] + t[..., None] * d[:, None])
+        return t, valid, idx, nvalid & valid[..., None]
+
+    jac = np.asarray(jax.jacfwd(render)(jnp.zeros(6)))                 # (4 * 3 + 4, 6)
+    base = placement(jnp.zeros(6))
+    for i in range(6):
+        step = np.zeros(6, np.float32)
+        step[i] = _FD_STEP
+        for xi in (step, -step):
+            for a, b in zip(base, placement(jnp.asarray(xi))):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        fd = (np.asarray(render(jnp.asarray(step)), np.float64)
+              - np.asarray(render(jnp.asarray(-step)), np.float64)) / (2 * _FD_STEP)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=_FD_RTOL, atol=_FD_ATOL,
+                                   err_msg=f"d render / d xi[{i}]")
+    np.testing.assert_array_equal(jac[-1], 0.0)      # the blank ray stays blank
+    assert np.all(jac[12:15, 2] < -0.25)   # moving towards the plane shortens the depths
+
+
+def test_render_plane_depth_exact_and_no_fattening_beyond_its_edge():
+    # plane |x|, |y| <= 0.3 at z = 2; a camera at (0.5, 0, 0): pixels that hit the plane render
+    # its depth to within the untrained field's leftover transmittance (< 1 %: the depth is
+    # where each ray meets the points' planes, not where its samples lie), the rays that pass
+    # 1.8-1.9 voxels beside its edge (x = 0.318, 0.319 at z = 2: inside the 2-voxel search
+    # radius of the edge points, so only the coverage term keeps them empty) render almost blank
+    nmap = plane_map(voxel=0.01, half=0.3)
+    cam = camera()
+    x_at_plane = np.array([0.25, 0.28, 0.318, 0.319]) - 0.5
+    uv = np.stack([float(cam.cx) + float(cam.fx) * x_at_plane / PLANE_Z,
+                   np.full(4, float(cam.cy))], -1).astype(np.float32)
+    _, depth = jax.jit(render_pixels)(nmap, cam, _pose(0.5, 0.0), jnp.asarray(uv))
+    depth = np.asarray(depth)
+    np.testing.assert_allclose(depth[:2], PLANE_Z, rtol=1e-2)
+    np.testing.assert_array_less(depth[2:], 0.15 * PLANE_Z)
