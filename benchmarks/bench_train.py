@@ -5,7 +5,7 @@
 * ``train_step_s``: median seconds of one jitted optimiser step (default preset sizes:
   rays per step, samples per ray, K, MLP widths), after warm-up, ``block_until_ready``;
 * ``train_compile_s``: the first call (trace + compile + run) of the step;
-* ``render_rays_per_s``: rays per second of :func:`jaxloc.neural_map.render_pixels` (full field
+* ``render_rays_per_s``: rays per second of :func:`jaxloc.render.render_pixels` (full field
   rendering at the preset's samples per ray), jitted, 8192 rays per call.
 
 The scene is a synthetic box room of dense points (``quick``: a small room, fewer repeats) so the
@@ -54,7 +54,6 @@ def _room_cloud(voxel: float, patch_half: int, size, rng) -> "PointCloud":
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     return PointCloud(
         xyz_world=xyz, descriptors=desc, rgb=rng.uniform(size=(P, 3)).astype(np.float32),
-        rgb_grad=np.zeros((P, 3, 3), np.float32),
         patch=rng.integers(0, 255, (P, n_patch, n_patch, 3), dtype=np.uint8),
         patch_A=(rng.normal(size=(P, 2, 3)) * 100).astype(np.float32),
         patch_mask=np.full((P, -(-n_patch ** 2 // 32)), 0xFFFFFFFF, np.uint32),
@@ -66,7 +65,8 @@ def _room_cloud(voxel: float, patch_half: int, size, rng) -> "PointCloud":
 def run(quick: bool = False) -> dict[str, float]:
     from jaxloc.configs import cpu_preset
     from jaxloc.geometry import Camera
-    from jaxloc.neural_map import NeuralMap, render_pixels
+    from jaxloc.neural_map import NeuralMap
+    from jaxloc.render import render_pixels
     from jaxloc.train_state import Sampling, init_state, make_train_step, ray_data
 
     cfg = cpu_preset()
@@ -107,7 +107,7 @@ def run(quick: bool = False) -> dict[str, float]:
         xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors),
         scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
-        rgb=jnp.full((P, 3), 0.5), rgb_grad=jnp.zeros((P, 3, 3)),
+        rgb=jnp.full((P, 3), 0.5),
         patch=data.patch, patch_A=data.patch_A, normal=data.normal, patch_mask=data.patch_mask, patch_half=cfg.points.patch_half,
         confidence=jnp.ones(P), grid=grid, field_params=state.params["field"],
         field_config=fc, voxel_size=voxel, near=sampling.near, far=sampling.far,

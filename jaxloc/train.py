@@ -36,7 +36,8 @@ from jaxloc.adapt import matchability_labels, roc_auc
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
-from jaxloc.neural_map import NeuralMap, render_pixels_chunked, save_map
+from jaxloc.neural_map import NeuralMap, save_map
+from jaxloc.render import render_pixels_chunked
 from jaxloc.pointcloud import PointCloud, build_point_cloud
 from jaxloc.train_state import (RayData, Sampling, TrainState, far_for_depths, init_state,
                                 make_train_step, n_field_points, networks, ray_data, scene_box)
@@ -293,7 +294,6 @@ def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: Train
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
-        rgb_grad=pts["colour_grad"] / sampling.voxel_size,
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
         normal=jnp.asarray(cloud.normal[:n_dense]),
         patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),

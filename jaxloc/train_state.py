@@ -25,7 +25,8 @@ from jaxloc.adapt import Adaptation, bce_with_logits
 from jaxloc.configs import FieldConfig, TrainConfig
 from jaxloc.geometry import Camera
 from jaxloc.neighbours import HashGrid, build_grid
-from jaxloc.neural_map import init_field_params, make_field, n_candidates_for, render_rays
+from jaxloc.field import init_field_params, make_field
+from jaxloc.render import n_candidates_for, render_rays
 from jaxloc.pointcloud import PointCloud
 
 _INIT_CONFIDENCE_LOGIT = 2.0   # sigmoid(2) ~ 0.88: every point starts mostly opaque
@@ -126,7 +127,7 @@ class TrainState:
     a checkpoint must match are static.
 
     ``params``: ``{"field": flax params, "adapt": flax params, "points": {"colour": (P_f, 3)
-    logits, "colour_grad": (P_f, 3, 3) colour change per voxel, "confidence": (P_f,) logits}}``.
+    logits, "confidence": (P_f,) logits}}``.
     """
 
     params: dict
@@ -153,20 +154,20 @@ class TrainState:
 
 
 def make_optimiser(cfg: TrainConfig) -> optax.GradientTransformation:
-    """Adam per parameter group (MLPs, point attributes, point colour gradients), each with a
-    cosine decay to ``lr_decay`` times its rate over ``steps``."""
+    """Adam per parameter group (MLPs, point attributes), each with a cosine decay to
+    ``lr_decay`` times its rate over ``steps``."""
     def sched(lr):
         return optax.cosine_decay_schedule(lr, max(cfg.steps, 1), alpha=cfg.lr_decay)
 
     def labels(params):
         out = {k: jax.tree_util.tree_map(lambda _: "mlp", v) for k, v in params.items()
                if k != "points"}
-        out["points"] = {k: "grads" if k == "colour_grad" else "points" for k in params["points"]}
+        out["points"] = {k: "points" for k in params["points"]}
         return out
 
     return optax.multi_transform(
-        {"mlp": optax.adam(sched(cfg.lr_mlp)), "points": optax.adam(sched(cfg.lr_points)),
-         "grads": optax.adam(sched(cfg.lr_points * cfg.lr_grad_factor))}, labels)
+        {"mlp": optax.adam(sched(cfg.lr_mlp)), "points": optax.adam(sched(cfg.lr_points))},
+        labels)
 
 
 def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainState:
@@ -181,7 +182,6 @@ def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainS
     params = {"field": init_field_params(field, k_field),
               "adapt": adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3))),
               "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
-                         "colour_grad": jnp.asarray(cloud.rgb_grad[:n_dense] * voxel, jnp.float32),
                          "confidence": jnp.full((n_dense,), _INIT_CONFIDENCE_LOGIT, jnp.float32)}}
     return TrainState(params=params, opt_state=make_optimiser(config).init(params),
                       num_points=cloud.num_points)
@@ -209,14 +209,12 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
     dirs = jnp.einsum("rij,rj->ri", T[:, :3, :3], d_cam / norm[:, None])
     origins = T[:, :3, 3]
     pts = params["points"]
-    inv_voxel = field.sigma_scale  # = 1 / voxel size; colour_grad is stored per voxel
 
     def attrs(idx):
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
-                pts["colour_grad"][idx] * inv_voxel, data.patch[idx], data.patch_A[idx],
-                data.normal[idx], data.patch_mask[idx])
+                data.patch[idx], data.patch_A[idx], data.normal[idx], data.patch_mask[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len,

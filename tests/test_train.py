@@ -102,10 +102,9 @@ def test_training_lowers_heldout_loss_and_moves_every_group(resumed_run):
             a, b = a[part], b[part]
         assert rel_change(a, b) > least, group
     # with source patches (TINY's patch_half > 0) the colour comes from the patch texels, so
-    # the first-order colour and its gradient get no gradient and stay as initialised
+    # the point's constant colour gets no gradient and stays as initialised
     assert TINY.points.patch_half > 0
-    for k in ("colour", "colour_grad"):
-        np.testing.assert_array_equal(p1["points"][k], p0["points"][k])
+    np.testing.assert_array_equal(p1["points"]["colour"], p0["points"]["colour"])
 
 
 def test_cli_rejects_out_of_range_steps(capsys):
