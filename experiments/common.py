@@ -30,6 +30,46 @@ def code_revision() -> str:
     return rev + (" + uncommitted changes in jaxloc/" if dirty else "")
 
 
+# Modules whose code cannot change a table's figures (presentation, CLI plumbing, file helpers).
+_DIGEST_EXCLUDE = ("cli.py", "config_cli.py", "io.py", "errors.py", "report.py", "viewer.py",
+                   "__main__.py")
+DIGEST_MARK = "code digest:"
+
+
+def _strip_docstrings(tree):
+    import ast
+
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                and isinstance(getattr(body[0], "value", None), ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def code_digest() -> str:
+    """sha256 (first 16 hex digits) of the code that computes the tables: every module of
+    ``jaxloc/`` (except presentation and CLI plumbing) as its syntax tree without docstrings,
+    so comments, docstrings and formatting do not change it, any change to the code does.
+
+    Each results file records it; ``tests/test_experiments.py`` fails when a table was made
+    by other code than the checkout's, i.e. when it must be rerun.
+    """
+    import ast
+    import hashlib
+
+    root = Path(__file__).resolve().parent.parent / "jaxloc"
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        if path.name in _DIGEST_EXCLUDE:
+            continue
+        tree = _strip_docstrings(ast.parse(path.read_text(), filename=str(path)))
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(ast.dump(tree, annotate_fields=False).encode())
+    return h.hexdigest()[:16]
+
+
 def add_out_argument(parser, base: str) -> None:
     """``--out``: where the per-query records go. Left out, every run gets a fresh folder under
     ``base``: ``evaluate`` resumes a folder's records when scene, map and configs match, but
@@ -95,7 +135,9 @@ def write_result(name: str, title: str, table: str, notes: str = "") -> Path:
                     f"(start of the run; {code_revision()} at the end).\n\n"
                     f"The machine was shared with other jobs while this ran ({load}); "
                     f"the s / query columns are wall-clock under that load.\n"
-                    + (f"Per-query records: `{_OUT}`.\n" if _OUT else ""))
+                    + (f"Per-query records: `{_OUT}`.\n" if _OUT else "")
+                    + f"\n{DIGEST_MARK} `{code_digest()}` (checked by tests/test_experiments.py: "
+                    f"rerun the command above when it fails)\n")
     print(path.read_text())
     return path
 
