@@ -36,7 +36,7 @@ def _corners(image: Float[Array, "h w c"], u0: Int[Array, "..."], v0: Int[Array,
 
     Two contiguous ``2C``-float windows of the flat image per point (row ``v0`` and row
     ``v0 + 1``, columns ``u0, u0 + 1``): as fast as one gather from a pre-packed (h, w, 4, C)
-    copy, without building that copy (which cost 3 ms at 600x340, more than an LM step).
+    copy, without building that copy (which costs more than an LM step).
     Needs ``0 <= u0 <= w - 2`` and ``0 <= v0 <= h - 2``.
     """
     h, w, c = image.shape
@@ -137,6 +137,13 @@ def make_problem(query_rgb, camera: Camera, uv_pixels: Float[Array, "n 2"],
                        weight)
 
 
+def first_pixels(problem: WarpProblem, n: int) -> WarpProblem:
+    """The problem on its first ``n`` pixels (a random subset when the pixels are a random
+    draw)."""
+    return problem.replace(xyz_cam=problem.xyz_cam[:n], rgb_rendered=problem.rgb_rendered[:n],
+                           weight=problem.weight[:n])
+
+
 def warp(delta: Float[Array, "6"], problem: WarpProblem
          ) -> tuple[Float[Array, "n 2"], Bool[Array, "n"]]:
     """Eq. 11: warped pixels W(p_i) in the query, and whether each lies in front of the camera."""
@@ -202,20 +209,6 @@ def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
     return r, J, valid
 
 
-def gaussian_blur(image: Float[Array, "h w c"], sigma: float) -> Float[Array, "h w c"]:
-    """Separable Gaussian blur (edge-replicated), ``sigma`` in pixels; identity for sigma <= 0."""
-    if sigma <= 0:
-        return image
-    radius = max(1, int(3.0 * sigma + 0.5))
-    x = jnp.arange(-radius, radius + 1, dtype=image.dtype)
-    k = jnp.exp(-0.5 * (x / sigma) ** 2)
-    k = k / jnp.sum(k)
-    pad = jnp.pad(image, ((radius, radius), (radius, radius), (0, 0)), mode="edge")
-    h, w = image.shape[0], image.shape[1]
-    rows = sum(k[i] * pad[:, i:i + w] for i in range(2 * radius + 1))
-    return sum(k[i] * rows[i:i + h] for i in range(2 * radius + 1))
-
-
 __all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "residual",
-           "residual_and_mask", "residual_and_jacobian", "gaussian_blur"]
+           "residual_and_mask", "residual_and_jacobian", "first_pixels"]
 

@@ -3,12 +3,12 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from scipy.ndimage import map_coordinates
 
 from jaxloc import textured_planes
 from jaxloc.geometry import Camera, se3_exp
-from jaxloc.warp import (WarpProblem, bilinear_sample, gaussian_blur, make_problem, residual,
+from jaxloc.refine.image import gaussian_blur
+from jaxloc.warp import (WarpProblem, bilinear_sample, first_pixels, make_problem, residual,
                          residual_and_jacobian, residual_and_mask)
 
 _SAMPLE_TOL = 1e-5      # float32 bilinear vs scipy's order-1 spline
@@ -137,8 +137,11 @@ def test_analytic_jacobian_matches_autodiff_x64():
         assert float(jnp.abs(J).max()) > 0.1  # a real test, not all-masked zeros
 
 
-def test_gaussian_blur_preserves_constant_and_mean():
-    img = jnp.full((10, 12, 3), 0.25)
-    np.testing.assert_allclose(np.asarray(gaussian_blur(img, 1.5)), 0.25, atol=1e-6)
-    with pytest.raises(Exception):
-        gaussian_blur(jnp.zeros((3, 3)), 1.0)  # needs (H, W, C)
+def test_first_pixels_is_the_problem_on_a_prefix():
+    problem = _self_warp_problem(num_pixels=50)
+    sub = first_pixels(problem, 20)
+    delta = jnp.asarray([0.01, 0.0, -0.01, 0.005, 0.0, 0.01])
+    r, valid = residual_and_mask(delta, problem)
+    r_sub, valid_sub = residual_and_mask(delta, sub)
+    np.testing.assert_array_equal(np.asarray(r_sub), np.asarray(r)[:20])
+    np.testing.assert_array_equal(np.asarray(valid_sub), np.asarray(valid)[:20])

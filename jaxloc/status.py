@@ -1,0 +1,68 @@
+"""Every status a query can end in: one vocabulary for PnP, the refinement and the evaluation.
+
+The values are the strings that ``results.json`` and ``queries/NNNNN.json`` carry under
+``status`` (a record's ``status_detail``, where present, adds the specifics, e.g. the inlier
+count of a PnP without consensus or an exception's message). :class:`Status` is a ``str``
+enum, so a member compares equal to its string.
+
+A query ends in exactly one of:
+
+* ``REFINED``: the refined pose was kept.
+* ``PNP_ONLY``: refinement was off; the PnP pose is returned.
+* ``FALLBACK_*``: the refinement ran and its pose was rejected; the PnP pose is returned.
+  ``TOO_FEW_VALID``: too few rendered pixels, before or after; ``COST_INCREASED``: the
+  warping cost did not go down; ``SOLVER_FAILED``: the solver reported an error or a
+  non-finite pose; ``INCONSISTENT``: the PnP inliers reject the refined pose.
+* ``PNP_*`` failures: no pose at all. ``BAD_CAMERA``: intrinsics not finite and positive;
+  ``TOO_FEW_MATCHES``: fewer than 4 finite correspondences; ``NO_CONSENSUS``: RANSAC found
+  no model or too few inliers; ``DEGENERATE``: the pose is not finite, not rigid, or its
+  inliers are collinear; ``SOLVER_ERROR``: the PnP library raised.
+* ``ERROR``: the query raised (e.g. an unreadable image); the message is the detail.
+
+``OK`` is the PnP stage's success (:class:`jaxloc.pnp.PnPResult`), never a query's final
+status: after it the query goes on to ``REFINED``, ``PNP_ONLY`` or a ``FALLBACK_*``.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class Status(str, enum.Enum):
+    """One status string per outcome (see the module docstring)."""
+
+    OK = "ok"
+    REFINED = "refined"
+    PNP_ONLY = "pnp only"
+    FALLBACK_TOO_FEW_VALID = "fallback: too few valid pixels"
+    FALLBACK_COST_INCREASED = "fallback: cost increased"
+    FALLBACK_SOLVER_FAILED = "fallback: solver failed"
+    FALLBACK_INCONSISTENT = "fallback: inconsistent with PnP inliers"
+    PNP_BAD_CAMERA = "pnp failed: bad camera"
+    PNP_TOO_FEW_MATCHES = "pnp failed: too few matches"
+    PNP_NO_CONSENSUS = "pnp failed: no consensus"
+    PNP_DEGENERATE = "pnp failed: degenerate"
+    PNP_SOLVER_ERROR = "pnp failed: solver error"
+    ERROR = "error"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @property
+    def failed(self) -> bool:
+        """True for the statuses that leave a query without any pose."""
+        return self is Status.ERROR or self.name.startswith("PNP_")
+
+
+REFINE_CODES: tuple[Status, ...] = (Status.REFINED, Status.FALLBACK_TOO_FEW_VALID,
+                                    Status.FALLBACK_COST_INCREASED, Status.FALLBACK_SOLVER_FAILED)
+"""The refinement's outcomes by the integer code that its jit-compiled code returns
+(:data:`jaxloc.refine.STATUS_REFINED` ... are the indices into this table)."""
+
+
+def from_refine_code(code: int) -> Status:
+    """The :class:`Status` of a refinement's integer status code."""
+    return REFINE_CODES[int(code)]
+
+
+__all__ = ["Status", "REFINE_CODES", "from_refine_code"]
