@@ -16,7 +16,8 @@ Two scenes:
 * full mode only, the default synthetic scene with its trained map (``scene_*`` keys; the map
   is trained into the cache on first use, as the main job does), from the PnP poses of the
   real pipeline (SIFT, matching, PnP-RANSAC) on its first queries: what the issue's targets
-  name. The photometric baseline, ~100 s per query there, runs on 2 of them.
+  name. The photometric baseline, far slower there (it renders at every step), runs on 2
+  of them.
 
 ``run(quick, render_fn=None, queries=None)``: pass a real ``render_fn`` (e.g.
 ``jax.tree_util.Partial(render_pixels, nmap)``) and ``queries = (query_rgbs (B,H,W,3), camera,
@@ -38,7 +39,8 @@ import numpy as np
 
 from jaxloc import textured_planes
 from jaxloc.geometry import Camera, pose_error, se3_exp
-from jaxloc.refine import RefineConfig, refine_batch, refine_pose, render_reference
+from jaxloc.refine import (STATUS_REFINED, RefineConfig, refine_batch, refine_pose,
+                           render_reference)
 
 
 def _perturb(T_world_cam, t_m, r_deg, rng):
@@ -173,7 +175,8 @@ def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
         out[f"{prefix}{name}_compile_s"] = compile_s
         out[f"{prefix}{name}_t_m"] = t_m
         out[f"{prefix}{name}_r_deg"] = r_deg
-        out[f"{prefix}{name}_refined_frac"] = float(np.mean([int(r.status) == 0 for r in results]))
+        out[f"{prefix}{name}_refined_frac"] = float(np.mean([int(r.status) == STATUS_REFINED
+                                                             for r in results]))
         if name == "lm":
             out[f"{prefix}render_s"] = render_s
             out[f"{prefix}lm_steps"] = float(np.median([int(r.num_steps) for r in results]))

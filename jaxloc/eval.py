@@ -26,6 +26,7 @@ import numpy as np
 from jaxloc.cli import add_scene_args, main_guard, scene_from_args
 from jaxloc.data._synthetic_cache import map_cache_dir
 from jaxloc.errors import JaxlocError
+from jaxloc.status import Status
 
 STAGES = ("features", "matching", "pnp", "render", "refine")
 
@@ -57,7 +58,7 @@ class EvalConfig:
     check_consistency: bool = True
     """Keep a refined pose only if the PnP inliers still support it (likelihood-ratio test at
     99 %, :func:`jaxloc.pnp.consistent_with_inliers`); else the PnP pose, status
-    "fallback: inconsistent with PnP inliers". The rendering-based refinement cannot beat
+    ``Status.FALLBACK_INCONSISTENT``. The rendering-based refinement cannot beat
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
@@ -124,13 +125,13 @@ class Localiser:
         times["pnp"] = time.perf_counter() - t0
         record = {"name": frame.name, "num_keypoints": int(len(kps.uv)),
                   "num_matches": int(valid.sum()), "inliers": int(res.num_inliers)}
-        if not res.status.startswith("ok"):
-            record["status"] = f"pnp {res.status}"
+        if not res.ok:
+            record["status"], record["status_detail"] = res.status.value, res.detail
             times.update(render=0.0, refine=0.0)
             return record, None, None, times
         T_pnp = np.asarray(res.T_world_cam, dtype=np.float64)
         T_ref = T_pnp
-        record["status"] = "pnp only"
+        record["status"] = Status.PNP_ONLY.value
         if cfg.refine:
             t0 = time.perf_counter()
             rendered = jax.block_until_ready(self._refine.render_reference(
@@ -141,8 +142,8 @@ class Localiser:
                                            self.refine_config, self.key, rendered=rendered)
             T_ref = np.asarray(jax.block_until_ready(out.T_world_cam), dtype=np.float64)
             times["refine"] = time.perf_counter() - t0
-            record["status"] = out.status_names()
-            if cfg.check_consistency and record["status"] == "refined":
+            record["status"] = out.status_names().value
+            if cfg.check_consistency and record["status"] == Status.REFINED:
                 inl = np.asarray(res.inliers)
                 ok, stat = self._pnp.consistent_with_inliers(
                     T_ref, T_pnp, uv_m[inl], xyz_m[inl], frame.camera,
@@ -150,7 +151,7 @@ class Localiser:
                 record["consistency_stat"] = stat
                 if not ok:
                     T_ref = T_pnp
-                    record["status"] = "fallback: inconsistent with PnP inliers"
+                    record["status"] = Status.FALLBACK_INCONSISTENT.value
             record["num_valid_pixels"] = int(out.num_valid)
             record["cost_initial"] = float(out.cost_initial)
             record["cost_final"] = float(out.cost_final)
@@ -296,7 +297,9 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
         try:
             rec, T_pnp, T_ref, times = loc.localise(frame)
         except Exception as e:  # noqa: BLE001 - one bad query never ends the run
-            rec, T_pnp, T_ref = {"name": frame.name, "inliers": 0, "status": f"error: {e}"}, None, None
+            rec = {"name": frame.name, "inliers": 0, "status": Status.ERROR.value,
+                   "status_detail": str(e)}
+            T_pnp, T_ref = None, None
             times = {k: 0.0 for k in STAGES}
         rec["seconds"] = time.perf_counter() - t0
         rec["stage_seconds"] = times
@@ -319,7 +322,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["num_matched_points"] = int(len(loc.keep))
     results["queries"] = [{k: r.get(k) for k in ("name", "t_err_m", "r_err_deg", "pnp_t_err_m",
                                                    "pnp_r_err_deg", "inliers", "status",
-                                                   "pose_std_t_m", "pose_std_r_deg")}
+                                                   "status_detail", "pose_std_t_m",
+                                                   "pose_std_r_deg")}
                           for r in ordered]
     results["scene"] = {"name": scene.name, "root": str(scene.root), **scene.metadata}
     _write_json(out_dir / "results.json", results)
@@ -371,22 +375,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="second RANSAC at this threshold (px), keep the pose with more "
                         "exact (2 px) matches; 0 = off (one RANSAC, as the paper)")
     p.add_argument("--no-refine", action="store_true", help="stop after PnP (ablation)")
-    from jaxloc.refine import ROBUST_LOSSES, SOLVERS, RefineConfig
+    from jaxloc.refine import PRESETS, ROBUST_LOSSES, SOLVERS
 
-    d = RefineConfig()
-    p.add_argument("--solver", choices=SOLVERS, default=d.solver,
+    p.add_argument("--refine-preset", choices=tuple(PRESETS), default="default",
+                   help="refinement configuration (jaxloc.refine.PRESETS); the flags below "
+                        "override its fields")
+    p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="refinement solver: lm / gauss_newton (optimistix), jaxopt_lm, or the "
-                        "ablations adam (warping + Adam) and photometric (iNeRF-style)")
-    p.add_argument("--num-pixels", type=int, default=d.num_pixels, help="pixels rendered once")
-    p.add_argument("--rerenders", type=int, default=d.rerenders, help="render + solve rounds")
-    p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=d.robust_loss,
+                        "ablations adam (warping + Adam) and photometric (iNeRF-style) "
+                        "[default: the preset's]")
+    p.add_argument("--num-pixels", type=int, default=None,
+                   help="pixels rendered once [default: the preset's]")
+    p.add_argument("--rerenders", type=int, default=None,
+                   help="render + solve rounds [default: the preset's]")
+    p.add_argument("--robust-loss", choices=ROBUST_LOSSES, default=None,
                    help="robust loss on each pixel's colour residual, against occluders and "
-                        "badly rendered pixels (none = plain least squares)")
+                        "badly rendered pixels (none = plain least squares) [default: the "
+                        "preset's]")
     p.add_argument("--no-depth-mask", action="store_true", help="ablation: keep blank pixels")
     p.add_argument("--no-consistency-check", action="store_true",
                    help="keep every refined pose, even one the PnP inliers reject")
     p.add_argument("--max-queries", type=int, default=None, help="only the first N queries")
     return p
+
+
+def refine_config_from_args(args):
+    """The ``--refine-preset`` configuration with the per-field flags that were given."""
+    from jaxloc.refine import get_preset
+
+    given = {k: getattr(args, k) for k in ("solver", "num_pixels", "rerenders", "robust_loss")
+             if getattr(args, k) is not None}
+    if args.no_depth_mask:
+        given["depth_mask"] = False
+    return dataclasses.replace(get_preset(args.refine_preset), **given)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -402,10 +423,7 @@ def _main(argv: Sequence[str] | None) -> int:
                      ransac_threshold_px=args.ransac_threshold,
                      ransac_tight_threshold_px=args.ransac_tight_threshold or None,
                      refine=not args.no_refine)
-    from jaxloc.refine import RefineConfig
-
-    rcfg = RefineConfig(solver=args.solver, num_pixels=args.num_pixels, rerenders=args.rerenders,
-                        robust_loss=args.robust_loss, depth_mask=not args.no_depth_mask)
+    rcfg = refine_config_from_args(args)
     results = evaluate(scene, nmap, extractor, Path(args.out), cfg, refine_config=rcfg,
                        max_queries=args.max_queries)
     print((Path(args.out) / "summary.md").read_text())

@@ -20,7 +20,8 @@ measured comparison that picked :data:`DEFAULT_SOLVER`:
 
 OpenCV returns ``rvec, tvec`` of ``T_cam_world``; :class:`PnPResult` holds ``T_world_cam``.
 Every data-dependent failure (too few matches, no consensus, non-finite data, degenerate pose)
-is a ``status = "failed: <why>"`` result, never an exception, so a localisation run goes on.
+is a result with a ``PNP_*`` :class:`jaxloc.status.Status` and a ``detail`` string, never an
+exception, so a localisation run goes on.
 """
 
 from __future__ import annotations
@@ -32,26 +33,24 @@ import numpy as np
 
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, is_rigid, orthonormalize
+from jaxloc.status import Status
 
 SOLVERS = ("opencv-p3p", "opencv-epnp", "opencv-sqpnp", "usac-magsac", "usac-accurate",
            "poselib", "pycolmap")
 DEFAULT_SOLVER = "usac-magsac"
-"""Picked by ``python -m benchmarks.compare_pnp --trials 5`` (12 cases: M = 100/300/1000,
-50/80 % outliers, 0.5/1 px noise; shared 2-core Xeon, load ~10): after the polish every solver
-reaches the same pose (mean of median errors 0.18 cm / 0.037 deg, 100 % within 5 cm / 1 deg);
-median / worst time per solve: usac-magsac 22 / 33 ms, poselib 13 / 50 ms, pycolmap
-23 / 104 ms, usac-accurate 38 / 80 ms, opencv-p3p 88 / 385 ms, opencv-epnp and opencv-sqpnp
-~1 / 3-6 s (classic RANSAC with 5-point samples at 80 % outliers runs all 20k iterations).
-USAC-MAGSAC is as accurate, has the best worst case and needs no package beyond OpenCV."""
+"""Picked by ``python -m benchmarks.compare_pnp`` (match counts, outlier ratios and noise
+levels crossed; its output has the figures): after the polish every solver reaches the same
+pose, so the choice is on time. Classic RANSAC with 5-point samples (EPnP, SQPnP) runs all
+its iterations at high outlier ratios; USAC-MAGSAC is as accurate as the fastest, has the best
+worst case and needs no package beyond OpenCV."""
 
 DEFAULT_MIN_INLIERS = 20
 DEFAULT_MIN_INLIER_RATIO = 0.01
 """A pose needs ``max(min_inliers, ceil(min_inlier_ratio * M))`` inliers. At a 12 px threshold
 a wrong pose keeps its sample points plus the wrong matches that land near their projection
-by chance, and RANSAC maximises that count: on pure-outlier sets (600 x 340 image, uniform
-pixels and points, 20k iterations) the best consensus measured 6, 7-8, 10-12 and 15-17 for
-M = 100, 300, 1000 and 2000, i.e. about 6 + 0.005 M. 20 and 1 % of M keep a margin of ~2x over
-that, while a genuine pose from ~1000 matches with even 5 % correct ones has ~50 inliers."""
+by chance, and RANSAC maximises that count: on pure-outlier sets the best consensus grows as
+a few points plus a small fraction of M. The two bounds keep a margin of about 2x over it,
+while a genuine pose from many matches, even with few correct ones, clears them."""
 
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
 _MIN_DEPTH = 1e-6  # points at or behind the camera centre are never inliers
@@ -70,21 +69,24 @@ class PnPResult:
             if there was one, else the identity.
         inliers: (M,) bool, inliers of the returned pose at the threshold.
         num_inliers: ``inliers.sum()``.
-        status: ``"ok"`` or ``"failed: <reason>"``.
+        status: ``Status.OK`` or one of the ``Status.PNP_*`` failures.
+        detail: what exactly failed (e.g. the inlier count against the count needed); "" when
+            ok.
     """
 
     T_world_cam: np.ndarray
     inliers: np.ndarray
     num_inliers: int
-    status: str
+    status: Status
+    detail: str = ""
 
     @property
     def ok(self) -> bool:
-        return self.status == "ok"
+        return self.status is Status.OK
 
 
-def _failed(m: int, why: str) -> PnPResult:
-    return PnPResult(np.eye(4), np.zeros(m, bool), 0, f"failed: {why}")
+def _failed(m: int, status: Status, detail: str) -> PnPResult:
+    return PnPResult(np.eye(4), np.zeros(m, bool), 0, status, detail)
 
 
 def _pose_from_cv(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
@@ -285,7 +287,7 @@ def _degenerate(xyz_inliers: np.ndarray) -> str | None:
     c = xyz_inliers - xyz_inliers.mean(0)
     s = np.linalg.svd(c, compute_uv=False)
     if s[0] <= 0 or s[1] < 1e-6 * s[0]:
-        return "degenerate: inlier 3D points are collinear"
+        return "inlier 3D points are collinear"
     return None
 
 
@@ -307,8 +309,8 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         threshold_px: inlier threshold on r_i in pixels (the released code: 12).
         solver: one of :data:`SOLVERS`.
         min_inliers, min_inlier_ratio: fewer inliers than ``max(min_inliers,
-            ceil(min_inlier_ratio * M))`` -> ``"failed: no consensus"`` (see
-            :data:`DEFAULT_MIN_INLIER_RATIO` for the measured justification).
+            ceil(min_inlier_ratio * M))`` -> ``Status.PNP_NO_CONSENSUS`` (see
+            :data:`DEFAULT_MIN_INLIER_RATIO` for the reasoning).
         confidence: RANSAC success probability for early stopping.
         polish: run the LM polish + inlier re-selection.
         polish_threshold_px: the polish fits only inliers with r_i below this (default
@@ -321,7 +323,7 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             taken at ``threshold_px``. A wide threshold lets near-miss and wrong matches (a
             twin of a repeated texture, a neighbouring keypoint) vote, so a wrong pose can
             gather the larger 12 px consensus while the true pose has more matches that are
-            really exact (synthetic seed 0: 4 of 60 queries); on clean data both agree, and
+            really exact; on clean data both agree, and
             where correct matches are noisier than the tight threshold its RANSAC finds the
             smaller core and the wide one is kept. None = one RANSAC (the paper's).
     Returns:
@@ -337,12 +339,13 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     m = uv.shape[0]
     K = camera.K()
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        return _failed(m, "camera intrinsics are not finite and positive")
+        return _failed(m, Status.PNP_BAD_CAMERA, "camera intrinsics are not finite and positive")
     finite = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
     n_finite = int(finite.sum())
     if n_finite < 4:
         why = "non-finite" if n_finite < m else "need at least 4"
-        return _failed(m, f"{n_finite} finite correspondences of {m} ({why})")
+        return _failed(m, Status.PNP_TOO_FEW_MATCHES,
+                       f"{n_finite} finite correspondences of {m} ({why})")
     uv_f = np.ascontiguousarray(uv[finite])
     xyz_f = np.ascontiguousarray(xyz[finite])
     core_px = threshold_px / 6.0 if polish_threshold_px is None else float(polish_threshold_px)
@@ -351,18 +354,18 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         err, _ = reprojection_errors(T, uv_f, xyz_f, K)
         return err < thr
 
-    def hypothesis(thr):  # RANSAC at thr + polish -> (T_cam_world, None) or (None, why)
+    def hypothesis(thr):  # RANSAC at thr + polish -> (T_cam_world, None) or (None, failure)
         try:
             found = _run_ransac(solver, uv_f, xyz_f, K, int(iterations), float(thr),
                                 float(confidence), int(seed))
         except (cv2.error, RuntimeError, ValueError) as e:  # solvers reject degenerate inputs
             msg = (str(e).strip().splitlines() or [type(e).__name__])[-1][:120]
-            return None, f"solver error: {msg}"
+            return None, (Status.PNP_SOLVER_ERROR, msg)
         if found is None:
-            return None, "no consensus (RANSAC found no model)"
+            return None, (Status.PNP_NO_CONSENSUS, "RANSAC found no model")
         T, mask = found
         if not np.all(np.isfinite(T)):
-            return None, "degenerate: non-finite pose"
+            return None, (Status.PNP_DEGENERATE, "non-finite pose")
         if polish and mask.sum() >= 4:
             T = _polish(T, uv_f, xyz_f, K, mask, max_core_px=core_px)
             reselected = select(T, thr)
@@ -377,7 +380,7 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
                                     > select(T_cam_world, core_px).sum()):
             T_cam_world = T_tight
     if T_cam_world is None:
-        return _failed(m, why)
+        return _failed(m, *why)
     mask = select(T_cam_world, threshold_px)
     n_in = int(mask.sum())
     inliers = np.zeros(m, bool)
@@ -385,14 +388,14 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     T_world_cam = orthonormalize(_invert(T_cam_world))
     need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m)), 4)
     if n_in < need:
-        return PnPResult(T_world_cam, inliers, n_in,
-                         f"failed: no consensus ({n_in} inliers of {m} < {need} needed)")
+        return PnPResult(T_world_cam, inliers, n_in, Status.PNP_NO_CONSENSUS,
+                         f"{n_in} inliers of {m} < {need} needed")
     why = _degenerate(xyz_f[mask])
     if why is None and not is_rigid(T_world_cam):
-        why = "degenerate: pose is not rigid"
+        why = "pose is not rigid"
     if why is not None:
-        return PnPResult(T_world_cam, inliers, n_in, f"failed: {why}")
-    return PnPResult(T_world_cam, inliers, n_in, "ok")
+        return PnPResult(T_world_cam, inliers, n_in, Status.PNP_DEGENERATE, why)
+    return PnPResult(T_world_cam, inliers, n_in, Status.OK)
 
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_MIN_INLIERS", "DEFAULT_MIN_INLIER_RATIO",

@@ -51,8 +51,11 @@ class Status(str, enum.Enum):
     @property
     def failed(self) -> bool:
         """True for the statuses that leave a query without any pose."""
-        return self is Status.ERROR or self.name.startswith("PNP_")
+        return self in _FAILED
 
+
+_FAILED = frozenset({Status.PNP_BAD_CAMERA, Status.PNP_TOO_FEW_MATCHES, Status.PNP_NO_CONSENSUS,
+                     Status.PNP_DEGENERATE, Status.PNP_SOLVER_ERROR, Status.ERROR})
 
 REFINE_CODES: tuple[Status, ...] = (Status.REFINED, Status.FALLBACK_TOO_FEW_VALID,
                                     Status.FALLBACK_COST_INCREASED, Status.FALLBACK_SOLVER_FAILED)

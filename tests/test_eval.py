@@ -87,8 +87,8 @@ def test_one_bad_query_does_not_end_the_run(tiny_run, tmp_path):
     res = jeval.evaluate(scene2, nmap, ex, tmp_path / "ev", jeval.EvalConfig(score_threshold=0.0),
                          progress=False)
     assert res["num_queries"] == 2 and res["num_failed"] >= 1
-    assert res["queries"][1]["status"].startswith("error:")
-    assert "colour image is (3, 3, 3)" in res["queries"][1]["status"]
+    assert res["queries"][1]["status"] == "error"  # jaxloc.status.Status.ERROR
+    assert "colour image is (3, 3, 3)" in res["queries"][1]["status_detail"]
 
 
 def test_cli_missing_data_dir_is_one_line(tmp_path):

@@ -6,6 +6,7 @@ import pytest
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera
 from jaxloc.pnp import DEFAULT_MIN_INLIERS, SOLVERS, reprojection_errors, solve_pnp
+from jaxloc.status import Status
 
 CAMERA = Camera.create(300.0, 300.0, 299.5, 169.5, 600, 340)
 _EXACT_M = 1e-6       # noise-free inliers: translation error (m)
@@ -48,7 +49,7 @@ def _matches(seed, m=400, outlier_ratio=0.5, noise_px=0.0):
 def test_noise_free_half_outliers_exact():
     uv, xyz, T_gt, inlier = _matches(0)
     res = solve_pnp(uv, xyz, CAMERA)
-    assert res.status == "ok"
+    assert res.status is Status.OK and res.status == "ok" and res.detail == ""
     t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
     assert t_err < _EXACT_M and r_err < _EXACT_DEG
     assert res.T_world_cam.dtype == np.float64 and res.T_world_cam.shape == (4, 4)
@@ -92,9 +93,10 @@ def test_world_cam_convention():
 def test_too_few_matches_fail():
     uv, xyz, _, _ = _matches(4, m=3, outlier_ratio=0.0)
     res = solve_pnp(uv, xyz, CAMERA)
-    assert res.status.startswith("failed:") and res.num_inliers == 0 and res.inliers.shape == (3,)
+    assert res.status is Status.PNP_TOO_FEW_MATCHES and res.status.failed
+    assert res.num_inliers == 0 and res.inliers.shape == (3,)
     res = solve_pnp(uv[:0], xyz[:0], CAMERA)
-    assert res.status.startswith("failed:")
+    assert res.status is Status.PNP_TOO_FEW_MATCHES
 
 
 def test_all_outliers_fail():
@@ -103,14 +105,14 @@ def test_all_outliers_fail():
     uv = rng.uniform([0, 0], [599, 339], (m, 2))
     xyz = rng.uniform([-3, -3, 1], [3, 3, 6], (m, 3))
     res = solve_pnp(uv, xyz, CAMERA)
-    assert res.status.startswith("failed:"), (res.status, res.num_inliers)
+    assert res.status is Status.PNP_NO_CONSENSUS, (res.status, res.detail)
     assert res.num_inliers < DEFAULT_MIN_INLIERS
 
 
 def test_non_finite_inputs():
     uv, xyz, T_gt, _ = _matches(6)
     res = solve_pnp(np.full_like(uv, np.nan), xyz, CAMERA)
-    assert res.status.startswith("failed:")
+    assert res.status is Status.PNP_TOO_FEW_MATCHES and "non-finite" in res.detail
     uv2, xyz2 = uv.copy(), xyz.copy()
     uv2[:5] = np.nan
     xyz2[5:10, 1] = np.inf
@@ -118,7 +120,7 @@ def test_non_finite_inputs():
     assert res.ok and not res.inliers[:10].any()
     assert float(pose_error(T_gt, res.T_world_cam)[0]) < _EXACT_M
     bad_cam = Camera.create(np.nan, 300.0, 299.5, 169.5, 600, 340)
-    assert solve_pnp(uv, xyz, bad_cam).status.startswith("failed:")
+    assert solve_pnp(uv, xyz, bad_cam).status is Status.PNP_BAD_CAMERA
 
 
 def test_planar_scene():
@@ -142,7 +144,7 @@ def test_degenerate_collinear_points_fail():
     xyz = np.stack([s, 0.5 * s, 2 + s], 1)
     uv = xyz[:, :2] / xyz[:, 2:] * 300 + [299.5, 169.5]
     res = solve_pnp(uv, xyz, CAMERA)
-    assert res.status.startswith("failed:")
+    assert res.status is Status.PNP_DEGENERATE and "collinear" in res.detail, res.detail
 
 
 @pytest.mark.parametrize("solver", ["usac-magsac", "opencv-p3p"])

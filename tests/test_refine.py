@@ -225,3 +225,11 @@ def test_presets_and_status_codes():
     assert REFINE_CODES[STATUS_REFINED] is Status.REFINED
     assert REFINE_CODES[STATUS_TOO_FEW_VALID] is Status.FALLBACK_TOO_FEW_VALID
     assert len(set(Status)) == len({s.value for s in Status})  # no two names share a string
+
+
+def test_failed_statuses_are_the_ones_without_a_pose():
+    no_pose = {s for s in Status if s.failed}
+    assert Status.ERROR in no_pose and Status.PNP_NO_CONSENSUS in no_pose
+    assert not ({Status.OK, Status.REFINED, Status.PNP_ONLY, Status.FALLBACK_INCONSISTENT,
+                 *REFINE_CODES} & no_pose)
+    assert all(s.value.startswith("pnp failed:") for s in no_pose - {Status.ERROR})
