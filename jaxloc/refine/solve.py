@@ -196,6 +196,7 @@ def coarse_or_start(delta, base: WarpProblem, e2_start, valid_start, n: int,
 
 def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: RefineConfig,
                 rendered=None):
+    """One query, traced inside jit -> :class:`RefineResult` (module docstring)."""
     if rendered is None:
         rendered = _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config)
     uv, rgb_r, depth_r = rendered
