@@ -109,6 +109,9 @@ class TrainConfig:
     """Random pixels per held-out frame rendered for ``psnr_holdout``."""
     checkpoint_every: int = 250
     """Steps between (atomic) checkpoints."""
+    checkpoint_seconds: float = 60.0
+    """Also checkpoint once this many seconds have passed since the last checkpoint, so a
+    killed run loses at most that much work however few steps it has."""
     max_bad_steps: int = 25
     """Abort after this many consecutive non-finite steps."""
     seed: int = 0

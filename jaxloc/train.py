@@ -10,8 +10,10 @@ Stages (:func:`train_map` calls them in order; resumable, every stage's output c
 3. :func:`jaxloc.train_state.init_state`, then :func:`fit`: one JIT-compiled optax step
    (:func:`jaxloc.train_state.make_train_step`, the loss is described there) per iteration.
    Non-finite steps are skipped (parameters unchanged) and counted; too many in a row abort.
-   A checkpoint is written atomically every ``checkpoint_every`` steps ->
-   ``RUN/checkpoint.msgpack``; a rerun resumes from it.
+   A checkpoint is written atomically every ``checkpoint_every`` steps or ``checkpoint_seconds``
+   seconds, whichever comes first -> ``RUN/checkpoint.msgpack``; it holds the training log
+   too, so a rerun resumes from it, repeats the uninterrupted run exactly and its train.json
+   has the whole history.
 4. :func:`bake`: per-point neural features, colours, confidences and scores -> ``RUN/map.npz``.
 5. :func:`evaluate`: the held-out frames rendered and the held-out score labels ranked ->
    ``RUN/train.json``.
@@ -45,8 +47,9 @@ POINTS_FILE = "points.npz"
 CHECKPOINT_FILE = "checkpoint.msgpack"
 TRAIN_JSON = "train.json"
 _LABEL_HOLDOUT_MOD = 5       # labelled points with index % 5 == 0 are held out for the score AUC
+_LOG_EVERY = 50              # steps between train.json history records
 _CLI_FIELDS = ("steps", "rays_per_step", "lr_mlp", "lr_points", "holdout_every",
-               "checkpoint_every")
+               "checkpoint_every", "checkpoint_seconds")
 
 
 # ----------------------------------------------------------------------------- 1. references
@@ -178,6 +181,9 @@ def sampling_for(cloud: PointCloud, refs: References, config: TrainConfig) -> Sa
 
 # ----------------------------------------------------------------------------- 3. fit
 
+_LOG_KEYS = ("mse_avg", "history", "sessions")
+
+
 def save_checkpoint(path: Path, state: TrainState) -> None:
     """``RUN/checkpoint.msgpack``: flax msgpack of :meth:`TrainState.to_state_dict`."""
     from flax import serialization
@@ -189,8 +195,12 @@ def load_checkpoint(path: Path, template: TrainState) -> TrainState:
     """The state saved in ``path``; ``template`` gives the tree structure and the cloud size."""
     from flax import serialization
 
+    tmpl = template.to_state_dict()
     try:
-        d = serialization.from_bytes(template.to_state_dict(), path.read_bytes())
+        raw = serialization.msgpack_restore(path.read_bytes())
+        # a checkpoint written before the log was kept in it resumes with the log it lacks
+        raw = {**{k: tmpl[k] for k in _LOG_KEYS}, **raw}
+        d = serialization.from_state_dict(tmpl, raw)
     except Exception as e:  # truncated / corrupt / from a different configuration
         raise JaxlocError(f"{path}: checkpoint is truncated, corrupt or from another "
                           f"configuration ({type(e).__name__}); delete it to restart training"
@@ -203,9 +213,9 @@ def load_checkpoint(path: Path, template: TrainState) -> TrainState:
 
 @dataclasses.dataclass(frozen=True)
 class FitLog:
-    """What :func:`fit` measured in this call (train.json's history and timings)."""
+    """What :func:`fit` measured in this call (train.json's timings; the history is in the
+    state)."""
 
-    history: list[dict]        # every 50 steps: step, psnr_train (running), seconds
     compile_s: float | None    # the first step of this call (trace + compile + run)
     loop_s: float              # wall-clock of this call's loop
     start_step: int
@@ -214,58 +224,71 @@ class FitLog:
 def fit(state: TrainState, data: RayData, sampling: Sampling, config: TrainConfig, key,
         *, end_step: int | None = None,
         checkpoint_fn: Callable[[TrainState], None] | None = None, progress: bool = True,
-        jit: bool = True) -> tuple[TrainState, FitLog]:
+        jit: bool = True, clock: Callable[[], float] = time.perf_counter
+        ) -> tuple[TrainState, FitLog]:
     """Run steps ``state.step .. end_step`` (default ``config.steps``); step i draws its rays
-    from ``fold_in(key, i)``, so a resumed run repeats an uninterrupted one. ``checkpoint_fn``
-    gets the state every ``checkpoint_every`` steps and at the end."""
+    from ``fold_in(key, i)`` and the optimiser, running mean and log come from the state, so a
+    resumed run repeats an uninterrupted one. ``checkpoint_fn`` gets the state after every
+    ``checkpoint_every``-th step, after the first step that ends ``checkpoint_seconds`` after
+    the last checkpoint (``clock``, seconds) and at the end."""
     from tqdm import tqdm
 
     end_step = config.steps if end_step is None else end_step
     step_fn = make_train_step(config, sampling, jit=jit)
-    params, opt_state = state.params, state.opt_state
+    params, opt_state, mse_avg = state.params, state.opt_state, state.mse_avg
     start_step, bad_total = state.step, state.bad_total
-    bad_run, compile_s, history, mse_avg = 0, None, [], None
-    t_loop = time.perf_counter()
+    bad_run, compile_s, history = 0, None, list(state.history)
+    t_loop = t_checkpoint = clock()
 
     def elapsed() -> float:
-        return state.seconds + time.perf_counter() - t_loop
+        return state.seconds + clock() - t_loop
+
+    def snapshot(step: int) -> TrainState:
+        """The state after ``step``; a call that did steps adds its session to the record."""
+        if step == start_step:
+            return state
+        session = (start_step, step, clock() - t_loop)
+        return state.replace(params=params, opt_state=opt_state, step=step, bad_total=bad_total,
+                             seconds=state.seconds + session[2], mse_avg=mse_avg,
+                             history=tuple(history), sessions=state.sessions + (session,))
 
     bar = tqdm(range(start_step, end_step), initial=start_step, total=config.steps,
                desc="training", disable=not progress or None, leave=True)
     for step in bar:
-        ts = time.perf_counter()
+        ts = clock()
         new = step_fn(params, opt_state, data, sampling.grid, jax.random.fold_in(key, step))
         finite = bool(new[4])
         if compile_s is None:
             jax.block_until_ready(new[2])
-            compile_s = time.perf_counter() - ts
+            compile_s = clock() - ts
         params, opt_state = new[0], new[1]
-        if not finite:
+        if finite:
+            bad_run = 0
+            mse = float(new[3]["mse"])
+            mse_avg = mse if mse_avg is None else 0.9 * mse_avg + 0.1 * mse
+            psnr = -10 * math.log10(max(mse_avg, 1e-10))
+            if step % 10 == 0:
+                bar.set_postfix(loss=f"{float(new[2]):.4f}", psnr=f"{psnr:.2f}")
+            if step % _LOG_EVERY == 0 or step == end_step - 1:
+                history.append((step + 1, float(new[2]), psnr, elapsed()))
+        else:
             bad_total += 1
             bad_run += 1
             if bad_run >= config.max_bad_steps:
                 raise JaxlocError(f"train: {bad_run} consecutive steps had a non-finite loss or "
                                   f"gradient (at step {step}); lower the learning rates or check "
                                   "the input depth/images for NaN")
-            continue
-        bad_run = 0
-        mse = float(new[3]["mse"])
-        mse_avg = mse if mse_avg is None else 0.9 * mse_avg + 0.1 * mse
-        psnr = -10 * math.log10(max(mse_avg, 1e-10))
-        if step % 10 == 0:
-            bar.set_postfix(loss=f"{float(new[2]):.4f}", psnr=f"{psnr:.2f}")
-        if step % 50 == 0 or step == end_step - 1:
-            history.append({"step": step + 1, "psnr_train": psnr, "seconds": elapsed()})
-        if checkpoint_fn and (step + 1) % config.checkpoint_every == 0 and step + 1 < end_step:
-            checkpoint_fn(state.replace(params=params, opt_state=opt_state, step=step + 1,
-                                        bad_total=bad_total, seconds=elapsed()))
+        done = step + 1
+        if checkpoint_fn and done < end_step and (
+                done % config.checkpoint_every == 0
+                or clock() - t_checkpoint >= config.checkpoint_seconds):
+            checkpoint_fn(snapshot(done))
+            t_checkpoint = clock()
     bar.close()
-    state = state.replace(params=params, opt_state=opt_state, step=max(end_step, start_step),
-                          bad_total=bad_total, seconds=elapsed())
+    state = snapshot(max(end_step, start_step))
     if checkpoint_fn:
         checkpoint_fn(state)
-    return state, FitLog(history=history, compile_s=compile_s,
-                         loop_s=time.perf_counter() - t_loop, start_step=start_step)
+    return state, FitLog(compile_s=compile_s, loop_s=clock() - t_loop, start_step=start_step)
 
 
 # ----------------------------------------------------------------------------- 4. bake
@@ -393,7 +416,12 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         "score_label_positive_rate": float(np.mean(labels.value >= 0.5)),
         "score_mean": float(np.mean(scores)),
         "score_keep_rate_0.7": float(np.mean(scores >= 0.7)),
-        "history": log.history, "extractor": extractor_name,
+        "history": [{"step": s, "loss": loss, "psnr_train": psnr, "seconds": sec}
+                    for s, loss, psnr, sec in state.history],
+        "sessions": [{"start_step": a, "end_step": b, "seconds_steps": sec}
+                     for a, b, sec in state.sessions],
+        "resumed_from_steps": [a for a, _, _ in state.sessions if a > 0],
+        "extractor": extractor_name,
         "config": dataclasses.asdict(config),
     }
     # not atomic_write_json: the held-out metrics are NaN where a scene has none to score

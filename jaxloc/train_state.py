@@ -122,8 +122,8 @@ def ray_data(cloud: PointCloud, rgbs: Sequence[np.ndarray], depths: Sequence[np.
 
 @struct.dataclass
 class TrainState:
-    """Parameters and optimiser state (arrays); the host-side counters and the cloud size that
-    a checkpoint must match are static.
+    """Parameters and optimiser state (arrays); the host-side counters, the training log and
+    the cloud size that a checkpoint must match are static.
 
     ``params``: ``{"field": flax params, "adapt": flax params, "points": {"colour": (P_f, 3)
     logits, "colour_grad": (P_f, 3, 3) colour change per voxel, "confidence": (P_f,) logits}}``.
@@ -138,18 +138,34 @@ class TrainState:
     """Wall-clock seconds spent in optimiser steps so far (over all resumed runs)."""
     num_points: int = struct.field(pytree_node=False, default=0)
     """Points of the cloud the state belongs to (a checkpoint of another cloud is refused)."""
+    mse_avg: float | None = struct.field(pytree_node=False, default=None)
+    """Running mean of the photometric MSE (the history's ``psnr_train``); None before a step."""
+    history: tuple = struct.field(pytree_node=False, default=())
+    """``(step, loss, psnr_train, seconds)`` per logged step since step 0, resumed runs included."""
+    sessions: tuple = struct.field(pytree_node=False, default=())
+    """``(start_step, end_step, seconds)`` per run of the training loop that did steps."""
 
     def to_state_dict(self) -> dict:
         """The checkpoint layout (``RUN/checkpoint.msgpack``, flax msgpack of this dict)."""
         return {"params": self.params, "opt_state": self.opt_state, "step": int(self.step),
                 "bad_total": int(self.bad_total), "seconds": float(self.seconds),
-                "num_points": int(self.num_points)}
+                "num_points": int(self.num_points),
+                "mse_avg": float("nan") if self.mse_avg is None else float(self.mse_avg),
+                "history": np.asarray(self.history, np.float64).reshape(-1, 4),
+                "sessions": np.asarray(self.sessions, np.float64).reshape(-1, 3)}
 
     @staticmethod
     def from_state_dict(d: dict) -> "TrainState":
+        def rows(a, kinds):
+            return tuple(tuple(k(v) for k, v in zip(kinds, r)) for r in np.asarray(a))
+
+        mse_avg = float(d["mse_avg"])
         return TrainState(params=d["params"], opt_state=d["opt_state"], step=int(d["step"]),
                           bad_total=int(d["bad_total"]), seconds=float(d["seconds"]),
-                          num_points=int(d["num_points"]))
+                          num_points=int(d["num_points"]),
+                          mse_avg=None if np.isnan(mse_avg) else mse_avg,
+                          history=rows(d["history"], (int, float, float, float)),
+                          sessions=rows(d["sessions"], (int, int, float)))
 
 
 def make_optimiser(cfg: TrainConfig) -> optax.GradientTransformation:

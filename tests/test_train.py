@@ -1,5 +1,6 @@
 """Training: a tiny run lowers the held-out loss and moves every parameter group that gets a
-gradient, resumes from its checkpoint, bad input fails in one line, non-finite steps are skipped
+gradient, resumes from its checkpoint with its whole log, checkpoints on time as well as on
+steps, bad input fails in one line, non-finite steps are skipped
 and persistent ones abort; the CLI's flags are range-checked."""
 
 import dataclasses
@@ -118,10 +119,65 @@ def test_cli_rejects_out_of_range_steps(capsys):
     assert _parser().parse_args(["--out", "run", "--steps", "0"]).steps == 0
 
 
-def test_resume_continues_step_count(resumed_run):
-    _, _, first, second, _ = resumed_run
+def test_resume_continues_step_count_and_keeps_the_log(resumed_run):
+    _, untrained, first, second, _ = resumed_run
     assert first["steps"] == 40 and second["steps"] == 80
-    assert second["history"][0]["step"] > 40   # the second call did not start from 0
+    assert untrained["sessions"] == [] and untrained["history"] == []
+    assert [h["step"] for h in first["history"]] == [1, 40]   # logged step, then the stop
+    assert [h["step"] for h in second["history"]] == [1, 40, 51, 80]
+    assert second["history"][:2] == first["history"]   # the records before the resume, as kept
+    assert [(s["start_step"], s["end_step"]) for s in second["sessions"]] == [(0, 40), (40, 80)]
+    assert second["resumed_from_steps"] == [40]
+    assert second["sessions"][0] == first["sessions"][0]
+    assert second["seconds_steps"] == pytest.approx(
+        sum(s["seconds_steps"] for s in second["sessions"]), rel=1e-12)
+    assert second["seconds_steps"] > first["seconds_steps"] > 0
+
+
+def _fit_checkpoint_steps(out, config, clock):
+    """Steps at which :func:`fit` calls its checkpoint function in a 20-step fit on the
+    run's cached cloud, with ``clock`` as its time source."""
+    import jax
+
+    from jaxloc.train import fit
+
+    refs = load_references(plane_scene(9), config)
+    cloud, labels = build_cloud(refs, config, out, PatchExtractor())
+    data = ray_data(cloud, refs.rgbs, refs.depths, refs.cameras, refs.T_world_cams,
+                    labels.idx, labels.value)
+    key = jax.random.PRNGKey(config.seed)
+    saved = []
+    state, _ = fit(init_state(cloud, config, key), data, sampling_for(cloud, refs, config),
+                   config, key, checkpoint_fn=lambda st: saved.append(st), progress=False,
+                   clock=clock)
+    assert state.step == config.steps == saved[-1].step
+    return [st.step for st in saved], state
+
+
+def test_checkpoint_on_time(resumed_run):
+    import itertools
+
+    out, *_ = resumed_run
+    cfg = dataclasses.replace(TINY, steps=20, rays_per_step=64, checkpoint_every=1000,
+                              checkpoint_seconds=5.0)
+    # a clock that moves 10 s per reading: every step ends >= 5 s after the last checkpoint
+    steps, state = _fit_checkpoint_steps(out, cfg, itertools.count(0.0, 10.0).__next__)
+    assert steps == list(range(1, 21))
+    assert [h[0] for h in state.history] == [1, 20] and state.sessions[0][:2] == (0, 20)
+    # the same clock, a longer interval: only the final checkpoint
+    cfg_long = dataclasses.replace(cfg, checkpoint_seconds=1e9)
+    steps, _ = _fit_checkpoint_steps(out, cfg_long, itertools.count(0.0, 10.0).__next__)
+    assert steps == [20]
+
+
+def test_cli_checkpoint_seconds():
+    from jaxloc.config_cli import config_from_args
+    from jaxloc.train import _CLI_FIELDS, _parser
+
+    args = _parser().parse_args(["--out", "run", "--checkpoint-seconds", "0.25"])
+    assert config_from_args(TINY, args, _CLI_FIELDS).checkpoint_seconds == 0.25
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--out", "run", "--checkpoint-seconds", "0"])
 
 
 def test_split_references():
