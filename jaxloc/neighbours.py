@@ -39,6 +39,9 @@ a bitonic block sort + merge of (distance, column) keys packed in float64, a Bat
 network over the candidates (also long compiles), storing candidate coordinates per cell
 (one contiguous row gather, no faster for more memory), and splitting cells recursively (the
 shorter lists do not pay for the extra descent gathers).
+
+One module though over 400 lines: the host-side build and the jitted query share one data
+structure and its invariants (cell keys, list padding, sentinel), which read best together.
 """
 
 from __future__ import annotations

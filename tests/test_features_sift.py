@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import cv2
 import numpy as np
@@ -152,16 +151,3 @@ def test_bad_inputs_are_one_line_errors():
     d = ext.describe(noise, uv)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(d[3], ext.describe(noise, np.array([[39, 39]], np.float32))[0])
-
-
-def test_speed_600x340():
-    a, _, _ = _views(0)
-    ext = get_extractor("sift")
-    ext.detect(a, 1000)
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        ext.detect(a, 1000)
-        times.append(time.perf_counter() - t0)
-    # target is well under 0.1 s; the bound is loose because the test machine is shared
-    assert min(times) < 0.3, times

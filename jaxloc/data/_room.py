@@ -9,6 +9,9 @@ nothing downloaded). Texture coordinates come from the hit point: a planar mappi
 mapping on cylinder sides; textures repeat with mirroring, so tiling has no seams. Shading is
 Lambertian (view-independent, no shadows), two point lights below the ceiling and a
 directional one: ``albedo * (a + s max(0, n.l_sun) + sum_l I_l max(0, n.l_l) / (1 + d_l^2/r0^2))``.
+
+One module though over 400 lines: layout, mesh and shading share the part/material records
+and the texture atlas; split apart, each would import the others' internals.
 """
 
 from __future__ import annotations

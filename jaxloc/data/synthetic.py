@@ -21,6 +21,9 @@ extra ray through the pixel centre, exact up to float32 ray casting and the 1/65
 Deterministic: the same seed gives byte-identical files.
 
 CLI: ``python -m jaxloc.data.synthetic OUT --seed N``.
+
+One module though over 400 lines: the ray caster, the trajectories and the writer are the
+one generator of the one synthetic layout; its room (geometry, textures) is ``_room.py``.
 """
 
 from __future__ import annotations

@@ -45,6 +45,9 @@ associated frames in time order:
 Licence: TUM RGB-D benchmark, Creative Commons Attribution 4.0 (J. Sturm, N. Engelhard,
 F. Endres, W. Burgard, D. Cremers, "A Benchmark for the Evaluation of RGB-D SLAM Systems",
 IROS 2012).
+
+One module though over 400 lines: TUM's three text formats, association, interpolation,
+undistortion and split rules are one dataset layout; no other reader uses them.
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ here). Weights are user-supplied: an original ``.pt`` (read without PyTorch by
 :mod:`jaxloc.features.torch_checkpoint`) or an ``.npz`` of the same state dict.
 
 CLI: ``python -m jaxloc.features.r2d2 IMAGE --weights W [--dense OUT.npz] [--keypoints OUT.npz]``.
+
+One module though over 400 lines: the network, the weight import and the multi-scale
+extraction are one port of one reference and are tested against its outputs together.
 """
 
 from __future__ import annotations

@@ -10,25 +10,11 @@
   then RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root; the rows then have unit
   L2 norm.
 
-Why oriented, size 12 (measured: mutual-NN matches within 2 px / mutual matches, between an
-astronaut texture and its homography warp (scale 1.1, mild perspective, the given roll) at
-600x340, ~450 keypoints each; the views of ``tests/test_features_sift.py``, whose
-``test_oriented_beats_upright_under_roll`` re-checks the 30 deg row):
-
-=========  ================  ================  =================
-roll       upright, size 8   upright, size 12  oriented, size 12
-=========  ================  ================  =================
-0 deg      286 / 317         285 / 315         259 / 292
-10 deg     259 / 301         224 / 287         271 / 297
-30 deg      32 / 143          23 / 117         222 / 248
-90 deg       0 / 116           0 / 74          137 / 182
-=========  ================  ================  =================
-
-Upright loses almost everything past ~15 deg of camera roll for ~10 % more matches at zero roll;
-the oriented descriptor is defined at any pixel (OpenCV's own detect-time descriptors give
-302/326 at 0 deg and 271/308 at 30 deg on similar views). Time at 600x340: ~30 ms detection +
-~25 ms description of ~760 keypoints on the shared 2-core machine. Set
-``SiftConfig(upright=True)`` for strictly upright cameras.
+Why oriented: a camera rolls, and an upright descriptor stops matching past a small roll,
+while the oriented one is defined at any pixel at the cost of a few matches at zero roll
+(``tests/test_features_sift.py::test_oriented_beats_upright_under_roll`` checks it; the
+measured sweep is in the README). Set ``SiftConfig(upright=True)`` for strictly upright
+cameras.
 """
 
 from __future__ import annotations
