@@ -12,6 +12,12 @@ Conventions, stated once for the whole package:
 
 All functions are pure, accept ``numpy`` or ``jax`` arrays and broadcast over leading batch
 dimensions where the docstring says ``...``.
+
+Why not jaxlie (same tangent order): the refinement works on raw (4, 4) matrices inside
+jitted, vmapped loops and relies on float32-safe series for the cancelling SE(3) terms up to
+0.5 rad (``_SERIES_ANGLE``), pinned by tests at the angles where the closed forms lose
+precision; jaxlie is not installed here, and wrapping every pose in its pytree would touch
+every call site for the same four functions (exp, log, compose, invert).
 """
 
 from __future__ import annotations
