@@ -27,6 +27,7 @@ from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, positive_float
                         scene_from_args, unit_float)
 from jaxloc.data import map_cache_dir
 from jaxloc.errors import JaxlocError
+from jaxloc.io import atomic_write_json as _write_json  # unique temp name, fsync, NaN -> null
 from jaxloc.status import Status
 
 STAGES = ("features", "matching", "pnp", "render", "refine")
@@ -63,20 +64,6 @@ class EvalConfig:
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-    tmp.replace(path)
 
 
 class Localiser:

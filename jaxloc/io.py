@@ -86,9 +86,24 @@ def atomic_write_text(path: Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def _finite_or_null(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, inf; numpy scalars and arrays included) made
+    ``None``: JSON has no NaN, and a reader must see "no value", not a number."""
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite_or_null(obj.tolist())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
 def atomic_write_json(path: Path, obj: Any, indent: int | None = 1) -> Path:
-    """JSON with numpy scalars and arrays converted; NaN and inf are refused (not JSON)."""
-    text = json.dumps(obj, indent=indent, default=_json_default, allow_nan=False)
+    """JSON with numpy scalars and arrays converted and non-finite numbers written as null."""
+    text = json.dumps(_finite_or_null(obj), indent=indent, default=_json_default,
+                      allow_nan=False)
     return atomic_write_text(path, text)
 
 
