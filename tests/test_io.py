@@ -31,10 +31,13 @@ def test_atomic_writes_leave_only_the_file(tmp_path):
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
 
 
-def test_atomic_json_refuses_nan(tmp_path):
-    with pytest.raises(ValueError):
-        atomic_write_json(tmp_path / "n.json", {"x": float("nan")})
-    assert list(tmp_path.iterdir()) == []
+def test_atomic_json_writes_non_finite_numbers_as_null(tmp_path):
+    obj = {"x": float("nan"), "y": [np.float32(np.inf), 1.5], "z": np.array([-np.inf, 2.0])}
+    atomic_write_json(tmp_path / "n.json", obj)
+    text = (tmp_path / "n.json").read_text()
+    assert json.loads(text) == {"x": None, "y": [None, 1.5], "z": [None, 2.0]}
+    assert "NaN" not in text and "Infinity" not in text
+    assert [p.name for p in tmp_path.iterdir()] == ["n.json"]  # no temp file left
 
 
 def test_failed_write_removes_its_temp_file(tmp_path):
