@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -29,9 +30,12 @@ from jaxloc.neighbours import HashGrid, build_grid
 
 MAP_FILE = "map.npz"
 # 2: per-point patches; 3: normals, patch masks, int8 keypoint descriptors; 4: no colour
-# gradients (a version 3 file's ``rgb_grad`` is ignored: the patch colour model never read it)
-_MAP_VERSION = 4
-_READABLE_VERSIONS = (3, 4)
+# gradients (a version 3 file's ``rgb_grad`` is ignored: the patch colour model never read it);
+# 5: a checksum and the provenance (references and features it was trained with)
+_MAP_VERSION = 5
+_READABLE_VERSIONS = (3, 4, 5)
+_CHECKSUM = "checksum"
+_warned_legacy: set[str] = set()
 _MAP_ARRAYS = ("xyz_world", "descriptors_q", "descriptors_scale", "scores", "is_keypoint",
                "features", "rgb", "patch", "patch_A", "normal", "patch_mask", "confidence",
                "field_params", "meta")
@@ -64,6 +68,9 @@ class NeuralMap:
         extractor: name of the feature extractor of ``descriptors`` (static).
         patch_half: h of the patches; 0 = no patches, each point has the constant colour
             ``rgb`` (static).
+        provenance: JSON of ``{"scene": reference identity, "features": extractor identity}``
+            (:mod:`jaxloc.provenance`) of the training run; ``""`` when unknown (a map of an
+            older jaxloc, or one built in memory) (static; a string so that it hashes).
     """
 
     xyz_world: Float[Array, "p 3"]
@@ -86,6 +93,7 @@ class NeuralMap:
     n_candidates: int = struct.field(pytree_node=False)
     extractor: str = struct.field(pytree_node=False, default="sift")
     patch_half: int = struct.field(pytree_node=False, default=0)
+    provenance: str = struct.field(pytree_node=False, default="")
 
     @property
     def num_points(self) -> int:
@@ -98,16 +106,31 @@ class NeuralMap:
 
 # ----------------------------------------------------------------------------- persistence
 
+def _checksum(arrays) -> np.ndarray:
+    """sha256 over every array but the checksum (name, dtype, shape, bytes; sorted by name),
+    as the uint8 bytes of its hex digest."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(k for k in arrays if k != _CHECKSUM):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return np.frombuffer(h.hexdigest().encode(), np.uint8)
+
+
 def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
     """Write ``run_dir/map.npz`` atomically: descriptors of the keypoint points only (the field
     points' descriptors only fed the adaptation module, whose output ``features`` is stored) as
-    int8 rows with a scale, features and the other per-point floats as float16."""
+    int8 rows with a scale, features and the other per-point floats as float16; the map's
+    provenance in the metadata and a sha256 ``checksum`` of all the other arrays."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     meta = {"version": _MAP_VERSION, "field_config": dataclasses.asdict(nmap.field_config),
             "voxel_size": nmap.voxel_size, "near": nmap.near, "far": nmap.far,
             "n_candidates": nmap.n_candidates, "extractor": nmap.extractor,
             "patch_half": nmap.patch_half,
+            "provenance": json.loads(nmap.provenance) if nmap.provenance else None,
             "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
     params = serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
@@ -126,6 +149,7 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
         meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    arrays[_CHECKSUM] = _checksum(arrays)
     path = run_dir / MAP_FILE
     atomic_savez(path, **arrays)
     return path
@@ -154,8 +178,14 @@ class _StaleMap(Exception):
     """A map file that this version cannot read (the message says why)."""
 
 
+class _CorruptMap(Exception):
+    """A map file whose arrays do not match its checksum."""
+
+
 def load_map(run_dir: Path) -> NeuralMap:
-    """Read ``run_dir/map.npz`` (or a path to the file); one-line error when missing/corrupt."""
+    """Read ``run_dir/map.npz`` (or a path to the file); one-line error when missing, corrupt
+    or not matching its checksum. A map of version 3 or 4 (no checksum, no provenance) loads
+    with a one-line warning, once per file."""
     path = Path(run_dir)
     if path.is_dir():
         path = path / MAP_FILE
@@ -171,7 +201,13 @@ def load_map(run_dir: Path) -> NeuralMap:
             if version == 3 and "rgb_grad" in z.files and np.any(z["rgb_grad"] != 0):
                 raise _StaleMap("map of the first-order colour model (version 3 with colour "
                                 "gradients), which this jaxloc no longer renders")
-            a = {k: z[k] for k in _MAP_ARRAYS}
+            every = {k: z[k] for k in z.files}
+        if _CHECKSUM in every:
+            if not np.array_equal(every[_CHECKSUM], _checksum(every)):
+                raise _CorruptMap()
+        elif version >= 5:
+            raise _CorruptMap()
+        a = {k: every[k] for k in _MAP_ARRAYS}
         meta = json.loads(a["meta"].tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"].tobytes())
         is_kp = a["is_keypoint"].astype(bool)
@@ -180,8 +216,16 @@ def load_map(run_dir: Path) -> NeuralMap:
     except _StaleMap as e:
         raise JaxlocError(f"{path}: {e}; retrain with python -m jaxloc.train") from None
     except Exception as e:  # zip, numpy, json and msgpack errors of a truncated/corrupt file
+        if isinstance(e, _CorruptMap) or "CRC" in str(e):  # ours, or the zip member's CRC-32
+            raise JaxlocError(f"{path}: map is corrupt (checksum mismatch); retrain or restore "
+                              "it") from None
         raise JaxlocError(f"{path}: map file is truncated or corrupt ({type(e).__name__}); "
                           "retrain with python -m jaxloc.train") from None
+    if meta["version"] < 5 and str(path) not in _warned_legacy:
+        _warned_legacy.add(str(path))
+        print(f"warning: {path}: map of version {meta['version']} (an older jaxloc) has no "
+              "checksum and no record of its scene, so neither corruption nor a map of another "
+              "scene can be detected; retrain to add them", file=sys.stderr)
     cfg = FieldConfig(**meta["field_config"])
     xyz = a["xyz_world"].astype(np.float32)
     n_f = a["features"].shape[0]
@@ -196,4 +240,5 @@ def load_map(run_dir: Path) -> NeuralMap:
         confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
         field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,
         voxel_size=float(meta["voxel_size"]), near=float(meta["near"]), far=float(meta["far"]),
-        n_candidates=int(meta["n_candidates"]), extractor=str(meta["extractor"]))
+        n_candidates=int(meta["n_candidates"]), extractor=str(meta["extractor"]),
+        provenance=json.dumps(meta["provenance"]) if meta.get("provenance") else "")

@@ -47,10 +47,14 @@ def test_save_load_roundtrip_and_corrupt(tmp_path):
         load_map(tmp_path / "nowhere")
 
 
-def _rewrite(path, out, **changes):
-    """Copy the map file at ``path`` to ``out`` with arrays replaced/added and meta updated."""
+def _rewrite(path, out, keep_checksum=False, **changes):
+    """Copy the map file at ``path`` to ``out`` with arrays replaced/added and meta updated;
+    without ``keep_checksum`` as an older jaxloc wrote it (no checksum, no provenance)."""
     with np.load(path) as z:
         arrays = dict(z)
+    if not keep_checksum:
+        del arrays["checksum"]
+        changes.setdefault("meta", {}).setdefault("provenance", None)
     meta = json.loads(arrays["meta"].tobytes().decode())
     meta.update(changes.pop("meta", {}))
     arrays.update(changes)
@@ -94,3 +98,57 @@ def test_descriptor_quantisation_error_bound():
     dcos = np.abs(back @ other - d @ other)
     assert np.all(dcos[1:] <= bound[1:] + 1e-4)
     assert np.median(np.abs(np.sum(back * d, 1)[1:] - 1)) < 1e-4   # rows barely turn
+
+
+def _flip_byte_of(path, member: str, at: int = 300):
+    """Flip one bit of ``member``'s array data in the (uncompressed) .npz, past its .npy header."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member + ".npy")
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = (int.from_bytes(data[info.header_offset + o:info.header_offset + o + 2],
+                                          "little") for o in (26, 28))
+    data[info.header_offset + 30 + name_len + extra_len + at] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_checksum_catches_a_flipped_byte_and_an_edited_array(tmp_path):
+    import json as _json
+
+    nmap = plane_map(voxel=0.02, half=0.2).replace(provenance=_json.dumps({"scene": {"x": 1}}))
+    path = save_map(nmap, tmp_path / "a")
+    assert _json.loads(load_map(path).provenance) == {"scene": {"x": 1}}  # round trip
+    _flip_byte_of(path, "xyz_world")
+    with pytest.raises(JaxlocError, match=r"map.npz: map is corrupt \(checksum mismatch\); "
+                                          "retrain or restore it") as e:
+        load_map(path)
+    assert "\n" not in str(e.value)
+    # an array rewritten consistently (zip CRC fine) still fails the map's own checksum
+    good = save_map(nmap, tmp_path / "b")
+    with np.load(good) as z:
+        scores = z["scores"].copy()
+    scores[0] = 0.5 if scores[0] != 0.5 else 0.25
+    edited = _rewrite(good, tmp_path / "edited.npz", keep_checksum=True, scores=scores)
+    with pytest.raises(JaxlocError, match="checksum mismatch"):
+        load_map(edited)
+    # a version 5 map without its checksum is not trusted either
+    with np.load(good) as z:
+        arrays = {k: z[k] for k in z.files if k != "checksum"}
+    np.savez(tmp_path / "nosum.npz", **arrays)
+    with pytest.raises(JaxlocError, match="checksum mismatch"):
+        load_map(tmp_path / "nosum.npz")
+
+
+def test_version_4_map_without_checksum_loads_with_one_warning(tmp_path, capsys):
+    nmap = plane_map(voxel=0.02, half=0.2)
+    path = save_map(nmap, tmp_path)
+    v4 = _rewrite(path, tmp_path / "v4.npz", meta={"version": 4})
+    capsys.readouterr()
+    back = load_map(v4)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: ") and "v4.npz" in err[0]
+    assert "no checksum" in err[0] and back.provenance == ""
+    load_map(v4)
+    assert capsys.readouterr().err == ""   # once per file
+    np.testing.assert_array_equal(np.asarray(back.xyz_world), np.asarray(load_map(path).xyz_world))

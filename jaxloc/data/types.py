@@ -8,6 +8,7 @@ never sits in memory at once.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -88,6 +89,17 @@ class Scene:
             raise JaxlocError(f"{self.root}: scene has {len(self.references)} reference frame(s); "
                               "at least 2 are needed to build a map")
         return self
+
+    def reference_identity(self) -> dict:
+        """The references' identity by content (:func:`jaxloc.provenance.reference_identity`:
+        file digests, poses, intrinsics), computed once per Scene; a copy is returned."""
+        cached = self.__dict__.get("_reference_identity")
+        if cached is None:
+            from jaxloc.provenance import reference_identity
+
+            cached = reference_identity(self)
+            object.__setattr__(self, "_reference_identity", cached)  # frozen: cache only
+        return json.loads(json.dumps(cached))
 
 
 _JPEG_SOI, _JPEG_SOS, _JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
