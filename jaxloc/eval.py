@@ -190,21 +190,52 @@ def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "s
     if (run / "train.json").is_file():
         try:
             nmap = neural_map.load_map(run)
+            check_map_fits(nmap, scene, extractor, f"the cached map {run}")
             print(f"reusing the cached map {run}")
             return nmap, run
-        except JaxlocError as e:  # a cache is disposable: an old or broken entry is retrained
-            print(f"the cached map is unusable ({e}); retraining it")
+        except JaxlocError as e:  # a cache is disposable: an old, broken or other scene's
+            print(f"the cached map is unusable ({e}); retraining it")  # entry is retrained
             shutil.rmtree(run)
     print(f"no --map given: training one into {run} (reused next time)")
-    return train.train_map(scene, get_preset(preset), run, extractor), run
+    return train.train_map(scene, get_preset(preset), run, extractor, rebuild_stale=True), run
+
+
+def check_map_fits(nmap, scene, extractor, name: str = "the map") -> None:
+    """One-line error unless map ``name`` was built with ``extractor``'s features (name and
+    weights) and trained on ``scene``'s references (by content: the same references in another
+    folder, or other queries, are fine). A map that records no references (an older jaxloc's:
+    :func:`jaxloc.neural_map.load_map` warned) is only checked for its extractor's name."""
+    from jaxloc.provenance import describe_references, extractor_identity, same_references
+
+    features = extractor_identity(extractor)
+    built, here = nmap.extractor, features["name"]
+    if built != here:
+        raise JaxlocError(f"{name} was built with {built} features, not {here}; use "
+                          f"--features {built} or train a map with --features {here}")
+    if not nmap.provenance:
+        return
+    recorded = json.loads(nmap.provenance)
+    weights = (recorded.get("features") or {}).get("weights_sha256")
+    if weights and features["weights_sha256"] and weights != features["weights_sha256"]:
+        raise JaxlocError(f"{name} was built with other {here} weights (digest {weights[:12]}...) "
+                          f"than --weights (digest {features['weights_sha256'][:12]}...); pass "
+                          "the weights it was trained with or retrain")
+    trained_on, this = recorded.get("scene"), scene.reference_identity()
+    if trained_on and not same_references(trained_on, this):
+        raise JaxlocError(f"{name} was trained on the {describe_references(trained_on)}, not on "
+                          f"the {describe_references(this)}; pass the map trained on this scene "
+                          "or retrain")
 
 
 def obtain_map(args, scene, extractor):
-    """Load ``--map RUN``; else reuse (or train) the cached map for this scene."""
+    """Load ``--map RUN`` (refused when trained on other references or features: see
+    :func:`check_map_fits`); else reuse (or train) the cached map for this scene."""
     from jaxloc import neural_map
 
     if args.map:
-        return neural_map.load_map(Path(args.map))
+        nmap = neural_map.load_map(Path(args.map))
+        check_map_fits(nmap, scene, extractor, f"map {args.map}")
+        return nmap
     return cached_map(args.dataset, scene, extractor, args.seed, args.features, args.preset)[0]
 
 
@@ -224,18 +255,25 @@ RUN_JSON = "run.json"  # in DIR/queries: what produced the per-query records the
 
 def _run_identity(scene, nmap, extractor, config: EvalConfig, refine_config) -> dict:
     """What the per-query records depend on: the scene, the map (a digest of a subsample of
-    its arrays), the features and both configurations."""
+    its arrays), the features (and their weights, for a learned extractor) and both
+    configurations."""
     import hashlib
+
+    from jaxloc.provenance import extractor_identity
 
     digest = hashlib.sha1()
     for a in (nmap.xyz_world, nmap.scores, nmap.features):
         a = np.asarray(a)
         digest.update(str(a.shape).encode())
         digest.update(np.ascontiguousarray(a[:: max(1, len(a) // 4096)]).tobytes())
-    return json.loads(json.dumps({
+    identity = {
         "scene": str(scene.root), "scene_name": scene.name, "map_digest": digest.hexdigest(),
         "features": type(extractor).__name__, "eval_config": dataclasses.asdict(config),
-        "refine_config": dataclasses.asdict(refine_config)}, default=str))
+        "refine_config": dataclasses.asdict(refine_config)}
+    weights = extractor_identity(extractor)["weights_sha256"]
+    if weights:  # only then: the records of earlier (SIFT) runs stay resumable
+        identity["features_weights"] = weights
+    return json.loads(json.dumps(identity, default=str))
 
 
 def _check_resumable(qdir: Path, identity: dict) -> None:
@@ -264,7 +302,8 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
              max_queries: int | None = None, progress: bool = True) -> dict:
-    """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs."""
+    """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
+    a map of other references or features is refused first (:func:`check_map_fits`)."""
     from tqdm import tqdm
 
     from jaxloc import report, viewer
@@ -275,6 +314,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     queries = list(scene.queries)[:max_queries]
     if not queries:
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
+    check_map_fits(nmap, scene, extractor)
     loc = Localiser(nmap, extractor, config, refine_config)
     _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
     records = {}

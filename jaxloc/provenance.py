@@ -160,3 +160,24 @@ def mismatch_message(path: Path, what: str, diffs: list[str], recorded: dict | N
     if "features" in diffs and recorded and recorded.get("features"):
         detail += f" (built with {recorded['features'].get('name')} features)"
     return f"{path}: {what} was built from another {', '.join(diffs)}{detail}; {fix}"
+
+
+def accept_cache(path: Path, what: str, recorded: dict | None, current: dict,
+                 rebuild: bool) -> bool:
+    """Whether the cache file ``path`` (recording ``recorded``) may be reused for ``current``.
+
+    On a difference (or no record): with ``rebuild`` the file is deleted, a line says why, and
+    False is returned (the caller rebuilds it); else a one-line :class:`JaxlocError` names the
+    file, what differs and the fix.
+    """
+    from jaxloc.errors import JaxlocError
+
+    diffs = differences(recorded, json.loads(json.dumps(current)))
+    if not diffs:
+        return True
+    if rebuild:
+        print(mismatch_message(path, what, diffs, recorded, "rebuilding it"))
+        path.unlink()
+        return False
+    raise JaxlocError(mismatch_message(path, what, diffs, recorded,
+                                       "delete it to rebuild, or choose another --out"))

@@ -39,6 +39,7 @@ from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepa
 from jaxloc.neural_map import NeuralMap, save_map
 from jaxloc.render import render_pixels_chunked
 from jaxloc.pointcloud import PointCloud, build_point_cloud
+from jaxloc.provenance import accept_cache, extractor_identity
 from jaxloc.train_state import (RayData, Sampling, TrainState, far_for_depths, init_state,
                                 make_train_step, n_field_points, networks, ray_data, scene_box)
 
@@ -46,6 +47,10 @@ POINTS_FILE = "points.npz"
 CHECKPOINT_FILE = "checkpoint.msgpack"
 TRAIN_JSON = "train.json"
 _LABEL_HOLDOUT_MOD = 5       # labelled points with index % 5 == 0 are held out for the score AUC
+_CLOUD_FIELDS = ("holdout_every", "seed", "label_points", "label_views", "label_px")
+"""The TrainConfig fields (with ``points``) that ``points.npz`` depends on."""
+_NOT_IN_CHECKPOINT = ("name", "steps", "checkpoint_every", "holdout_pixels", "max_bad_steps")
+"""The TrainConfig fields a checkpoint does not depend on (a run may be extended by steps)."""
 _CLI_FIELDS = ("steps", "rays_per_step", "lr_mlp", "lr_points", "holdout_every",
                "checkpoint_every")
 
@@ -76,6 +81,7 @@ class References:
     cameras: list
     T_world_cams: list[np.ndarray]  # (4, 4) float64
     holdout: list                   # held-out :class:`~jaxloc.data.types.Frame` s
+    identity: dict                  # the scene's reference identity (jaxloc.provenance)
 
 
 def load_references(scene, config: TrainConfig) -> References:
@@ -100,7 +106,7 @@ def load_references(scene, config: TrainConfig) -> References:
         depths.append(np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32))
     return References(rgbs=rgbs, depths=depths, cameras=[f.camera for f in train],
                       T_world_cams=[np.asarray(f.T_world_cam, np.float64) for f in train],
-                      holdout=[refs[i] for i in ho_idx])
+                      holdout=[refs[i] for i in ho_idx], identity=scene.reference_identity())
 
 
 # ----------------------------------------------------------------------------- 2. point cloud
@@ -118,14 +124,48 @@ class ScoreLabels:
         return held if not held.all() else np.zeros_like(held)
 
 
-def save_cloud_cache(path: Path, cloud: PointCloud, labels: ScoreLabels) -> None:
-    """``RUN/points.npz``: the cloud's fields, ``n_dense``, ``label_idx`` and ``label``."""
+def cloud_provenance(identity: dict, extractor, config: TrainConfig) -> dict:
+    """What ``points.npz`` depends on: the references, the extractor and the cloud settings."""
+    return {"scene": identity, "features": extractor_identity(extractor),
+            "config": {"points": dataclasses.asdict(config.points),
+                       **{k: getattr(config, k) for k in _CLOUD_FIELDS}}}
+
+
+def checkpoint_provenance(identity: dict, extractor, config: TrainConfig) -> dict:
+    """What ``checkpoint.msgpack`` depends on: the cloud's inputs and the training settings."""
+    return {"scene": identity, "features": extractor_identity(extractor),
+            "config": {k: v for k, v in dataclasses.asdict(config).items()
+                       if k not in _NOT_IN_CHECKPOINT}}
+
+
+def _json_bytes(obj) -> np.ndarray:
+    return np.frombuffer(json.dumps(obj).encode(), np.uint8)
+
+
+def save_cloud_cache(path: Path, cloud: PointCloud, labels: ScoreLabels, provenance: dict) -> None:
+    """``RUN/points.npz``: the cloud's fields, ``n_dense``, ``label_idx``, ``label`` and the
+    :func:`cloud_provenance` it was built from (JSON bytes)."""
     atomic_savez(path, **{f.name: np.asarray(getattr(cloud, f.name))
                           for f in dataclasses.fields(cloud)},
-                 n_dense=n_field_points(cloud), label_idx=labels.idx, label=labels.value)
+                 n_dense=n_field_points(cloud), label_idx=labels.idx, label=labels.value,
+                 provenance=_json_bytes(provenance))
 
 
-def load_cloud_cache(path: Path) -> tuple[PointCloud, ScoreLabels]:
+def load_cloud_cache(path: Path, provenance: dict, *,
+                     rebuild: bool = False) -> tuple[PointCloud, ScoreLabels] | None:
+    """The cached cloud and labels, if the cache records ``provenance`` (the same references,
+    extractor and cloud settings). Otherwise, or with no record (an older jaxloc's cache),
+    a one-line error names what differs (the user's ``--out``: a cloud of another scene must
+    never be trained on silently), or with ``rebuild`` (a disposable cache) the file is
+    deleted, a line printed, and None returned."""
+    try:
+        with np.load(path) as z:
+            recorded = json.loads(z["provenance"].tobytes()) if "provenance" in z.files else None
+    except Exception as e:  # truncated / corrupt cache
+        raise JaxlocError(f"{path}: cannot read point cloud cache ({type(e).__name__}); "
+                          "delete it to rebuild") from None
+    if not accept_cache(path, "point cloud cache", recorded, provenance, rebuild):
+        return None
     cloud = PointCloud.load(path)
     try:
         with np.load(path) as z:
@@ -136,15 +176,21 @@ def load_cloud_cache(path: Path) -> tuple[PointCloud, ScoreLabels]:
     return cloud, labels
 
 
-def build_cloud(refs: References, config: TrainConfig, out_dir: Path,
-                extractor) -> tuple[PointCloud, ScoreLabels]:
+def build_cloud(refs: References, config: TrainConfig, out_dir: Path, extractor, *,
+                rebuild_stale: bool = False) -> tuple[PointCloud, ScoreLabels]:
     """The point cloud of the training references and its score labels (``config.seed``
-    picks the labelled points), read from ``out_dir/points.npz`` when it is there."""
+    picks the labelled points), read from ``out_dir/points.npz`` when it is there and was
+    built from the same references, extractor and settings (else see :func:`load_cloud_cache`:
+    an error, or with ``rebuild_stale`` a rebuild)."""
     from tqdm import tqdm
 
     path = Path(out_dir) / POINTS_FILE
+    provenance = cloud_provenance(refs.identity, extractor, config)
+    cached = None
     if path.is_file():
-        cloud, labels = load_cloud_cache(path)
+        cached = load_cloud_cache(path, provenance, rebuild=rebuild_stale)
+    if cached is not None:
+        cloud, labels = cached
     else:
         kps = None
         if config.points.keypoints_per_frame > 0:
@@ -162,7 +208,7 @@ def build_cloud(refs: References, config: TrainConfig, out_dir: Path,
                 cloud.xyz_world, cloud.descriptors, cloud.source, kps, refs.depths, refs.cameras,
                 refs.T_world_cams, cand, n_views=config.label_views, label_px=config.label_px,
                 seed=config.seed))
-        save_cloud_cache(path, cloud, labels)
+        save_cloud_cache(path, cloud, labels, provenance)
     if n_field_points(cloud) == 0:
         raise JaxlocError(f"{path}: the point cloud has no dense depth points; check depth")
     if len(labels.idx) == 0:
@@ -179,20 +225,39 @@ def sampling_for(cloud: PointCloud, refs: References, config: TrainConfig) -> Sa
 
 # ----------------------------------------------------------------------------- 3. fit
 
-def save_checkpoint(path: Path, state: TrainState) -> None:
-    """``RUN/checkpoint.msgpack``: flax msgpack of :meth:`TrainState.to_state_dict`."""
+def save_checkpoint(path: Path, state: TrainState, *, provenance: dict) -> None:
+    """``RUN/checkpoint.msgpack``: flax msgpack of :meth:`TrainState.to_state_dict` plus
+    ``"provenance"``, the JSON of :func:`checkpoint_provenance`."""
     from flax import serialization
 
-    atomic_write_bytes(path, serialization.to_bytes(jax.device_get(state.to_state_dict())))
+    d = {**jax.device_get(state.to_state_dict()), "provenance": json.dumps(provenance)}
+    atomic_write_bytes(path, serialization.to_bytes(d))
 
 
-def load_checkpoint(path: Path, template: TrainState) -> TrainState:
-    """The state saved in ``path``; ``template`` gives the tree structure and the cloud size."""
+def load_checkpoint(path: Path, template: TrainState, provenance: dict | None = None, *,
+                    rebuild: bool = False) -> TrainState | None:
+    """The state saved in ``path``; ``template`` gives the tree structure and the cloud size.
+
+    With ``provenance`` the checkpoint must record the same (:func:`checkpoint_provenance`):
+    else, or with no record (an older jaxloc's checkpoint), a one-line error (a user's --out),
+    or with ``rebuild`` the file is deleted and None returned (training restarts).
+    ``provenance=None`` reads it unchecked (for inspecting a run's own checkpoint).
+    """
     from flax import serialization
 
     try:
-        d = serialization.from_bytes(template.to_state_dict(), path.read_bytes())
-    except Exception as e:  # truncated / corrupt / from a different configuration
+        raw = serialization.msgpack_restore(path.read_bytes())
+        recorded = raw.pop("provenance", None) if isinstance(raw, dict) else None
+        recorded = json.loads(recorded) if recorded is not None else None
+    except Exception as e:  # truncated / corrupt
+        raise JaxlocError(f"{path}: checkpoint is truncated or corrupt ({type(e).__name__}); "
+                          "delete it to restart training") from None
+    if provenance is not None and not accept_cache(path, "checkpoint", recorded, provenance,
+                                                   rebuild):
+        return None
+    try:
+        d = serialization.from_state_dict(template.to_state_dict(), raw)
+    except Exception as e:  # from a different configuration
         raise JaxlocError(f"{path}: checkpoint is truncated, corrupt or from another "
                           f"configuration ({type(e).__name__}); delete it to restart training"
                           ) from None
@@ -347,8 +412,14 @@ def evaluate(nmap: NeuralMap, holdout_frames, labels: ScoreLabels,
 # ----------------------------------------------------------------------------- train_map
 
 def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress: bool = True,
-              jit: bool = True, max_steps: int | None = None) -> NeuralMap:
+              jit: bool = True, max_steps: int | None = None,
+              rebuild_stale: bool = False) -> NeuralMap:
     """Build, train and save the map of ``scene`` into ``out_dir``; resumes from RUN/ caches.
+
+    The caches (``points.npz``, ``checkpoint.msgpack``) are reused only when they record the
+    same references (by content), extractor and settings; otherwise a one-line error names the
+    file, or with ``rebuild_stale`` (a disposable cache folder) they are rebuilt. The map
+    records the references and extractor it was trained with (``NeuralMap.provenance``).
 
     ``max_steps`` stops early after that many steps in total (for tests of resumption); the
     map and train.json are then still written.
@@ -358,7 +429,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     extractor_name = getattr(extractor, "name", "unknown")
     refs = load_references(scene, config)
     t_build = time.perf_counter()
-    cloud, labels = build_cloud(refs, config, out_dir, extractor)
+    cloud, labels = build_cloud(refs, config, out_dir, extractor, rebuild_stale=rebuild_stale)
     seconds_build = time.perf_counter() - t_build
     sampling = sampling_for(cloud, refs, config)
     train_labels = ~labels.holdout_mask()
@@ -368,13 +439,17 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     key = jax.random.PRNGKey(config.seed)
     state = init_state(cloud, config, key)
     ck_path = out_dir / CHECKPOINT_FILE
+    ck_provenance = checkpoint_provenance(refs.identity, extractor, config)
     if ck_path.is_file():
-        state = load_checkpoint(ck_path, state)
+        resumed = load_checkpoint(ck_path, state, ck_provenance, rebuild=rebuild_stale)
+        state = state if resumed is None else resumed
     end_step = config.steps if max_steps is None else min(config.steps, max_steps)
     state, log = fit(state, data, sampling, config, key, end_step=end_step,
-                     checkpoint_fn=partial(save_checkpoint, ck_path), progress=progress, jit=jit)
+                     checkpoint_fn=partial(save_checkpoint, ck_path, provenance=ck_provenance),
+                     progress=progress, jit=jit)
 
-    nmap = bake(state, cloud, sampling, config, extractor_name)
+    nmap = bake(state, cloud, sampling, config, extractor_name).replace(provenance=json.dumps(
+        {"scene": refs.identity, "features": extractor_identity(extractor)}))
     map_path = save_map(nmap, out_dir)
     metrics = evaluate(nmap, refs.holdout, labels, config)
     n_dense = n_field_points(cloud)
