@@ -382,6 +382,72 @@ def case_r2d2_min_size_above_max(tmp):
                               "--max-size", "300"), "r2d2", "exceed --max-size")
 
 
+# ---------------------------------------------------------------- caches and maps of another scene
+
+def _sift_map(tmp: Path, trained_on: Path, extractor: str = "sift") -> Path:
+    """A tiny map recording that it was trained on the references of ``trained_on``."""
+    import json
+
+    from _map_fixtures import plane_map
+    from jaxloc.neural_map import save_map
+
+    prov = {"scene": load_scene("replica", data_dir=trained_on).reference_identity(),
+            "features": {"name": extractor, "weights_sha256": None}}
+    nmap = plane_map(voxel=0.05, half=0.2).replace(extractor=extractor, provenance=json.dumps(prov))
+    return save_map(nmap, tmp / "maprun").parent
+
+
+def case_train_out_holds_points_of_another_scene(tmp):
+    from jaxloc.configs import get_preset
+    from jaxloc.features import get_extractor
+    from jaxloc.train import cloud_provenance
+
+    s, other = _replica(tmp), _replica(tmp / "other", n=5)
+    out = tmp / "run"
+    out.mkdir()
+    prov = cloud_provenance(load_scene("replica", data_dir=other).reference_identity(),
+                            get_extractor("sift"), get_preset("cpu"))
+    np.savez(out / "points.npz", provenance=np.frombuffer(
+        __import__("json").dumps(prov).encode(), np.uint8))
+    return (_train, ["--dataset", "replica", "--data-dir", str(s), "--out", str(out)],
+            "run/points.npz", "was built from another scene")
+
+
+def case_train_out_holds_points_of_an_older_jaxloc(tmp):
+    s = _replica(tmp)
+    out = tmp / "run"
+    out.mkdir()
+    np.savez(out / "points.npz", xyz_world=np.zeros((3, 3), np.float32))
+    return (_train, ["--dataset", "replica", "--data-dir", str(s), "--out", str(out)],
+            "run/points.npz", "records no scene, features or config")
+
+
+def case_eval_map_of_another_scene(tmp):
+    s = _replica(tmp)
+    run = _sift_map(tmp, _replica(tmp / "other", n=5))
+    return (_eval, ["--dataset", "replica", "--data-dir", str(s), "--map", str(run), "--out",
+                    str(tmp / "res")], f"map {run} was trained on", "not on the replica scene")
+
+
+def case_eval_map_of_other_features(tmp):
+    s = _replica(tmp)
+    run = _sift_map(tmp, s, extractor="r2d2")
+    return (_eval, ["--dataset", "replica", "--data-dir", str(s), "--map", str(run), "--out",
+                    str(tmp / "res")], "maprun", "built with r2d2 features, not sift; use "
+            "--features r2d2 or train a map with --features sift")
+
+
+def case_eval_map_flipped_byte(tmp):
+    s = _replica(tmp)
+    run = _sift_map(tmp, s)
+    p = run / "map.npz"
+    data = bytearray(p.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    p.write_bytes(bytes(data))
+    return (_eval, ["--dataset", "replica", "--data-dir", str(s), "--map", str(run), "--out",
+                    str(tmp / "res")], "maprun/map.npz", "corrupt")
+
+
 ERROR_CASES = {name[5:]: fn for name, fn in dict(globals()).items() if name.startswith("case_")}
 
 
