@@ -1,6 +1,8 @@
 """Train a neural point map: ``python -m jaxloc.train --dataset D --out RUN [--preset cpu|paper]``.
 
-Stages (:func:`train_map` calls them in order; resumable, every stage's output cached in RUN/):
+Stages (:func:`train_map` calls them in order; resumable, every stage's output cached in RUN/;
+a cache is reused only when it records the same references, extractor and settings, see
+:mod:`jaxloc.provenance`):
 
 1. :func:`load_references`: every ``holdout_every``-th reference is held out. Held-out frames
    feed neither the training rays nor the point cloud, so ``psnr_holdout`` is a novel-view score.
