@@ -52,6 +52,21 @@ by chance, and RANSAC maximises that count: on pure-outlier sets the best consen
 a few points plus a small fraction of M. The two bounds keep a margin of about 2x over it,
 while a genuine pose from many matches, even with few correct ones, clears them."""
 
+DEFAULT_WARN_INLIER_FACTOR = 2.0
+"""A pose with fewer than this many times the inliers needed is returned with a warning: the
+failure bounds keep a margin of about 2x over a chance consensus, so a pose within 2x of them
+could still be one (e.g. a query outside the mapped region whose random matches happen to
+agree)."""
+DEFAULT_WARN_STD_M = 0.05
+DEFAULT_WARN_STD_DEG = 2.0
+"""A pose whose predicted standard deviation (:func:`pose_covariance`) exceeds either bound is
+returned with a warning: the inliers leave it poorly constrained (e.g. a plane seen at a
+grazing angle, or all inliers in a small part of the image)."""
+MIN_NOISE_PX = 0.5
+"""Floor on the keypoint noise that scales the covariance: no detector localises a keypoint
+much better, and on noise-free data the fit's own residuals would predict zero uncertainty
+for any geometry."""
+
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
 _MIN_DEPTH = 1e-6  # points at or behind the camera centre are never inliers
 _TRIM_ROUNDS = 3  # trimmed LM rounds per polish
@@ -72,6 +87,9 @@ class PnPResult:
         status: ``Status.OK`` or one of the ``Status.PNP_*`` failures.
         detail: what exactly failed (e.g. the inlier count against the count needed); "" when
             ok.
+        covariance: (6, 6) float64 of the pose (:func:`pose_covariance`) when ok, else None.
+        warnings: why an ok pose may still be wrong (few inliers, poorly constrained); empty
+            when there is no reason to doubt it.
     """
 
     T_world_cam: np.ndarray
@@ -79,10 +97,22 @@ class PnPResult:
     num_inliers: int
     status: Status
     detail: str = ""
+    covariance: np.ndarray | None = None
+    warnings: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
         return self.status is Status.OK
+
+    @property
+    def std_t_m(self) -> float | None:
+        """Predicted standard deviation of the camera centre (m), None when failed."""
+        return None if self.covariance is None else pose_std(self.covariance)[0]
+
+    @property
+    def std_r_deg(self) -> float | None:
+        """Predicted standard deviation of the rotation angle (deg), None when failed."""
+        return None if self.covariance is None else pose_std(self.covariance)[1]
 
 
 def _failed(m: int, status: Status, detail: str) -> PnPResult:
@@ -282,6 +312,61 @@ def consistent_with_inliers(T_world_cam_candidate: np.ndarray, T_world_cam_pnp: 
     return bool(stat <= chi2), float(stat)
 
 
+def projection_jacobian(T_cam_world: np.ndarray, xyz_world: np.ndarray,
+                        K: np.ndarray) -> np.ndarray:
+    """(M, 2, 6) Jacobian of the projections ``pi(R M_i + t)`` (pixels) with respect to a left
+    perturbation ``T_cam_world <- exp(delta) T_cam_world``, ``delta = (rho, phi)`` translation
+    first (:mod:`jaxloc.geometry`): with ``p = R M_i + t``, ``dp/drho = I``,
+    ``dp/dphi = -[p]_x`` and ``d(u, v)/dp = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]``.
+    """
+    p = xyz_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    zero = np.zeros_like(z)
+    d_uv_d_p = np.stack([np.stack([K[0, 0] / z, zero, -K[0, 0] * x / z**2], -1),
+                         np.stack([zero, K[1, 1] / z, -K[1, 1] * y / z**2], -1)], 1)
+    skew = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                     np.stack([-y, x, zero], -1)], 1)  # [p]_x
+    d_p_d_delta = np.concatenate([np.broadcast_to(np.eye(3), skew.shape), -skew], 2)
+    return d_uv_d_p @ d_p_d_delta
+
+
+def pose_covariance(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_world: np.ndarray,
+                    K: np.ndarray, min_noise_px: float = MIN_NOISE_PX) -> np.ndarray:
+    """(6, 6) Gauss-Newton covariance of a pose fitted to these (inlier) matches.
+
+    ``Sigma = s^2 (J^T J)^-1`` with J the stacked :func:`projection_jacobian` (2M rows) and
+    ``s`` the per-coordinate keypoint noise, estimated robustly from the residual norms
+    (``median(r_i) / sqrt(2 ln 2)``, the median of a 2D Gaussian's norm; near-miss matches
+    inside a wide inlier threshold do not inflate it), never below ``min_noise_px``. The
+    tangent is the left perturbation of ``T_cam_world`` (translation first), i.e. a
+    perturbation of ``T_world_cam`` in camera axes, so the trace of the translation block is
+    the variance of the camera centre. All +inf when the matches do not fix the pose (fewer
+    than 4, points behind the camera, or J^T J singular, e.g. collinear points).
+    """
+    if len(uv_pixels) < 4:
+        return np.full((6, 6), np.inf)
+    err, z = reprojection_errors(T_cam_world, uv_pixels, xyz_world, K)
+    if np.any(z <= _MIN_DEPTH) or not np.all(np.isfinite(err)):
+        return np.full((6, 6), np.inf)
+    noise = max(float(np.median(err)) / np.sqrt(2 * np.log(2)), min_noise_px)
+    J = projection_jacobian(T_cam_world, xyz_world, K).reshape(-1, 6)
+    info = J.T @ J
+    scale = np.sqrt(np.maximum(np.diag(info), 1e-300))  # equilibrate metres against radians
+    info_n = info / np.outer(scale, scale)
+    if not np.all(np.isfinite(info_n)) or np.linalg.cond(info_n) > 1e12:
+        return np.full((6, 6), np.inf)
+    return noise**2 * np.linalg.inv(info_n) / np.outer(scale, scale)
+
+
+def pose_std(covariance: np.ndarray) -> tuple[float, float]:
+    """(camera-centre std in m, rotation std in deg) of a (6, 6) pose covariance (translation
+    first): the square roots of the traces of its two blocks."""
+    cov = np.asarray(covariance, np.float64)
+    t, r = np.trace(cov[:3, :3]), np.trace(cov[3:, 3:])
+    return (float(np.sqrt(t)) if t >= 0 else np.inf,
+            float(np.degrees(np.sqrt(r))) if r >= 0 else np.inf)
+
+
 def _degenerate(xyz_inliers: np.ndarray) -> str | None:
     """Reason the inlier structure cannot fix a pose (all points (nearly) on one line)."""
     c = xyz_inliers - xyz_inliers.mean(0)
@@ -297,7 +382,9 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
               min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
               confidence: float = 0.9999, polish: bool = True,
               polish_threshold_px: float | None = None, seed: int = 0,
-              tight_threshold_px: float | None = None) -> PnPResult:
+              tight_threshold_px: float | None = None,
+              warn_std_m: float = DEFAULT_WARN_STD_M,
+              warn_std_deg: float = DEFAULT_WARN_STD_DEG) -> PnPResult:
     """Camera pose from 2D-3D matches: RANSAC PnP + LM polish (Sec. 3.3, Eq. 8-9).
 
     Args:
@@ -326,8 +413,12 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             really exact; on clean data both agree, and
             where correct matches are noisier than the tight threshold its RANSAC finds the
             smaller core and the wide one is kept. None = one RANSAC (the paper's).
+        warn_std_m, warn_std_deg: an ok pose whose predicted standard deviation
+            (:func:`pose_covariance` of its inliers) exceeds either gets a warning.
     Returns:
-        :class:`PnPResult`. Correspondences with non-finite values are never inliers.
+        :class:`PnPResult`; an ok one with ``warnings`` when it has fewer than
+        :data:`DEFAULT_WARN_INLIER_FACTOR` times the inliers needed or is poorly constrained.
+        Correspondences with non-finite values are never inliers.
     """
     if solver not in SOLVERS:
         raise JaxlocError(f"pnp: unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
@@ -395,9 +486,25 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
         why = "pose is not rigid"
     if why is not None:
         return PnPResult(T_world_cam, inliers, n_in, Status.PNP_DEGENERATE, why)
-    return PnPResult(T_world_cam, inliers, n_in, Status.OK)
+    cov = pose_covariance(T_cam_world, uv_f[mask], xyz_f[mask], K)
+    return PnPResult(T_world_cam, inliers, n_in, Status.OK, covariance=cov,
+                     warnings=_warnings(n_in, m, need, cov, warn_std_m, warn_std_deg))
+
+
+def _warnings(n_in: int, m: int, need: int, cov: np.ndarray, warn_std_m: float,
+              warn_std_deg: float) -> tuple[str, ...]:
+    """Why an ok pose may still be wrong (:class:`PnPResult` ``warnings``)."""
+    out = []
+    if n_in < DEFAULT_WARN_INLIER_FACTOR * need:
+        out.append(f"low inlier count ({n_in} of {m} matches, {need} needed)")
+    std_m, std_deg = pose_std(cov)
+    if not (std_m <= warn_std_m and std_deg <= warn_std_deg):
+        out.append(f"poorly constrained pose (predicted std {std_m * 100:.1f} cm, "
+                   f"{std_deg:.2f} deg; warn above {warn_std_m * 100:g} cm, {warn_std_deg:g} deg)")
+    return tuple(out)
 
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_MIN_INLIERS", "DEFAULT_MIN_INLIER_RATIO",
-           "PnPResult", "solve_pnp",
-           "reprojection_errors"]
+           "DEFAULT_WARN_INLIER_FACTOR", "DEFAULT_WARN_STD_M", "DEFAULT_WARN_STD_DEG",
+           "MIN_NOISE_PX", "PnPResult", "solve_pnp", "reprojection_errors",
+           "projection_jacobian", "pose_covariance", "pose_std", "consistent_with_inliers"]
