@@ -104,8 +104,15 @@ class Localiser:
         self.key = jax.random.PRNGKey(0)
 
     def localise(self, frame) -> tuple[dict, np.ndarray | None, np.ndarray | None, dict]:
-        """-> (record, T_world_cam_pnp or None, T_world_cam_refined or None, stage seconds)."""
+        """-> (record, T_world_cam_pnp or None, T_world_cam_refined or None, stage seconds).
+
+        Every outcome is a :class:`jaxloc.status.Status`; each failure and fallback has a
+        ``status_detail`` saying why. A returned pose is always a finite rigid transform. ``warnings`` lists why a returned pose may still be wrong (few PnP inliers,
+        a poorly constrained PnP pose: :func:`jaxloc.pnp.solve_pnp`); empty when none.
+        """
         import jax
+
+        from jaxloc.geometry import is_rigid
 
         cfg, times = self.config, {}
         t0 = time.perf_counter()
@@ -117,6 +124,14 @@ class Localiser:
                      "error": str(e)}, None, None, times)
         kps = self.extractor.detect(rgb, cfg.max_keypoints)
         times["features"] = time.perf_counter() - t0
+        record = {"name": frame.name, "num_keypoints": int(len(kps.uv)), "num_matches": 0,
+                  "inliers": 0, "warnings": []}
+        if len(kps.uv) < 4:  # a textureless view (a blank wall): nothing to match
+            times.update(matching=0.0, pnp=0.0, render=0.0, refine=0.0)
+            record["status"] = Status.PNP_TOO_FEW_MATCHES.value
+            record["status_detail"] = (f"{len(kps.uv)} keypoints in the image, need at least 4 "
+                                       "(a textureless view?)")
+            return record, None, None, times
 
         t0 = time.perf_counter()
         idx, _, valid = self._match.match_descriptors(kps.descriptors, self.match_map)
@@ -129,44 +144,73 @@ class Localiser:
                                   threshold_px=cfg.ransac_threshold_px,
                                   tight_threshold_px=cfg.ransac_tight_threshold_px)
         times["pnp"] = time.perf_counter() - t0
-        record = {"name": frame.name, "num_keypoints": int(len(kps.uv)),
-                  "num_matches": int(valid.sum()), "inliers": int(res.num_inliers)}
+        record.update(num_matches=int(valid.sum()), inliers=int(res.num_inliers))
+        T_pnp = np.asarray(res.T_world_cam, dtype=np.float64)
+        if res.ok and not is_rigid(T_pnp):  # never from solve_pnp; the last guard on poses
+            res = dataclasses.replace(res, status=Status.PNP_DEGENERATE,
+                                      detail="the PnP pose is not a finite rigid transform")
         if not res.ok:
             record["status"], record["status_detail"] = res.status.value, res.detail
+            if res.status is Status.PNP_TOO_FEW_MATCHES:
+                record["status_detail"] += f"; {len(kps.uv)} keypoints"
             times.update(render=0.0, refine=0.0)
             return record, None, None, times
-        T_pnp = np.asarray(res.T_world_cam, dtype=np.float64)
-        T_ref = T_pnp
+        record["warnings"] = list(res.warnings)
+        record["pnp_std_t_m"], record["pnp_std_r_deg"] = (_finite_or_none(res.std_t_m),
+                                                          _finite_or_none(res.std_r_deg))
         record["status"] = Status.PNP_ONLY.value
-        if cfg.refine:
-            t0 = time.perf_counter()
-            rendered = jax.block_until_ready(self._refine.render_reference(
-                self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key))
-            times["render"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            out = self._refine.refine_pose(self.render_fn, rgb, frame.camera, T_pnp,
-                                           self.refine_config, self.key, rendered=rendered)
-            T_ref = np.asarray(jax.block_until_ready(out.T_world_cam), dtype=np.float64)
-            times["refine"] = time.perf_counter() - t0
-            record["status"] = out.status_names().value
-            if cfg.check_consistency and record["status"] == Status.REFINED:
-                inl = np.asarray(res.inliers)
-                ok, stat = self._pnp.consistent_with_inliers(
-                    T_ref, T_pnp, uv_m[inl], xyz_m[inl], frame.camera,
-                    core_px=cfg.ransac_threshold_px / 6.0)
-                record["consistency_stat"] = stat
-                if not ok:
-                    T_ref = T_pnp
-                    record["status"] = Status.FALLBACK_INCONSISTENT.value
-            record["num_valid_pixels"] = int(out.num_valid)
-            record["cost_initial"] = float(out.cost_initial)
-            record["cost_final"] = float(out.cost_final)
-            cov = np.asarray(out.covariance, dtype=np.float64)
-            record["pose_std_t_m"] = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
-            record["pose_std_r_deg"] = float(np.degrees(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))))
-        else:
+        if not cfg.refine:
             times.update(render=0.0, refine=0.0)
-        return record, T_pnp, T_ref, times
+            return record, T_pnp, T_pnp, times
+        t0 = time.perf_counter()
+        rendered = jax.block_until_ready(self._refine.render_reference(
+            self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key))
+        times["render"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(self._refine.refine_pose(
+            self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key,
+            rendered=rendered))
+        times["refine"] = time.perf_counter() - t0
+        T_cand = np.asarray(out.T_world_cam, dtype=np.float64)
+        cov = np.asarray(out.covariance, dtype=np.float64)
+        status, detail = out.status_names(), ""
+        if status is Status.REFINED and not is_rigid(T_cand):
+            status, detail = Status.FALLBACK_SOLVER_FAILED, "refined pose is not a finite rigid transform"
+        elif status is Status.REFINED and not np.all(np.isfinite(cov)):
+            status, detail = Status.FALLBACK_SOLVER_FAILED, "refined pose's covariance is not finite"
+        elif status is Status.REFINED and cfg.check_consistency:
+            inl = np.asarray(res.inliers)
+            ok, stat = self._pnp.consistent_with_inliers(
+                T_cand, T_pnp, uv_m[inl], xyz_m[inl], frame.camera,
+                core_px=cfg.ransac_threshold_px / 6.0)
+            record["consistency_stat"] = _finite_or_none(stat)
+            if not ok:
+                status = Status.FALLBACK_INCONSISTENT
+                detail = (f"statistic {stat:.1f} > {self._pnp.CONSISTENCY_CHI2_6DOF_99} "
+                          "(chi-square, 6 dof, 99 %)")
+        elif status is Status.FALLBACK_TOO_FEW_VALID:
+            detail = (f"{int(out.num_valid)} of {self.refine_config.num_pixels} sampled pixels "
+                      "valid at the refined pose")
+        elif status is Status.FALLBACK_COST_INCREASED:
+            detail = f"cost {float(out.cost_initial):.4g} -> {float(out.cost_final):.4g}"
+        elif status is Status.FALLBACK_SOLVER_FAILED:
+            detail = "the solver reported an error or a non-finite pose"
+        record["status"] = status.value
+        if detail:
+            record["status_detail"] = detail
+        record["num_valid_pixels"] = int(out.num_valid)
+        record["cost_initial"] = _finite_or_none(out.cost_initial)
+        record["cost_final"] = _finite_or_none(out.cost_final)
+        std_m, std_deg = self._pnp.pose_std(cov)
+        record["pose_std_t_m"], record["pose_std_r_deg"] = (_finite_or_none(std_m),
+                                                            _finite_or_none(std_deg))
+        return record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), times
+
+
+def _finite_or_none(x) -> float | None:
+    """A record's float: None (JSON null) where it is not finite, never NaN in results.json."""
+    x = float(x)
+    return x if np.isfinite(x) else None
 
 
 def _errors(T_gt, T_est):
@@ -328,8 +372,9 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["num_matched_points"] = int(len(loc.keep))
     results["queries"] = [{k: r.get(k) for k in ("name", "t_err_m", "r_err_deg", "pnp_t_err_m",
                                                    "pnp_r_err_deg", "inliers", "status",
-                                                   "status_detail", "pose_std_t_m",
-                                                   "pose_std_r_deg")}
+                                                   "status_detail", "warnings",
+                                                   "pnp_std_t_m", "pnp_std_r_deg",
+                                                   "pose_std_t_m", "pose_std_r_deg")}
                           for r in ordered]
     results["scene"] = {"name": scene.name, "root": str(scene.root), **scene.metadata}
     _write_json(out_dir / "results.json", results)

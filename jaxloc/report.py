@@ -17,6 +17,7 @@ import numpy as np
 from jaxloc.geometry import rotation_to_quaternion
 
 RECALL_THRESHOLDS = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0))  # (metres, degrees)
+MAX_LISTED_WARNINGS = 10  # summary.md lists the warnings of this many queries, results.json all
 
 
 def _finite_or_inf(values: Iterable[float | None]) -> np.ndarray:
@@ -41,11 +42,17 @@ def median(values: Sequence[float | None]) -> float | None:
     return m if math.isfinite(m) else None
 
 
+def _warned(query: dict) -> bool:
+    """A query that has a pose and a warning about it."""
+    return query.get("t_err_m") is not None and bool(query.get("warnings"))
+
+
 def summarise(queries: list[dict]) -> dict:
     """The aggregate keys of ``results.json`` from the per-query records.
 
     Each record has ``t_err_m``, ``r_err_deg``, ``pnp_t_err_m``, ``pnp_r_err_deg`` (``None``
-    when that stage gave no pose) and ``status``.
+    when that stage gave no pose), ``status`` and optionally ``warnings`` (why its pose may
+    be wrong); ``num_warned`` counts the queries with a pose and a warning.
     """
     t = [q["t_err_m"] for q in queries]
     r = [q["r_err_deg"] for q in queries]
@@ -63,6 +70,7 @@ def summarise(queries: list[dict]) -> dict:
         "pnp_recall_5cm_5deg": recall(pt, pr, 0.05, 5.0),
         "num_queries": len(queries),
         "num_failed": sum(1 for q in queries if q["t_err_m"] is None),
+        "num_warned": sum(1 for q in queries if _warned(q)),
     })
     return out
 
@@ -97,10 +105,17 @@ def markdown_table(results: dict, title: str) -> str:
         f"| {results['recall_2cm_2deg'] * 100:.1f} % | {results['recall_5cm_5deg'] * 100:.1f} % "
         f"| {results['recall_10cm_10deg'] * 100:.1f} % |",
         "",
-        f"{results['num_queries']} queries, {results['num_failed']} failed; "
+        f"{results['num_queries']} queries, {results['num_failed']} failed, "
+        f"{results.get('num_warned', 0)} with warnings; "
         f"{results.get('s_per_query', float('nan')):.3f} s per query after compilation"
         + (" (" + ", ".join(f"{k} {v:.3f}" for k, v in st.items()) + ")" if st else ""),
     ]
+    warned = [q for q in results.get("queries", ()) if _warned(q)]
+    if warned:
+        rows += ["", "Warnings:"]
+        rows += [f"- {q['name']}: " + "; ".join(q["warnings"]) for q in warned[:MAX_LISTED_WARNINGS]]
+        if len(warned) > MAX_LISTED_WARNINGS:
+            rows.append(f"- ... and {len(warned) - MAX_LISTED_WARNINGS} more (results.json)")
     return "\n".join(rows) + "\n"
 
 

@@ -13,11 +13,21 @@ A query ends in exactly one of:
   ``TOO_FEW_VALID``: too few rendered pixels, before or after; ``COST_INCREASED``: the
   warping cost did not go down; ``SOLVER_FAILED``: the solver reported an error or a
   non-finite pose; ``INCONSISTENT``: the PnP inliers reject the refined pose.
+  A fallback also ends a refined pose that is not a finite rigid transform or whose
+  covariance is not finite (``SOLVER_FAILED``, the detail says which).
 * ``PNP_*`` failures: no pose at all. ``BAD_CAMERA``: intrinsics not finite and positive;
-  ``TOO_FEW_MATCHES``: fewer than 4 finite correspondences; ``NO_CONSENSUS``: RANSAC found
-  no model or too few inliers; ``DEGENERATE``: the pose is not finite, not rigid, or its
+  ``TOO_FEW_MATCHES``: fewer than 4 finite correspondences, including a query with fewer
+  than 4 keypoints (a textureless view; the detail gives the keypoint count);
+  ``NO_CONSENSUS``: RANSAC found no model or too few inliers (e.g. a query outside the mapped
+  region: its matches are random); ``DEGENERATE``: the pose is not finite, not rigid, or its
   inliers are collinear; ``SOLVER_ERROR``: the PnP library raised.
 * ``ERROR``: the query raised (e.g. an unreadable image); the message is the detail.
+
+A status says which pose a query returns, not whether to trust it: a record's ``warnings``
+(a list, empty when there is none) says why a returned pose may still be wrong, from the PnP
+stage (:class:`jaxloc.pnp.PnPResult` ``warnings``): an inlier count close to what a chance
+consensus reaches, or a predicted pose standard deviation (the inliers' Gauss-Newton
+covariance) above the warning bounds, e.g. all matches on a small patch of one plane.
 
 ``OK`` is the PnP stage's success (:class:`jaxloc.pnp.PnPResult`), never a query's final
 status: after it the query goes on to ``REFINED``, ``PNP_ONLY`` or a ``FALLBACK_*``.
