@@ -50,6 +50,7 @@ def test_noise_free_half_outliers_exact():
     uv, xyz, T_gt, inlier = _matches(0)
     res = solve_pnp(uv, xyz, CAMERA)
     assert res.status is Status.OK and res.status == "ok" and res.detail == ""
+    assert res.warnings == () and res.covariance.shape == (6, 6)
     t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
     assert t_err < _EXACT_M and r_err < _EXACT_DEG
     assert res.T_world_cam.dtype == np.float64 and res.T_world_cam.shape == (4, 4)
@@ -222,3 +223,67 @@ def test_tight_threshold_prefers_the_pose_with_exact_matches():
     a, b = solve_pnp(uv, xyz, CAMERA), solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
     assert float(pose_error(a.T_world_cam, b.T_world_cam)[0]) < 1e-3
 
+
+
+def test_projection_jacobian_matches_finite_differences():
+    """d pi(exp(delta) T_cam_world M) / d delta at 0 (translation first) against central
+    differences of a perturbation built with scipy's rotation vector."""
+    from scipy.spatial.transform import Rotation
+
+    from jaxloc.pnp import projection_jacobian
+
+    uv, xyz, T_world_cam, _ = _matches(11, m=20, outlier_ratio=0.0)
+    T_cam_world = np.linalg.inv(T_world_cam)
+    K = CAMERA.K()
+
+    def project(delta):
+        E = np.eye(4)
+        E[:3, :3] = Rotation.from_rotvec(delta[3:]).as_matrix()
+        E[:3, 3] = delta[:3]
+        p = xyz @ (E @ T_cam_world)[:3, :3].T + (E @ T_cam_world)[:3, 3]
+        return np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2],
+                         K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
+
+    h = 1e-6
+    fd = np.stack([(project(h * e) - project(-h * e)) / (2 * h) for e in np.eye(6)], -1)
+    np.testing.assert_allclose(projection_jacobian(T_cam_world, xyz, K), fd, rtol=1e-5, atol=1e-4)
+
+
+def test_pose_covariance_predicts_the_least_squares_spread():
+    """Monte Carlo: plain least-squares poses (LM from the true pose) on 1 px noise scatter as
+    the Gauss-Newton covariance predicts (camera centre and rotation angle, RMS)."""
+    import cv2
+
+    from jaxloc.pnp import pose_covariance, pose_std
+
+    rng = np.random.default_rng(12)
+    _, xyz, T_world_cam, _ = _matches(12, m=60, outlier_ratio=0.0)
+    T_cam_world = np.linalg.inv(T_world_cam)
+    K = CAMERA.K()
+    rvec0 = cv2.Rodrigues(T_cam_world[:3, :3])[0]
+    uv0 = cv2.projectPoints(xyz, rvec0, T_cam_world[:3, 3], K, None)[0].reshape(-1, 2)
+    d_t, d_r, predicted = [], [], []
+    for _ in range(200):
+        uv = uv0 + rng.normal(size=uv0.shape)
+        rvec, tvec = cv2.solvePnPRefineLM(xyz, uv, K, None, rvec0.copy(),
+                                          T_cam_world[:3, 3].reshape(3, 1).copy())
+        R = cv2.Rodrigues(rvec)[0]
+        d_t.append(np.linalg.norm(-R.T @ tvec.ravel() - T_world_cam[:3, 3]))
+        d_r.append(np.degrees(np.linalg.norm(cv2.Rodrigues(R @ T_cam_world[:3, :3].T)[0])))
+        T_fit = np.eye(4)
+        T_fit[:3, :3], T_fit[:3, 3] = R, tvec.ravel()
+        predicted.append(pose_std(pose_covariance(T_fit, uv, xyz, K, min_noise_px=0.0)))
+    std_m, std_deg = np.mean(predicted, 0)
+    assert np.sqrt(np.mean(np.square(d_t))) == pytest.approx(std_m, rel=0.15)
+    assert np.sqrt(np.mean(np.square(d_r))) == pytest.approx(std_deg, rel=0.15)
+
+
+def test_pose_covariance_is_infinite_without_a_unique_pose():
+    from jaxloc.pnp import pose_covariance, pose_std
+
+    s = np.linspace(0, 1, 30)
+    xyz = np.stack([s, 0.5 * s, 2 + s], 1)  # collinear: rotation about the line is free
+    uv = xyz[:, :2] / xyz[:, 2:] * 300 + [299.5, 169.5]
+    assert pose_std(pose_covariance(np.eye(4), uv, xyz, CAMERA.K())) == (np.inf, np.inf)
+    assert np.all(np.isinf(pose_covariance(np.eye(4), uv[:3], xyz[:3], CAMERA.K())))
+    assert pose_std(np.full((6, 6), np.nan)) == (np.inf, np.inf)

@@ -49,3 +49,26 @@ def test_plots_and_table(tmp_path):
     s["s_per_query"] = 0.5
     md = report.markdown_table(s, "t")
     assert "| refined | 3.50 cm" in md  # median of 1..5 cm and inf -> 3.5 cm
+
+
+def test_warned_queries_are_counted_and_listed():
+    """num_warned counts the queries with a pose and a warning; summary.md lists them (at most
+    MAX_LISTED_WARNINGS, then how many more)."""
+    qs = [dict(_q(0.01, 0.5, 0.01, 0.5), name=f"q{i}", warnings=["low inlier count (30 of 300 "
+                                                                   "matches, 20 needed)"])
+          for i in range(report.MAX_LISTED_WARNINGS + 2)]
+    qs += [dict(_q(0.01, 0.5, 0.01, 0.5), name="fine", warnings=[]),
+           dict(_q(None, None, None, None, "pnp failed: no consensus"), name="lost", warnings=["x"])]
+    s = report.summarise(qs)
+    assert s["num_warned"] == report.MAX_LISTED_WARNINGS + 2 and s["num_failed"] == 1
+    s.update(s_per_query=0.5, queries=qs)
+    md = report.markdown_table(s, "t").splitlines()
+    assert f"{len(qs)} queries, 1 failed, {report.MAX_LISTED_WARNINGS + 2} with warnings; " \
+           "0.500 s per query after compilation" in md
+    listed = [line for line in md if line.startswith("- ")]
+    assert listed[0] == "- q0: low inlier count (30 of 300 matches, 20 needed)"
+    assert listed[-1] == "- ... and 2 more (results.json)"
+    assert len(listed) == report.MAX_LISTED_WARNINGS + 1
+    assert report.summarise(qs[-2:])["num_warned"] == 0  # no warning, or no pose
+    assert "Warnings:" not in report.markdown_table(dict(report.summarise(qs[-2:]),
+                                                         s_per_query=0.5), "t")
