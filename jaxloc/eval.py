@@ -107,8 +107,9 @@ class Localiser:
         """-> (record, T_world_cam_pnp or None, T_world_cam_refined or None, stage seconds).
 
         Every outcome is a :class:`jaxloc.status.Status`; each failure and fallback has a
-        ``status_detail`` saying why. A returned pose is always a finite rigid transform. ``warnings`` lists why a returned pose may still be wrong (few PnP inliers,
-        a poorly constrained PnP pose: :func:`jaxloc.pnp.solve_pnp`); empty when none.
+        ``status_detail`` saying why. A returned pose is always a finite rigid transform.
+        ``warnings`` lists why a returned pose may still be wrong (few PnP inliers, a poorly
+        constrained PnP pose: :func:`jaxloc.pnp.solve_pnp`); empty when none.
         """
         import jax
 
@@ -175,9 +176,11 @@ class Localiser:
         cov = np.asarray(out.covariance, dtype=np.float64)
         status, detail = out.status_names(), ""
         if status is Status.REFINED and not is_rigid(T_cand):
-            status, detail = Status.FALLBACK_SOLVER_FAILED, "refined pose is not a finite rigid transform"
+            status = Status.FALLBACK_SOLVER_FAILED
+            detail = "refined pose is not a finite rigid transform"
         elif status is Status.REFINED and not np.all(np.isfinite(cov)):
-            status, detail = Status.FALLBACK_SOLVER_FAILED, "refined pose's covariance is not finite"
+            status = Status.FALLBACK_SOLVER_FAILED
+            detail = "refined pose's covariance is not finite"
         elif status is Status.REFINED and cfg.check_consistency:
             inl = np.asarray(res.inliers)
             ok, stat = self._pnp.consistent_with_inliers(

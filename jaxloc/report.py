@@ -113,7 +113,8 @@ def markdown_table(results: dict, title: str) -> str:
     warned = [q for q in results.get("queries", ()) if _warned(q)]
     if warned:
         rows += ["", "Warnings:"]
-        rows += [f"- {q['name']}: " + "; ".join(q["warnings"]) for q in warned[:MAX_LISTED_WARNINGS]]
+        rows += [f"- {q['name']}: " + "; ".join(q["warnings"])
+                 for q in warned[:MAX_LISTED_WARNINGS]]
         if len(warned) > MAX_LISTED_WARNINGS:
             rows.append(f"- ... and {len(warned) - MAX_LISTED_WARNINGS} more (results.json)")
     return "\n".join(rows) + "\n"

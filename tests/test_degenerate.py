@@ -206,7 +206,8 @@ def test_flat_grey_query_fails_with_the_keypoint_count():
     rec, T_pnp, T_ref, times = Localiser.localise(loc, _frame())
     assert rec["status"] == Status.PNP_TOO_FEW_MATCHES == "pnp failed: too few matches"
     assert rec["status_detail"] == "0 keypoints in the image, need at least 4 (a textureless view?)"
-    assert (rec["num_keypoints"], rec["num_matches"], rec["inliers"], rec["warnings"]) == (0, 0, 0, [])
+    assert (rec["num_keypoints"], rec["num_matches"], rec["inliers"]) == (0, 0, 0)
+    assert rec["warnings"] == []
     assert T_pnp is None and T_ref is None and set(times) == {"features", "matching", "pnp",
                                                               "render", "refine"}
     json.dumps(rec, allow_nan=False)

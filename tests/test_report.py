@@ -58,7 +58,8 @@ def test_warned_queries_are_counted_and_listed():
                                                                    "matches, 20 needed)"])
           for i in range(report.MAX_LISTED_WARNINGS + 2)]
     qs += [dict(_q(0.01, 0.5, 0.01, 0.5), name="fine", warnings=[]),
-           dict(_q(None, None, None, None, "pnp failed: no consensus"), name="lost", warnings=["x"])]
+           dict(_q(None, None, None, None, "pnp failed: no consensus"), name="lost",
+                warnings=["x"])]
     s = report.summarise(qs)
     assert s["num_warned"] == report.MAX_LISTED_WARNINGS + 2 and s["num_failed"] == 1
     s.update(s_per_query=0.5, queries=qs)
