@@ -121,8 +121,8 @@ class Localiser:
             rgb = frame.rgb()
         except JaxlocError as e:  # one unreadable query fails alone
             times.update({k: 0.0 for k in STAGES})
-            return ({"name": frame.name, "inliers": 0, "status": "failed: unreadable image",
-                     "error": str(e)}, None, None, times)
+            return ({"name": frame.name, "inliers": 0, "status": Status.ERROR.value,
+                     "status_detail": str(e), "warnings": []}, None, None, times)
         kps = self.extractor.detect(rgb, cfg.max_keypoints)
         times["features"] = time.perf_counter() - t0
         record = {"name": frame.name, "num_keypoints": int(len(kps.uv)), "num_matches": 0,

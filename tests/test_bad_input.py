@@ -450,8 +450,8 @@ def test_zero_byte_first_query_fails_only_that_query(tmp_path):
     # eval's per-query loop records the failure and goes on
     stub = types.SimpleNamespace(config=EvalConfig())
     record, T_pnp, T_ref, times = Localiser.localise(stub, scene.queries[0])
-    assert record["status"] == "failed: unreadable image" and T_pnp is None and T_ref is None
-    assert "frame000000.jpg" in record["error"]
+    assert record["status"] == "error" and T_pnp is None and T_ref is None
+    assert "frame000000.jpg" in record["status_detail"]
 
 
 def test_zero_byte_first_reference_takes_the_camera_from_the_next(tmp_path):
