@@ -19,7 +19,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 _EPS_SMALL_ANGLE = 1e-4  # below this rotation angle (rad) the Taylor branches are used
 _SERIES_ANGLE = 0.5  # below this angle (rad) the cancelling SE(3) terms use their series
@@ -33,10 +33,10 @@ class Camera:
     ``width`` and ``height`` are static (they fix array shapes).
     """
 
-    fx: Float[Array, "..."]
-    fy: Float[Array, "..."]
-    cx: Float[Array, "..."]
-    cy: Float[Array, "..."]
+    fx: Float[ArrayLike, "..."]
+    fy: Float[ArrayLike, "..."]
+    cx: Float[ArrayLike, "..."]
+    cy: Float[ArrayLike, "..."]
     width: int = struct.field(pytree_node=False)
     height: int = struct.field(pytree_node=False)
 

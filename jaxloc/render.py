@@ -34,7 +34,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxloc.configs import FieldConfig
 from jaxloc.field import PointField, idw_weights, make_field, plane_shift, point_colours
@@ -150,7 +150,7 @@ def n_candidates_for(config: FieldConfig, voxel_size: float, near: float, far: f
 
 @partial(jax.jit, static_argnames=("n_samples", "n_candidates"))
 def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
-                near: float, far: float, n_samples: int, n_candidates: int,
+                near: Float[ArrayLike, ""], far: Float[ArrayLike, ""], n_samples: int, n_candidates: int,
                 key: jax.Array | None = None
                 ) -> tuple[Float[Array, "r s"], Bool[Array, "r s"]]:
     """Ray samples placed only inside occupied grid cells (PNeRFLoc / PointNeRF policy).
