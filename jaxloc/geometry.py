@@ -62,7 +62,7 @@ class Camera:
                              width, height)
 
 
-def _skew(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def _skew(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack([jnp.stack([o, -z, y], -1),
@@ -70,7 +70,7 @@ def _skew(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
                       jnp.stack([-y, x, o], -1)], -2)
 
 
-def so3_exp(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_exp(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """Rodrigues: axis-angle ``w`` (rad) -> rotation matrix, smooth at w = 0."""
     w = jnp.asarray(w)
     theta2 = jnp.sum(w * w, -1)
@@ -84,7 +84,7 @@ def so3_exp(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
-def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def so3_log(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation matrix -> axis-angle (rad), numerically safe near 0 and pi.
 
     Uses the quaternion route (Shepperd's method picks the largest component), so the angle
@@ -101,7 +101,7 @@ def so3_log(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     return xyz * scale[..., None]
 
 
-def rotation_to_quaternion(R: Float[Array, "... 3 3"]) -> Float[Array, "... 4"]:
+def rotation_to_quaternion(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 4"]:
     """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd)."""
     R = jnp.asarray(R)
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
@@ -123,7 +123,7 @@ def rotation_to_quaternion(R: Float[Array, "... 3 3"]) -> Float[Array, "... 4"]:
     return q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
 
 
-def quaternion_to_rotation(q_wxyz: Float[Array, "... 4"]) -> Float[Array, "... 3 3"]:
+def quaternion_to_rotation(q_wxyz: Float[ArrayLike, "... 4"]) -> Float[Array, "... 3 3"]:
     """Unit quaternion (w, x, y, z) -> rotation matrix (normalises its input)."""
     q = jnp.asarray(q_wxyz)
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
@@ -155,7 +155,7 @@ def _so3_left_jacobian_terms(theta2):
     return b, c
 
 
-def se3_exp(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
+def se3_exp(xi: Float[ArrayLike, "... 6"]) -> Float[Array, "... 4 4"]:
     """Group exponential of the tangent ``xi = (v, w)`` (translation first)."""
     xi = jnp.asarray(xi)
     v, w = xi[..., :3], xi[..., 3:]
@@ -167,7 +167,7 @@ def se3_exp(xi: Float[Array, "... 6"]) -> Float[Array, "... 4 4"]:
     return make_pose(R, t)
 
 
-def se3_log(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
+def se3_log(T: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 6"]:
     """Group logarithm: rigid (4, 4) transform -> tangent ``(v, w)``."""
     T = jnp.asarray(T)
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -187,7 +187,7 @@ def se3_log(T: Float[Array, "... 4 4"]) -> Float[Array, "... 6"]:
     return jnp.concatenate([v, w], -1)
 
 
-def make_pose(R: Float[Array, "... 3 3"], t: Float[Array, "... 3"]) -> Float[Array, "... 4 4"]:
+def make_pose(R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]) -> Float[Array, "... 4 4"]:
     """Assemble a (4, 4) rigid transform from rotation ``R`` and translation ``t``."""
     R = jnp.asarray(R)
     t = jnp.asarray(t, dtype=R.dtype)
@@ -197,19 +197,19 @@ def make_pose(R: Float[Array, "... 3 3"], t: Float[Array, "... 3"]) -> Float[Arr
     return jnp.concatenate([top, bottom], -2)
 
 
-def invert_pose(T_a_b: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
+def invert_pose(T_a_b: Float[ArrayLike, "... 4 4"]) -> Float[Array, "... 4 4"]:
     """``T_b_a`` from ``T_a_b`` (exact rigid inverse)."""
     R, t = T_a_b[..., :3, :3], T_a_b[..., :3, 3]
     Rt = jnp.swapaxes(R, -1, -2)
     return make_pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, t))
 
 
-def transform_points(T_a_b: Float[Array, "4 4"], x_b: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+def transform_points(T_a_b: Float[ArrayLike, "4 4"], x_b: Float[ArrayLike, "n 3"]) -> Float[Array, "n 3"]:
     """Apply ``T_a_b`` to points ``x_b`` in frame b, giving them in frame a."""
     return x_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
 
 
-def project(camera: Camera, xyz_cam: Float[Array, "... 3"]) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+def project(camera: Camera, xyz_cam: Float[ArrayLike, "... 3"]) -> tuple[Float[Array, "... 2"], Float[ArrayLike, "..."]]:
     """Pinhole projection of camera-frame points -> (uv_pixels, depth z).
 
     Points with z <= 0 get a finite but meaningless uv; callers mask on the returned depth.
@@ -221,14 +221,14 @@ def project(camera: Camera, xyz_cam: Float[Array, "... 3"]) -> tuple[Float[Array
     return jnp.stack([u, v], -1), z
 
 
-def unproject(camera: Camera, uv_pixels: Float[Array, "... 2"], depth: Float[Array, "..."]) -> Float[Array, "... 3"]:
+def unproject(camera: Camera, uv_pixels: Float[ArrayLike, "... 2"], depth: Float[ArrayLike, "..."]) -> Float[Array, "... 3"]:
     """Inverse of :func:`project`: pixel + depth z (not ray length) -> camera-frame point."""
     x = (uv_pixels[..., 0] - camera.cx) / camera.fx * depth
     y = (uv_pixels[..., 1] - camera.cy) / camera.fy * depth
     return jnp.stack([x, y, depth], -1)
 
 
-def pixel_rays(camera: Camera, T_world_cam: Float[Array, "4 4"], uv_pixels: Float[Array, "n 2"]):
+def pixel_rays(camera: Camera, T_world_cam: Float[ArrayLike, "4 4"], uv_pixels: Float[ArrayLike, "n 2"]):
     """World-frame rays through pixels -> (origins (n, 3), unit directions (n, 3), z_per_t (n,)).
 
     ``z_per_t`` converts a distance t along the unit ray into camera depth z = t * z_per_t.
@@ -241,7 +241,7 @@ def pixel_rays(camera: Camera, T_world_cam: Float[Array, "4 4"], uv_pixels: Floa
     return o_world, d_world, 1.0 / norm
 
 
-def rotation_error_deg(R_gt: Float[Array, "... 3 3"], R_est: Float[Array, "... 3 3"]) -> Float[Array, "..."]:
+def rotation_error_deg(R_gt: Float[ArrayLike, "... 3 3"], R_est: Float[ArrayLike, "... 3 3"]) -> Float[Array, "..."]:
     """``arccos((trace(R_gt^T R_est) - 1) / 2)`` in degrees, safe near 0 and 180.
 
     Evaluated as ``2 atan2(|q_xyz|, |q_w|)`` of the relative rotation, which equals the arccos
@@ -252,7 +252,7 @@ def rotation_error_deg(R_gt: Float[Array, "... 3 3"], R_est: Float[Array, "... 3
     return jnp.degrees(2.0 * jnp.arctan2(jnp.linalg.norm(q[..., 1:], axis=-1), jnp.abs(q[..., 0])))
 
 
-def pose_error(T_world_cam_gt: Float[Array, "... 4 4"], T_world_cam_est: Float[Array, "... 4 4"]):
+def pose_error(T_world_cam_gt: Float[ArrayLike, "... 4 4"], T_world_cam_est: Float[ArrayLike, "... 4 4"]):
     """(translation error of the camera centre in metres, rotation error in degrees)."""
     t_err = jnp.linalg.norm(T_world_cam_gt[..., :3, 3] - T_world_cam_est[..., :3, 3], axis=-1)
     return t_err, rotation_error_deg(T_world_cam_gt[..., :3, :3], T_world_cam_est[..., :3, :3])
