@@ -33,6 +33,8 @@ class Camera:
     ``width`` and ``height`` are static (they fix array shapes).
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     fx: Float[ArrayLike, "..."]
     fy: Float[ArrayLike, "..."]
     cx: Float[ArrayLike, "..."]

@@ -93,6 +93,8 @@ class MatchMap:
         chunk: rows per chunk (static).
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     desc: Float[Array, "c k d"]
     index: Int[Array, "n"]
     num_points: Int[Array, ""]

@@ -88,6 +88,8 @@ class HashGrid:
         dense_dims: (nx, ny, nz) of ``occupied_dense``, or None (use ``occupied_keys``).
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     xyz: Float[Array, "p1 3"]
     xyz_soa: Float[Array, "3 p1"]
     origin: Float[Array, "3"]

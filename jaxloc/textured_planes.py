@@ -31,6 +31,8 @@ class TexturedPlanes:
         (0, 0) at the corner, u along axis_u.
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     corner_world: Float[Array, "p 3"]
     axis_u_world: Float[Array, "p 3"]
     axis_v_world: Float[Array, "p 3"]

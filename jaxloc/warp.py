@@ -122,6 +122,8 @@ class WarpProblem:
         weight: (N,) fixed per-pixel weights w_i >= 0 (blank-depth mask x robust weight).
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     query_rgb: Float[Array, "h w 3"]
     camera: Camera
     xyz_cam: Float[Array, "n 3"]

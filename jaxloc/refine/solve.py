@@ -68,6 +68,8 @@ class RefineResult:
     the returned pose, left perturbation of T_cam_world.
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     T_world_cam: Float[Array, "... 4 4"]
     status: Int[Array, "..."]
     cost_initial: Float[Array, "..."]
