@@ -17,7 +17,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import flax.linen as nn
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxloc.field import positional_encoding
 from jaxloc.geometry import Camera
@@ -34,7 +34,7 @@ class Adaptation(nn.Module):
     width: int
 
     @nn.compact
-    def __call__(self, descriptor: Float[Array, "... d"], xyz_unit: Float[Array, "... 3"]):
+    def __call__(self, descriptor: Float[ArrayLike, "... d"], xyz_unit: Float[ArrayLike, "... 3"]):
         h = jnp.concatenate([descriptor, positional_encoding(xyz_unit, _POS_FREQS)], -1)
         for _ in range(3):
             h = nn.leaky_relu(nn.Dense(self.width)(h))
@@ -42,7 +42,7 @@ class Adaptation(nn.Module):
         return out[..., :-1], out[..., -1]
 
 
-def bce_with_logits(logit: Float[Array, "n"], label: Float[Array, "n"]) -> Float[Array, ""]:
+def bce_with_logits(logit: Float[Array, "n"], label: Float[ArrayLike, "n"]) -> Float[Array, ""]:
     """Mean binary cross-entropy for soft labels in [0, 1] (numerically stable)."""
     return jnp.mean(jnp.maximum(logit, 0) - logit * label + jnp.log1p(jnp.exp(-jnp.abs(logit))))
 

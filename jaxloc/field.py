@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
-from jaxtyping import Array, Bool, Float, UInt8, UInt32
+from jaxtyping import Array, ArrayLike, Bool, Float, UInt8, UInt32
 
 from jaxloc.configs import FieldConfig
 
@@ -48,7 +48,7 @@ _MIN_OWN = 0.02        # colour weight floor of a texel read entirely off the po
 _MIN_COS = 0.1         # rays more grazing than this to a point's plane read the patch at x itself
 
 
-def positional_encoding(x: Float[Array, "... c"], n_freqs: int) -> Float[Array, "... e"]:
+def positional_encoding(x: Float[ArrayLike, "... c"], n_freqs: int) -> Float[ArrayLike, "... e"]:
     """NeRF encoding [x, sin(2^l pi x), cos(2^l pi x)]_{l < n_freqs}; e = c (1 + 2 n_freqs)."""
     if n_freqs == 0:
         return x
