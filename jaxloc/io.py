@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import numpy.typing as npt
 
 from jaxloc.errors import JaxlocError
 
@@ -92,7 +93,7 @@ def atomic_write_json(path: Path, obj: Any, indent: int | None = 1) -> Path:
     return atomic_write_text(path, text)
 
 
-def atomic_savez(path: Path, **arrays: np.ndarray) -> Path:
+def atomic_savez(path: Path, **arrays: npt.ArrayLike) -> Path:
     """``np.savez`` to ``path`` (kept exactly as named: no ``.npz`` appended), atomically."""
     buf = _io.BytesIO()
     np.savez(buf, **arrays)
