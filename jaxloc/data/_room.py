@@ -113,7 +113,7 @@ class Part:
     scale: np.ndarray
 
 
-def _tint(rng: np.random.Generator, grey: bool) -> np.ndarray:
+def _tint(rng: np.random.Generator, grey: bool | np.bool_) -> np.ndarray:
     """An RGB multiplier with max 1: a random colour for a grey photo, near-white otherwise."""
     if grey:
         hue, sat = rng.uniform(0, 2 * np.pi), rng.uniform(0.25, 0.6)

@@ -228,7 +228,7 @@ def reference_trajectory(rng: np.random.Generator, size: tuple[float, float, flo
                      for i in range(n)])
 
 
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray | np.floating:
     """Angle (deg) of R_a^T R_b, broadcast over leading dimensions."""
     tr = np.einsum("...ij,...ij->...", R_a, R_b)
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))

@@ -407,7 +407,7 @@ def load_tum(data_dir=None, scene: Optional[str] = None, ref_step: Optional[int]
     camera = check_intrinsics(camera, f"TUM intrinsics ({intr_source})")
     key = _camera_key(camera, intr.distortion)
 
-    def make(k: int) -> Frame:
+    def make(k: int | np.integer) -> Frame:
         _, rgb_name, depth_name, T = kept[k]
         rgb_path, depth_path = root / rgb_name, root / depth_name
         for p, listed in ((rgb_path, "rgb.txt"), (depth_path, "depth.txt")):
