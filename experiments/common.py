@@ -37,9 +37,16 @@ DIGEST_MARK = "code digest:"
 
 
 def _strip_docstrings(tree):
+    """``tree`` without docstrings and type annotations (neither computes a figure)."""
     import ast
 
     for node in ast.walk(tree):
+        if isinstance(node, ast.arg):
+            node.annotation = None
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            node.returns = None
+        elif isinstance(node, ast.AnnAssign):
+            node.annotation = ast.Constant(None)
         body = getattr(node, "body", None)
         if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
                 and isinstance(getattr(body[0], "value", None), ast.Constant)
@@ -50,8 +57,9 @@ def _strip_docstrings(tree):
 
 def code_digest() -> str:
     """sha256 (first 16 hex digits) of the code that computes the tables: every module of
-    ``jaxloc/`` (except presentation and CLI plumbing) as its syntax tree without docstrings,
-    so comments, docstrings and formatting do not change it, any change to the code does.
+    ``jaxloc/`` (except presentation and CLI plumbing) as its syntax tree without docstrings
+    and type annotations, so comments, docstrings, annotations and formatting do not change
+    it, any other change to the code does.
 
     Each results file records it; ``tests/test_experiments.py`` fails when a table was made
     by other code than the checkout's, i.e. when it must be rerun.

@@ -73,6 +73,8 @@ class NeuralMap:
             older jaxloc, or one built in memory) (static; a string so that it hashes).
     """
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     xyz_world: Float[Array, "p 3"]
     descriptors: Float[Array, "p d"]
     scores: Float[Array, "p"]

@@ -56,6 +56,8 @@ class Sampling:
     """Where rays are sampled: the neighbour grid of the field points (arrays, an argument of
     the jitted step) and the static range and candidate count along each ray."""
 
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
+
     grid: HashGrid
     voxel_size: float = struct.field(pytree_node=False)
     near: float = struct.field(pytree_node=False)
@@ -85,6 +87,8 @@ def far_for_depths(depths: Sequence[np.ndarray], fc: FieldConfig, voxel_size: fl
 @struct.dataclass
 class RayData:
     """Training frames and per-point inputs, device arrays (an argument of the jitted step)."""
+
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
 
     images: jax.Array        # (N, H, W, 3) uint8
     depths: jax.Array        # (N, H, W) float16 camera z, 0 = invalid
@@ -129,6 +133,8 @@ class TrainState:
     ``params``: ``{"field": flax params, "adapt": flax params, "points": {"colour": (P_f, 3)
     logits, "confidence": (P_f,) logits}}``.
     """
+
+    __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
 
     params: dict
     opt_state: Any

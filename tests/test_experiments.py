@@ -25,8 +25,9 @@ def test_digest_ignores_docstrings_and_comments_but_not_code(tmp_path, monkeypat
     a = ast.parse('def f(x):\n    """doc"""\n    return x + 1  # one\n')
     b = ast.parse('def f(x):\n    """other doc"""\n\n    return x + 1\n')
     c = ast.parse('def f(x):\n    """doc"""\n    return x + 2\n')
+    d = ast.parse('def f(x: "Float[Array, \'n\']") -> int:\n    return x + 1\n')
     dump = lambda t: ast.dump(common._strip_docstrings(t), annotate_fields=False)  # noqa: E731
-    assert dump(a) == dump(b)
+    assert dump(a) == dump(b) == dump(d)
     assert dump(a) != dump(c)
     assert re.fullmatch(r"[0-9a-f]{16}", common.code_digest())
 
