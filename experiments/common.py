@@ -37,7 +37,8 @@ DIGEST_MARK = "code digest:"
 
 
 def _strip_docstrings(tree):
-    """``tree`` without docstrings and type annotations (neither computes a figure)."""
+    """``tree`` without docstrings (module, class, function and attribute docstrings: every
+    statement that is a bare string) and type annotations: neither computes a figure."""
     import ast
 
     for node in ast.walk(tree):
@@ -47,11 +48,13 @@ def _strip_docstrings(tree):
             node.returns = None
         elif isinstance(node, ast.AnnAssign):
             node.annotation = ast.Constant(None)
-        body = getattr(node, "body", None)
-        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
-                and isinstance(getattr(body[0], "value", None), ast.Constant)
-                and isinstance(body[0].value.value, str)):
-            node.body = body[1:] or [ast.Pass()]
+        for field in ("body", "orelse", "finalbody"):
+            body = getattr(node, field, None)
+            if isinstance(body, list) and body:
+                kept = [st for st in body if not (isinstance(st, ast.Expr)
+                                                  and isinstance(st.value, ast.Constant)
+                                                  and isinstance(st.value.value, str))]
+                setattr(node, field, kept or [ast.Pass()])
     return tree
 
 

@@ -40,9 +40,8 @@ class EvalConfig:
     score_threshold: float = 0.0
     """S_t: only map points with learned score S >= S_t are matched (the paper: 0.7 for its
     score). Ours is a calibrated probability of a correct cross-view match; on the synthetic
-    scene (seed 0, 30 queries, keypoint points) every S_t > 0 cost recall: PnP recall at
-    5 cm / 5 deg 96.7 % at S_t = 0, 80 % at 0.1, 76.7 % at 0.3 -- so the default matches every
-    keypoint point (0.17 s) and S_t is the speed knob (``experiments/score_threshold.py``)."""
+    scene every S_t > 0 costs recall (``experiments/results/score_threshold.md``), so the
+    default matches every keypoint point and S_t is the speed knob."""
     max_keypoints: int = 1024
     """Query keypoints kept by the extractor."""
     ransac_iterations: int = 20000
@@ -53,8 +52,8 @@ class EvalConfig:
     """A second PnP-RANSAC at this tighter threshold; the pose with more keypoints within the
     polish core (threshold / 6 = 2 px) is kept (``jaxloc.pnp.solve_pnp(tight_threshold_px=)``).
     With repeated textures the 12 px consensus can favour a wrong pose (a twin location, or one
-    fitted to near-miss matches) that has fewer exact matches. Synthetic seed 0, 60 queries:
-    PnP recall 5 cm / 5 deg 93.3 % -> 98.3 %, PnP +28 ms/query. None (CLI: 0) = off."""
+    fitted to near-miss matches) that has fewer exact matches; the second RANSAC recovers
+    those queries for a small extra PnP time (README). None (CLI: 0) = off."""
     refine: bool = True
     """Run the rendering-based refinement after PnP."""
     check_consistency: bool = True

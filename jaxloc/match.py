@@ -45,8 +45,8 @@ from jaxloc.errors import JaxlocError
 
 DEFAULT_CHUNK = 1024
 """Map rows per loop step. 1024 queries x 1024 x float32 is a 4 MB similarity block, which
-stays in cache between the matmul and the reductions: measured ~1.3-1.9x faster than 4096-8192
-row chunks on the 2-core Xeon (benchmarks/bench_structure.py)."""
+stays in cache between the matmul and the reductions, where larger chunks spill
+(benchmarks/bench_structure.py compares chunk sizes)."""
 
 QUERY_BUCKET = 256
 """Queries are padded to a multiple of this many rows (one compile per bucket)."""
@@ -149,7 +149,7 @@ def _first_argmax(sim, best, axis: int, positions):
     """First index along ``axis`` where ``sim`` equals its maximum ``best`` (= np.argmax).
 
     Written as a min over an int32 mask: XLA's CPU variadic (value, index) reduce behind
-    jnp.argmax is ~3x slower than a plain reduce (measured in benchmarks/bench_structure.py).
+    jnp.argmax is several times slower than a plain reduce (benchmarks/bench_structure.py).
     """
     hit = sim == jnp.expand_dims(best, axis)
     return jnp.min(jnp.where(hit, jnp.expand_dims(positions, 1 - axis), _BIG_INDEX), axis=axis)
