@@ -10,6 +10,9 @@ mapping on cylinder sides; textures repeat with mirroring, so tiling has no seam
 Lambertian (view-independent, no shadows), two point lights below the ceiling and a
 directional one: ``albedo * (a + s max(0, n.l_sun) + sum_l I_l max(0, n.l_l) / (1 + d_l^2/r0^2))``.
 
+A building (:func:`building_layout`) is several such rooms in a row, partition walls with a
+doorway between neighbours, inside one shell.
+
 One module though over 400 lines: layout, mesh and shading share the part/material records
 and the texture atlas; split apart, each would import the others' internals.
 """
@@ -150,14 +153,9 @@ def _cylinder(rng, textures, cx, cy, radius, z0, z1) -> Part:
                 np.array([cx + radius, cy + radius, z1]), tex, tint, offset, scale)
 
 
-def room_layout(rng: np.random.Generator, textures: Textures,
-                size: tuple[float, float, float]) -> list[Part]:
-    """A closed room of ``size`` (Lx, Ly, Lz) with furniture along the walls and a centre table.
-
-    The walls' 1.2 m band holds cabinets, shelves, cylinders (bins, lamps) and framed pictures;
-    the middle of the room stays free for the camera except a small table at the centre.
-    """
-    lx, ly, lz = size
+def _shell(rng: np.random.Generator, textures: Textures,
+           size: tuple[float, float, float]) -> Part:
+    """The inward-facing box ``[0, size]``: floor, ceiling and four walls."""
     # six different photos: walls at 1.3-2 m per photo (an identical mirror-period copy is
     # >= 2.6 m away); floor and ceiling, seen at grazing angles, fine-grained ones at 0.4-0.8 m
     n = len(textures.names)
@@ -170,7 +168,25 @@ def room_layout(rng: np.random.Generator, textures: Textures,
     tint = np.stack([_tint(rng, textures.grey[i]) for i in tex])
     offset = rng.uniform(0, 2, size=(_SLOTS, 2))
     scale = np.r_[rng.uniform(1.3, 2.0, 4), rng.uniform(0.4, 0.8, 2), 1.0]
-    parts = [Part("room", np.zeros(3), np.array(size, float), tex, tint, offset, scale)]
+    return Part("room", np.zeros(3), np.array(size, float), tex, tint, offset, scale)
+
+
+def room_layout(rng: np.random.Generator, textures: Textures,
+                size: tuple[float, float, float],
+                keep_clear: tuple[tuple[int, float, float], ...] = ()) -> list[Part]:
+    """A closed room of ``size`` (Lx, Ly, Lz) with furniture along the walls and a centre table.
+
+    The walls' 1.2 m band holds cabinets, shelves, cylinders (bins, lamps) and framed pictures;
+    the middle of the room stays free for the camera except a small table at the centre.
+    ``keep_clear`` lists ``(wall, u0, u1)`` spans (walls 0: y = 0, 1: y = Ly, 2: x = 0,
+    3: x = Lx; ``u`` along the wall) where no furniture or picture goes (doorways); without
+    it the random draws, hence the layout, are those of a room without doors.
+    """
+    lx, ly, lz = size
+
+    def blocked(wall, u0, u1):
+        return any(w == wall and u0 < b and a < u1 for w, a, b in keep_clear)
+    parts = [_shell(rng, textures, size)]
 
     def place(u0, u1, depth, z0, z1, wall):
         """Box spanning [u0, u1] along ``wall``, ``depth`` deep from it, 3 cm off it."""
@@ -195,6 +211,8 @@ def room_layout(rng: np.random.Generator, textures: Textures,
             if cursor + width > end:
                 break
             u0, u1 = cursor, cursor + width
+            if kind != "gap" and blocked(wall, u0, u1):
+                kind = "gap"
             if kind == "cabinet":
                 depth, height = rng.uniform(0.4, 0.6), rng.uniform(0.6, 1.1)
                 parts.append(_box(rng, textures, *place(u0, u1, depth, 0.0, height, wall)))
@@ -237,6 +255,8 @@ def room_layout(rng: np.random.Generator, textures: Textures,
             w, h = rng.uniform(0.5, 1.0), rng.uniform(0.4, 0.7)
             c = rng.uniform(w / 2 + 0.2, length - w / 2 - 0.2)
             zc = rng.uniform(1.45, min(1.95, lz - h / 2 - 0.15))
+            if blocked(wall, c - w / 2, c + w / 2):
+                continue
             lo, hi = place(c - w / 2, c + w / 2, 0.015, zc - h / 2, zc + h / 2, wall)
             lo, hi = np.array(lo), np.array(hi)
             axis = 1 if wall < 2 else 0
@@ -262,6 +282,87 @@ def room_layout(rng: np.random.Generator, textures: Textures,
         parts.append(_box(rng, textures, np.r_[c - w, top], np.r_[c + w, top + rng.uniform(
             0.1, 0.3)]))
     return parts
+
+
+WALL_THICKNESS = 0.2   # m, partition walls between the rooms of a building
+DOOR_WIDTH = 0.9       # m
+DOOR_HEIGHT = 2.1      # m
+_DOOR_CLEAR = 0.3      # m of wall kept free of furniture on either side of a doorway
+
+
+@dataclasses.dataclass(frozen=True)
+class Building:
+    """Rooms in a row along x, separated by partition walls, each pair joined by a doorway.
+
+    Attributes:
+        parts: the solids: one inward-facing shell around all rooms, the partitions (solid
+            boxes with a door-sized hole) and every room's furniture.
+        rooms_lo, rooms_hi: (R, 3) interior box of each room (world, m).
+        doors_lo, doors_hi: (R - 1, 3) the doorway between room i and i + 1: the hole
+            through the partition, from room i's +x wall to room i + 1's -x wall.
+    """
+
+    parts: list[Part]
+    rooms_lo: np.ndarray
+    rooms_hi: np.ndarray
+    doors_lo: np.ndarray
+    doors_hi: np.ndarray
+
+
+def _partition(rng: np.random.Generator, textures: Textures, x0: float, x1: float,
+               door_y: tuple[float, float], ly: float, lz: float) -> list[Part]:
+    """Wall slab ``[x0, x1] x [0, ly] x [0, lz]`` minus the doorway ``door_y`` x [0, 2.1 m]:
+    three boxes of one material (beside the door on both sides, the lintel above)."""
+    material = _material(rng, textures, (1.3, 2.0))
+    (y0, y1), pieces = door_y, []
+    for lo, hi in (([x0, 0.0, 0.0], [x1, y0, lz]), ([x0, y1, 0.0], [x1, ly, lz]),
+                   ([x0, y0, DOOR_HEIGHT], [x1, y1, lz])):
+        pieces.append(Part("box", np.array(lo), np.array(hi), *material))
+    return pieces
+
+
+def building_layout(rng: np.random.Generator, textures: Textures, n_rooms: int,
+                    room_size: tuple[float, float, float],
+                    room_lengths: np.ndarray) -> Building:
+    """``n_rooms`` furnished rooms (:func:`room_layout`) of ``room_lengths`` (R,) along x and
+    the common depth and height of ``room_size`` (its first entry unused), partitions of
+    :data:`WALL_THICKNESS` between them, a doorway in each partition at a random y; no
+    furniture or picture in front of a doorway."""
+    _, ly, lz = room_size
+    x0 = np.concatenate([[0.0], np.cumsum(np.asarray(room_lengths) + WALL_THICKNESS)[:-1]])
+    total = float(x0[-1] + room_lengths[-1])
+    parts = [_shell(rng, textures, (total, ly, lz))]
+    doors_y = [tuple(float(v) for v in np.array([0.0, DOOR_WIDTH]) + rng.uniform(
+        1.0, ly - 1.0 - DOOR_WIDTH)) for _ in range(n_rooms - 1)]
+    for i in range(n_rooms):
+        lx = float(room_lengths[i])
+        clear = []
+        if i > 0:
+            clear.append((2, doors_y[i - 1][0] - _DOOR_CLEAR, doors_y[i - 1][1] + _DOOR_CLEAR))
+        if i < n_rooms - 1:
+            clear.append((3, doors_y[i][0] - _DOOR_CLEAR, doors_y[i][1] + _DOOR_CLEAR))
+        room = room_layout(rng, textures, (lx, ly, lz), keep_clear=tuple(clear))
+        shift = np.array([x0[i], 0.0, 0.0])
+        parts += [dataclasses.replace(p, lo=p.lo + shift, hi=p.hi + shift) for p in room[1:]]
+        if i < n_rooms - 1:
+            parts += _partition(rng, textures, x0[i] + lx, x0[i + 1], doors_y[i], ly, lz)
+    rooms_lo = np.stack([[x, 0.0, 0.0] for x in x0])
+    rooms_hi = np.stack([[x + lx, ly, lz] for x, lx in zip(x0, room_lengths)])
+    doors_lo = np.array([[x0[i] + room_lengths[i], doors_y[i][0], 0.0]
+                         for i in range(n_rooms - 1)]).reshape(-1, 3)
+    doors_hi = np.array([[x0[i + 1], doors_y[i][1], DOOR_HEIGHT]
+                         for i in range(n_rooms - 1)]).reshape(-1, 3)
+    return Building(parts, rooms_lo, rooms_hi, doors_lo, doors_hi)
+
+
+def building_lights(rng: np.random.Generator, building: Building) -> Lights:
+    """Two point lights per room (:func:`room_lights` in each room's frame) and one sun."""
+    per_room = [room_lights(rng, tuple(hi - lo)) for lo, hi in zip(building.rooms_lo,
+                                                                   building.rooms_hi)]
+    xyz = np.concatenate([l.xyz + lo for l, lo in zip(per_room, building.rooms_lo)])
+    first = per_room[0]
+    return Lights(xyz, np.concatenate([l.intensity for l in per_room]), first.r0,
+                  first.sun_dir, first.sun, first.ambient)
 
 
 @dataclasses.dataclass(frozen=True)

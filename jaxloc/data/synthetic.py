@@ -20,7 +20,10 @@ fallback). Colour averages a 4-sample rotated grid per pixel; depth is the camer
 extra ray through the pixel centre, exact up to float32 ray casting and the 1/6553.5 m PNG step.
 Deterministic: the same seed gives byte-identical files.
 
-CLI: ``python -m jaxloc.data.synthetic OUT --seed N``.
+``--rooms N`` makes a building instead: N such rooms in a row, partition walls with a doorway
+between neighbours, each room with its own reference loop and queries.
+
+CLI: ``python -m jaxloc.data.synthetic OUT --seed N [--rooms N]``.
 
 One module though over 400 lines: the ray caster, the trajectories and the writer are the
 one generator of the one synthetic layout; its room (geometry, textures) is ``_room.py``.
@@ -340,9 +343,13 @@ class SceneSpec:
 
 
 def build_scene(seed: int, width: int, height: int, num_references: int, num_queries: int,
-                focal: Optional[float] = None,
-                ray_backend: str = "auto") -> tuple[SceneSpec, RayCaster]:
-    """Room, lights, trajectory and query poses of ``seed`` (deterministic; no files)."""
+                focal: Optional[float] = None, ray_backend: str = "auto",
+                rooms: int = 1) -> tuple[SceneSpec, RayCaster]:
+    """Room, lights, trajectory and query poses of ``seed`` (deterministic; no files);
+    a building of ``rooms`` rooms (:func:`build_building_scene`) when ``rooms > 1``."""
+    if rooms > 1:
+        return build_building_scene(seed, width, height, num_references, num_queries, rooms,
+                                    focal, ray_backend)
     rng = np.random.default_rng(seed)
     size = (float(rng.uniform(4.6, 5.8)), float(rng.uniform(3.8, 4.6)),
             float(rng.uniform(2.5, 2.9)))
@@ -359,6 +366,65 @@ def build_scene(seed: int, width: int, height: int, num_references: int, num_que
              "num_triangles": int(len(mesh.faces)), "textures": list(textures.names),
              "ray_backend": caster.backend}
     return SceneSpec(World(mesh, textures, lights), cam, refs_T, queries_T, facts), caster
+
+
+class _ShiftedCaster(RayCaster):
+    """A :class:`RayCaster` seen from a frame translated by ``offset`` (a room's own frame)."""
+
+    def __init__(self, caster: RayCaster, offset: np.ndarray):  # noqa: no super(): a view
+        self.caster, self.offset, self.backend = caster, offset.astype(np.float32), caster.backend
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.caster.cast(origins + self.offset, dirs)
+
+
+def _shift(T: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    T = T.copy()
+    T[..., :3, 3] += offset
+    return T
+
+
+def build_building_scene(seed: int, width: int, height: int, num_references: int,
+                         num_queries: int, rooms: int, focal: Optional[float] = None,
+                         ray_backend: str = "auto") -> tuple[SceneSpec, RayCaster]:
+    """A building of ``rooms`` furnished rooms in a row joined by doorways
+    (:func:`jaxloc.data._room.building_layout`): each room has its own reference loop and
+    queries (references and queries split evenly over the rooms, the first rooms taking the
+    remainder), obeying :class:`QueryRules` inside their room."""
+    if rooms < 1 or num_references < 2 * rooms:
+        raise JaxlocError(f"synthetic: {rooms} room(s) need >= 2 references each (got "
+                          f"{num_references}); pass more --num-references or fewer --rooms")
+    rng = np.random.default_rng(seed)
+    size = (0.0, float(rng.uniform(3.8, 4.6)), float(rng.uniform(2.5, 2.9)))
+    lengths = rng.uniform(4.6, 5.8, rooms)
+    textures = _room.load_textures()
+    building = _room.building_layout(rng, textures, rooms, size, lengths)
+    mesh = _room.room_mesh(building.parts)
+    lights = _room.building_lights(rng, building)
+    caster = RayCaster(mesh.vertices, mesh.faces, ray_backend)
+    cam = Intrinsics.default(width, height, focal)
+    refs, queries = [], []
+    for i, (n_ref, n_q) in enumerate(zip(_split(num_references, rooms),
+                                         _split(num_queries, rooms))):
+        lo, room = building.rooms_lo[i], tuple(building.rooms_hi[i] - building.rooms_lo[i])
+        refs_room = reference_trajectory(rng, room, n_ref)
+        q = sample_queries(rng, room, np.array(room[:2]) / 2, _ShiftedCaster(caster, lo), cam,
+                           refs_room, n_q)
+        refs.append(_shift(refs_room, lo))
+        queries.append(_shift(q, lo))
+    facts = {"rooms": rooms, "rooms_lo_m": building.rooms_lo.round(6).tolist(),
+             "rooms_hi_m": building.rooms_hi.round(6).tolist(),
+             "doors_lo_m": building.doors_lo.round(6).tolist(),
+             "doors_hi_m": building.doors_hi.round(6).tolist(),
+             "num_parts": len(building.parts), "num_triangles": int(len(mesh.faces)),
+             "textures": list(textures.names), "ray_backend": caster.backend}
+    return SceneSpec(World(mesh, textures, lights), cam, np.concatenate(refs),
+                     np.concatenate(queries), facts), caster
+
+
+def _split(n: int, parts: int) -> list[int]:
+    """``n`` split into ``parts`` near-equal counts, the first ones taking the remainder."""
+    return [n // parts + (i < n % parts) for i in range(parts)]
 
 
 def _format_pose(T: np.ndarray) -> str:
@@ -428,7 +494,7 @@ def _workers_can_start() -> bool:
 def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
              num_references: int = 200, num_queries: int = 60, focal: Optional[float] = None,
              antialias: bool = True, workers: Optional[int] = None,
-             progress: bool = True, ray_backend: str = "auto") -> Path:
+             progress: bool = True, ray_backend: str = "auto", rooms: int = 1) -> Path:
     """Write the synthetic scene of ``seed`` to ``out_dir`` (layout in the module docstring).
 
     Args:
@@ -443,6 +509,8 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         progress: show a tqdm bar.
         ray_backend: ``"auto"``, ``"embree"`` or ``"trimesh"`` (see :class:`RayCaster`); the
             backends agree to float32 precision, so the files do not depend on it in practice.
+        rooms: 1 = the room; more = a building of that many rooms joined by doorways
+            (:func:`build_building_scene`), for maps of millions of points.
     Returns:
         ``out_dir``. ``scene.json`` is written last, so its presence marks a complete scene.
     """
@@ -455,7 +523,7 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
                           f"{num_references}, {num_queries})")
     out_dir = prepare_out_dir(Path(out_dir))
     spec, caster = build_scene(seed, width, height, num_references, num_queries, focal,
-                               ray_backend)
+                               ray_backend, rooms)
     folders = {"ref": out_dir / "results", "query": out_dir / "query" / "results"}
     (out_dir / "scene.json").unlink(missing_ok=True)
     for f in folders.values():
@@ -520,6 +588,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="reference frames (default: %(default)s)")
     parser.add_argument("--num-queries", type=nonneg_int, default=60,
                         help="query frames (default: %(default)s)")
+    parser.add_argument("--rooms", type=positive_int, default=1,
+                        help="rooms: more than 1 makes a building of rooms in a row joined by "
+                             "doorways (default: %(default)s)")
     parser.add_argument("--no-antialias", action="store_true",
                         help="one colour sample per pixel instead of 4 (faster, aliased)")
     parser.add_argument("--workers", type=positive_int, default=None,
@@ -532,7 +603,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     t0 = time.perf_counter()
     out = generate(args.out, seed=args.seed, width=args.width, height=args.height,
                    num_references=args.num_references, num_queries=args.num_queries,
-                   antialias=not args.no_antialias, workers=args.workers)
+                   antialias=not args.no_antialias, workers=args.workers, rooms=args.rooms)
     print(f"wrote {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
