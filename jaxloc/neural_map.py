@@ -115,10 +115,56 @@ def _checksum(arrays) -> np.ndarray:
 
     h = hashlib.sha256()
     for name in sorted(k for k in arrays if k != _CHECKSUM):
-        a = np.ascontiguousarray(arrays[name])
+        a = arrays[name]
+        a = np.ascontiguousarray(a() if callable(a) else a)
         h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
-        h.update(a.tobytes())
+        h.update(a.reshape(-1).view(np.uint8))   # the bytes in place: no copy of a big array
+        del a   # a memory-mapped member: its pages leave the process once hashed
     return np.frombuffer(h.hexdigest().encode(), np.uint8)
+
+
+def _npz_members(path: Path) -> dict:
+    """name -> zero-argument function returning that array of the ``.npz`` at ``path``,
+    memory-mapped read-only (``np.memmap``) where the member is stored uncompressed, as
+    ``np.savez`` writes it; read whole otherwise (compressed, object or empty arrays).
+
+    Each call maps afresh and nothing keeps a mapping, so a caller that drops an array
+    before asking for the next holds one member's pages at a time, not the file's. The zip
+    CRC-32 is not checked on a mapped member: :func:`load_map` maps only maps that carry
+    their own sha256 checksum, which covers every byte.
+    """
+    import zipfile
+
+    members = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        for info in zf.infolist():
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            spec = None
+            if info.compress_type == zipfile.ZIP_STORED:
+                f.seek(info.header_offset)
+                local = f.read(30)
+                if local[:4] != b"PK\x03\x04":
+                    raise ValueError(f"bad local header of {info.filename}")
+                start = (info.header_offset + 30 + int.from_bytes(local[26:28], "little")
+                         + int.from_bytes(local[28:30], "little"))
+                f.seek(start)
+                header = {(1, 0): np.lib.format.read_array_header_1_0,
+                          (2, 0): np.lib.format.read_array_header_2_0}.get(
+                    np.lib.format.read_magic(f))
+                shape, fortran, dtype = header(f) if header else ((0,), False, np.dtype(object))
+                if not dtype.hasobject and int(np.prod(shape)) > 0:
+                    spec = (f.tell(), shape, "F" if fortran else "C", dtype)
+                    if spec[0] + int(np.prod(shape)) * dtype.itemsize > start + info.file_size:
+                        raise ValueError(f"member {info.filename} is truncated")
+
+            def read(name=name, spec=spec):
+                if spec is None:
+                    with np.load(path, allow_pickle=False) as z:
+                        return z[name]
+                offset, shape, order, dtype = spec
+                return np.memmap(path, dtype, "r", offset, shape, order)
+            members[name] = read
+    return members
 
 
 def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
@@ -184,10 +230,16 @@ class _CorruptMap(Exception):
     """A map file whose arrays do not match its checksum."""
 
 
-def load_map(run_dir: Path) -> NeuralMap:
+def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
     """Read ``run_dir/map.npz`` (or a path to the file); one-line error when missing, corrupt
     or not matching its checksum. A map of version 3 or 4 (no checksum, no provenance) loads
-    with a one-line warning, once per file."""
+    with a one-line warning, once per file.
+
+    With ``mmap`` (the default) a map with a checksum is read member by member from a
+    memory map (:func:`_npz_members`): hashing and conversion hold one member's pages at a
+    time instead of the whole file, which matters for maps of millions of points; the result
+    equals ``mmap=False`` bit for bit. Maps without a checksum are always read whole (the zip
+    CRC-32 is then their only check)."""
     path = Path(run_dir)
     if path.is_dir():
         path = path / MAP_FILE
@@ -203,18 +255,22 @@ def load_map(run_dir: Path) -> NeuralMap:
             if version == 3 and "rgb_grad" in z.files and np.any(z["rgb_grad"] != 0):
                 raise _StaleMap("map of the first-order colour model (version 3 with colour "
                                 "gradients), which this jaxloc no longer renders")
-            every = {k: z[k] for k in z.files}
+            mapped = mmap and _CHECKSUM in z.files
+            every = _npz_members(path) if mapped else {k: z[k] for k in z.files}
         if _CHECKSUM in every:
-            if not np.array_equal(every[_CHECKSUM], _checksum(every)):
+            stored = every[_CHECKSUM]
+            if not np.array_equal(stored() if mapped else stored, _checksum(every)):
                 raise _CorruptMap()
         elif version >= 5:
             raise _CorruptMap()
         a = {k: every[k] for k in _MAP_ARRAYS}
-        meta = json.loads(a["meta"].tobytes().decode())
-        params = serialization.msgpack_restore(a["field_params"].tobytes())
-        is_kp = a["is_keypoint"].astype(bool)
-        desc = np.zeros((len(is_kp), a["descriptors_q"].shape[1]), np.float32)
-        desc[is_kp] = dequantise_descriptors(a["descriptors_q"], a["descriptors_scale"])
+        if not mapped:
+            a = {k: (lambda v=v: v) for k, v in a.items()}
+        meta = json.loads(a["meta"]().tobytes().decode())
+        params = serialization.msgpack_restore(a["field_params"]().tobytes())
+        is_kp = np.asarray(a["is_keypoint"](), bool)
+        desc = np.zeros((len(is_kp), a["descriptors_q"]().shape[1]), np.float32)
+        desc[is_kp] = dequantise_descriptors(a["descriptors_q"](), a["descriptors_scale"]())
     except _StaleMap as e:
         raise JaxlocError(f"{path}: {e}; retrain with python -m jaxloc.train") from None
     except Exception as e:  # zip, numpy, json and msgpack errors of a truncated/corrupt file
@@ -229,17 +285,21 @@ def load_map(run_dir: Path) -> NeuralMap:
               "checksum and no record of its scene, so neither corruption nor a map of another "
               "scene can be detected; retrain to add them", file=sys.stderr)
     cfg = FieldConfig(**meta["field_config"])
-    xyz = a["xyz_world"].astype(np.float32)
-    n_f = a["features"].shape[0]
+    xyz = np.array(a["xyz_world"](), np.float32)
+    n_f = a["features"]().shape[0]
     grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
+
+    def device(name, dtype=None):  # one member at a time: mapped pages dropped after the copy
+        return jnp.array(a[name](), dtype)
+
     return NeuralMap(
         xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc),
-        scores=jnp.asarray(a["scores"], jnp.float32), is_keypoint=jnp.asarray(a["is_keypoint"]),
-        features=jnp.asarray(a["features"], jnp.float32), rgb=jnp.asarray(a["rgb"], jnp.float32),
-        patch=jnp.asarray(a["patch"]), patch_A=jnp.asarray(a["patch_A"], jnp.float32),
-        normal=jnp.asarray(a["normal"], jnp.float32), patch_mask=jnp.asarray(a["patch_mask"]),
+        scores=device("scores", jnp.float32), is_keypoint=jnp.asarray(is_kp),
+        features=device("features", jnp.float32), rgb=device("rgb", jnp.float32),
+        patch=device("patch"), patch_A=device("patch_A", jnp.float32),
+        normal=device("normal", jnp.float32), patch_mask=device("patch_mask"),
         patch_half=int(meta.get("patch_half", 0)),
-        confidence=jnp.asarray(a["confidence"], jnp.float32), grid=grid,
+        confidence=device("confidence", jnp.float32), grid=grid,
         field_params=jax.tree_util.tree_map(jnp.asarray, params), field_config=cfg,
         voxel_size=float(meta["voxel_size"]), near=float(meta["near"]), far=float(meta["far"]),
         n_candidates=int(meta["n_candidates"]), extractor=str(meta["extractor"]),

@@ -152,3 +152,43 @@ def test_version_4_map_without_checksum_loads_with_one_warning(tmp_path, capsys)
     load_map(v4)
     assert capsys.readouterr().err == ""   # once per file
     np.testing.assert_array_equal(np.asarray(back.xyz_world), np.asarray(load_map(path).xyz_world))
+
+
+def test_memory_mapped_load_equals_the_plain_load(tmp_path):
+    import jax
+
+    from jaxloc.neural_map import _npz_members
+
+    nmap = plane_map(voxel=0.02, half=0.2)
+    nmap = nmap.replace(is_keypoint=jnp.asarray(np.arange(nmap.num_points) % 4 == 0))
+    path = save_map(nmap, tmp_path)
+    members = _npz_members(path)
+    with np.load(path) as z:
+        assert sorted(members) == sorted(z.files)
+        for name in z.files:
+            got = members[name]()
+            assert isinstance(got, np.memmap)   # np.savez stores uncompressed: all mapped
+            np.testing.assert_array_equal(got, z[name])
+            assert got.dtype == z[name].dtype and got.shape == z[name].shape
+    mapped, plain = load_map(path, mmap=True), load_map(path, mmap=False)
+    leaves_m, tree_m = jax.tree_util.tree_flatten(mapped)
+    leaves_p, tree_p = jax.tree_util.tree_flatten(plain)
+    assert tree_m == tree_p
+    for m, p in zip(leaves_m, leaves_p):
+        assert m.dtype == p.dtype
+        np.testing.assert_array_equal(np.asarray(m), np.asarray(p))
+    # a flipped byte inside a mapped member is still caught by the checksum
+    _flip_byte_of(path, "patch")
+    with pytest.raises(JaxlocError, match="checksum mismatch"):
+        load_map(path, mmap=True)
+
+
+def test_compressed_members_are_read_whole(tmp_path):
+    from jaxloc.neural_map import _npz_members
+
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    np.savez_compressed(tmp_path / "c.npz", a=a, e=np.zeros((0, 3)))
+    got = _npz_members(tmp_path / "c.npz")
+    assert not isinstance(got["a"](), np.memmap)
+    np.testing.assert_array_equal(got["a"](), a)
+    assert got["e"]().shape == (0, 3)
