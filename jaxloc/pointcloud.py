@@ -127,6 +127,52 @@ def voxel_downsample(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
     return np.sort(order[first])
 
 
+_DOWNSAMPLE_CHUNK = 4_000_000  # rows per step of voxel_downsample_chunked
+
+
+def voxel_downsample_chunked(xyz: np.ndarray, voxel_size: float,
+                             chunk: int = _DOWNSAMPLE_CHUNK) -> np.ndarray:
+    """:func:`voxel_downsample` (the same indices, bit for bit) holding int64 work arrays of
+    ``chunk`` rows instead of all rows, for the hundreds of millions of back-projected pixels
+    of a building-sized map.
+
+    Two passes over row chunks: the bounds of the voxel coordinates (for the same key packing),
+    then each chunk's own winner per voxel (closest to the voxel centre, lowest row on ties);
+    the winners of all chunks are reduced by the same rule. The closest point of a voxel is the
+    closest among the chunks' winners, and a chunk's winner on a tie is its lowest row, so the
+    result equals the one-pass sort.
+    """
+    n = xyz.shape[0]
+    if n <= chunk:
+        return voxel_downsample(xyz, voxel_size)
+    starts = range(0, n, chunk)
+    lo = np.min([np.floor(xyz[s:s + chunk] / voxel_size).min(0) for s in starts], 0)
+    hi = np.max([np.floor(xyz[s:s + chunk] / voxel_size).max(0) for s in starts], 0)
+    lo = lo.astype(np.int64)
+    dims = hi.astype(np.int64) - lo + 1
+    keys, d2s, rows = [], [], []
+    for s in starts:
+        part = xyz[s:s + chunk]
+        qa = np.floor(part / voxel_size).astype(np.int64)
+        d2 = np.sum((part - (qa + 0.5) * voxel_size) ** 2, -1)
+        q = qa - lo
+        key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+        win = _first_per_key(key, d2)
+        keys.append(key[win])
+        d2s.append(d2[win])
+        rows.append(win + s)
+    key, d2, row = (np.concatenate(a) for a in (keys, d2s, rows))
+    return np.sort(row[_first_per_key(key, d2)])   # rows ascend: ties keep the lowest row
+
+
+def _first_per_key(key: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """Positions of the smallest ``d2`` of each distinct ``key`` (lowest position on ties)."""
+    order = np.lexsort((d2, key))
+    first = np.ones(order.size, bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return order[first]
+
+
 def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """(H, W, C) image at (M, 2) sub-pixel positions (clamped at the border) -> (M, C)."""
     H, W = img.shape[:2]
@@ -286,10 +332,10 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     uv = np.concatenate(dense_uv)
     src = np.concatenate(dense_src)
     voxel = float(config.voxel_size)
-    keep = voxel_downsample(xyz, voxel)
+    keep = voxel_downsample_chunked(xyz, voxel)
     while keep.size > config.max_dense_points:
         voxel *= 1.25
-        keep = voxel_downsample(xyz, voxel)
+        keep = voxel_downsample_chunked(xyz, voxel)
     xyz, uv, src = xyz[keep], uv[keep], src[keep]
 
     rgb = np.zeros((len(xyz), 3), np.float32)

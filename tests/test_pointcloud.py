@@ -190,3 +190,15 @@ def test_patch_mask_marks_the_texels_beyond_a_depth_edge_not_a_slanted_plane():
     _, _, mask = extract_patches(img, cam, T, uv, xyz[sel], 3, edge, nrm)
     bits = np.array([(int(mask[0, j // 32]) >> (j % 32)) & 1 for j in range(49)]).reshape(7, 7)
     np.testing.assert_array_equal(bits, np.tile((np.arange(7) - 3 + 24 < 26), (7, 1)))
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 100, 10_000])
+def test_chunked_voxel_downsample_equals_the_one_pass(chunk):
+    from jaxloc.pointcloud import voxel_downsample_chunked
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(-0.3, 0.5, (500, 3)).astype(np.float32)
+    xyz[100:150] = xyz[:50]                    # exact duplicates: ties broken by the lower row
+    xyz[200:220] = np.float32(0.05)            # many points on one voxel centre
+    np.testing.assert_array_equal(voxel_downsample_chunked(xyz, 0.1, chunk),
+                                  voxel_downsample(xyz, 0.1))
