@@ -12,8 +12,10 @@ seconds, not PSNR).
 Each size runs in two subprocesses, so that each peak RSS (``ru_maxrss``) belongs to one
 stage: ``make`` tiles the map and writes it (:func:`jaxloc.neural_map.save_map`); ``use``
 loads it (:func:`jaxloc.neural_map.load_map`, which rebuilds the neighbour grid), prepares
-the :class:`jaxloc.eval.Localiser` and localises the default scene's first queries. The first
-query compiles; the seconds are the median over the others.
+the :class:`jaxloc.eval.Localiser` and localises the default scene's first queries (the first
+compiles; the seconds are the median over the others); ``train`` tiles the map's training
+cloud the same way and runs a few training steps and the bake on it. ``base_rss_gb`` is the
+peak before the map is touched (the scene and the extractor), which small maps stay under.
 """
 
 from __future__ import annotations
@@ -230,8 +232,7 @@ def _child(stage: str, n_points: int, out: Path) -> dict:
 
 
 def run(quick: bool) -> dict:
-    _base_map()  # train or load the cached map once, outside the measured children
-    results, rows = {}, []
+    results, rows = {}, []   # the first make child trains the cached map if it is absent
     for n in _QUICK_SIZES if quick else _FULL_SIZES:
         with tempfile.TemporaryDirectory(prefix="jaxloc-scale-") as tmp:
             made = _child("make", n, Path(tmp))
