@@ -25,6 +25,13 @@ class PointCloudConfig:
     """Detected keypoints per reference frame back-projected as extra points (0 = none)."""
     max_depth: float = 20.0
     """Depth (m) above which depth pixels are treated as invalid."""
+    depth_edge_rel: float = 0.05
+    """Depth pixels within ``depth_edge_px`` of a depth discontinuity (a neighbour's depth
+    differs by more than this fraction, or a neighbour has no depth) are not back-projected:
+    a depth sensor's flying pixels between two surfaces and its edges misregistered to
+    colour (:func:`jaxloc.pointcloud.depth_edges`). 0 = keep every valid pixel."""
+    depth_edge_px: int = 1
+    """Half-width (pixels) of the window that test looks at."""
     patch_half: int = 3
     """> 0: each dense point keeps a (2h+1)^2 pixel patch of its source image (uint8) that the
     field's base colour reads where the ray meets the point's tangent plane (a point-local

@@ -84,9 +84,34 @@ class PointCloud:
         return PointCloud(**kw)
 
 
+def depth_edges(depth: np.ndarray, rel_tol: float, radius: int = 1) -> np.ndarray:
+    """(H, W) bool: the valid pixels within ``radius`` pixels (a square window) of a depth
+    discontinuity, i.e. with a neighbour whose depth differs by more than ``rel_tol`` times
+    their own, or a neighbour without depth (0 or non-finite).
+
+    A depth sensor interpolates across a discontinuity: the pixels there ("flying pixels")
+    lie between the two surfaces, in free space, and a structured-light sensor's edge is also
+    shifted by a few pixels against the colour image, so a point back-projected there carries
+    the colour of the other surface. Invalid pixels are never flagged (they are dropped
+    anyway); ``radius`` 0 flags nothing.
+    """
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float64)
+    H, W = z.shape
+    pad = np.pad(z, radius, mode="edge")
+    edge = np.zeros((H, W), bool)
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            if du or dv:
+                zn = pad[radius + dv:radius + dv + H, radius + du:radius + du + W]
+                edge |= (zn <= 0) | (np.abs(zn - z) > rel_tol * z)
+    return edge & (z > 0)
+
+
 def backproject(camera: Camera, T_world_cam: np.ndarray, depth: np.ndarray, stride: int = 1,
-                max_depth: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project every ``stride``-th valid depth pixel.
+                max_depth: float = np.inf, edge_rel: float = 0.0, edge_px: int = 1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project every ``stride``-th valid depth pixel, without those on depth edges
+    (:func:`depth_edges` with ``edge_rel``, ``edge_px``; ``edge_rel`` 0 keeps them).
 
     Args:
         depth: (H, W) camera z in metres, 0 (or <= 0, non-finite, > max_depth) = invalid.
@@ -97,6 +122,8 @@ def backproject(camera: Camera, T_world_cam: np.ndarray, depth: np.ndarray, stri
     v, u = np.mgrid[0:H:stride, 0:W:stride]
     z = depth[v, u]
     ok = np.isfinite(z) & (z > 0) & (z <= max_depth)
+    if edge_rel > 0 and edge_px > 0:
+        ok &= ~depth_edges(depth, edge_rel, edge_px)[v, u]
     u, v, z = u[ok].astype(np.float32), v[ok].astype(np.float32), z[ok].astype(np.float32)
     return _unproject_world(camera, T_world_cam, np.stack([u, v], -1), z), np.stack([u, v], -1)
 
@@ -275,7 +302,7 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     dense_xyz, dense_uv, dense_src = [], [], []
     for k in range(n):
         xyz, uv = backproject(cameras[k], T_world_cams[k], depths[k], config.pixel_stride,
-                              config.max_depth)
+                              config.max_depth, config.depth_edge_rel, config.depth_edge_px)
         dense_xyz.append(xyz)
         dense_uv.append(uv)
         dense_src.append(np.full(len(xyz), k, np.int32))

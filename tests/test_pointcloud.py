@@ -6,7 +6,7 @@ import pytest
 from jaxloc.configs import PointCloudConfig
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, se3_exp
-from jaxloc.pointcloud import (PointCloud, backproject, build_point_cloud, keypoint_depth,
+from jaxloc.pointcloud import (PointCloud, backproject, build_point_cloud, depth_edges, keypoint_depth,
                                sample_bilinear, voxel_downsample)
 
 from _map_fixtures import PLANE_Z, PatchExtractor, plane_scene
@@ -190,3 +190,44 @@ def test_patch_mask_marks_the_texels_beyond_a_depth_edge_not_a_slanted_plane():
     _, _, mask = extract_patches(img, cam, T, uv, xyz[sel], 3, edge, nrm)
     bits = np.array([(int(mask[0, j // 32]) >> (j % 32)) & 1 for j in range(49)]).reshape(7, 7)
     np.testing.assert_array_equal(bits, np.tile((np.arange(7) - 3 + 24 < 26), (7, 1)))
+
+
+def _step_with_flying_pixels():
+    """A 1 m foreground (left) in front of a 2 m wall, a slanted (but smooth) wall, a column
+    of flying pixels halfway between them at the step, and a hole in the wall."""
+    H, W = 40, 60
+    v, u = np.mgrid[0:H, 0:W]
+    depth = (2.0 + 0.004 * u).astype(np.float32)    # slanted wall: 0.2 % per pixel, smooth
+    depth[:, :20] = 1.0
+    flying = np.zeros((H, W), bool)
+    flying[:, 20] = True
+    depth[flying] = 1.5                           # the sensor's interpolation across the step
+    depth[30:35, 40:45] = 0.0                     # a hole
+    return depth, flying
+
+
+def test_depth_edges_flag_flying_pixels_and_hole_borders_not_a_slanted_wall():
+    depth, flying = _step_with_flying_pixels()
+    edge = depth_edges(depth, 0.05, 1)
+    assert edge[flying].all()
+    # exactly the pixels within 1 px of the flying column or of the hole, and nothing else
+    want = np.zeros_like(flying)
+    want[:, 19:22] = True
+    hole = depth == 0
+    near_hole = np.zeros_like(hole)
+    near_hole[29:36, 39:46] = True
+    want = (want | near_hole) & ~hole
+    np.testing.assert_array_equal(edge, want)
+    assert not depth_edges(depth, 0.05, 0).any()
+
+
+def test_backproject_drops_flying_pixels_from_the_cloud():
+    """No back-projected point lies in the free space between the two surfaces."""
+    depth, flying = _step_with_flying_pixels()
+    cam = Camera.create(50.0, 50.0, 29.5, 19.5, 60, 40)
+    xyz_all, _ = backproject(cam, np.eye(4), depth)
+    xyz, uv = backproject(cam, np.eye(4), depth, edge_rel=0.05, edge_px=1)
+    between = lambda p: (p[:, 2] > 1.05) & (p[:, 2] < 1.95)  # noqa: E731
+    assert between(xyz_all).sum() == flying.sum()
+    assert between(xyz).sum() == 0
+    assert len(xyz) == int(((depth > 0) & ~depth_edges(depth, 0.05, 1)).sum())

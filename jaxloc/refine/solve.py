@@ -273,10 +273,10 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         if robust:
             w = jnp.sqrt(robust_weight(e2_f, config, scale_from(e2_f, validf, config)))
             r, J = r * w, J * w
-        return covariance_from(r, J, validf, log_left_jacobian(T_new_init))
+        return covariance_from(r, J, validf, log_left_jacobian(T_new_init), uv)
 
     cov = jax.lax.cond(refined, refined_covariance,
-                       lambda: covariance_from(r0, J0, valid0, jnp.eye(6, dtype=r0.dtype)))
+                       lambda: covariance_from(r0, J0, valid0, jnp.eye(6, dtype=r0.dtype), uv))
     return RefineResult(T_out, status, cost_initial, cost_final, nf.astype(jnp.int32), cov, steps)
 
 
