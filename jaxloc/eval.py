@@ -193,6 +193,10 @@ class Localiser:
         std_m, std_deg = self._pnp.pose_std(cov)
         record["pose_std_t_m"], record["pose_std_r_deg"] = (_finite_or_none(std_m),
                                                             _finite_or_none(std_deg))
+        # the covariance of the pose returned: the refinement's, or PnP's where it fell back
+        returned = cov if status is Status.REFINED else res.covariance
+        if returned is not None and np.all(np.isfinite(returned)):
+            record["covariance"] = np.asarray(returned, np.float64).tolist()
         return record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), times
 
 
@@ -209,6 +213,49 @@ def _errors(T_gt, T_est):
         return None, None
     t, r = pose_error(np.asarray(T_gt, np.float64), np.asarray(T_est, np.float64))
     return float(t), float(r)
+
+
+COVERAGE_CHI2_6DOF_95 = 12.592
+"""95 % quantile of the chi-square distribution with 6 degrees of freedom."""
+
+
+def covariance_calibration(T_gt, T_est, covariance) -> tuple[float, float] | None:
+    """(predicted camera-centre std in m, squared Mahalanobis distance of the truth) of a pose
+    ``T_est`` with its (6, 6) covariance (left perturbation of ``T_cam_world``, translation
+    first, :mod:`jaxloc.refine.covariance`): with ``T_cam_world_gt = exp(eps) T_cam_world_est``,
+    ``d2 = eps^T Sigma^-1 eps``; the truth lies in the 95 % ellipsoid when ``d2`` is at most
+    :data:`COVERAGE_CHI2_6DOF_95`. None without a covariance or ground truth."""
+    from jaxloc.geometry import se3_log
+    from jaxloc.pnp import pose_std
+
+    if T_gt is None or T_est is None or covariance is None:
+        return None
+    cov = np.asarray(covariance, np.float64)
+    eps = np.asarray(se3_log(np.linalg.inv(np.asarray(T_gt, np.float64))
+                             @ np.asarray(T_est, np.float64)), np.float64)
+    try:
+        d2 = float(eps @ np.linalg.solve(cov, eps))
+    except np.linalg.LinAlgError:
+        return None
+    return pose_std(cov)[0], d2
+
+
+def covariance_figures(records: Sequence[dict]) -> dict:
+    """``covariance_rank_corr`` (Spearman rank correlation between the predicted camera-centre
+    std and the actual translation error) and ``covariance_coverage_95`` (share of queries whose
+    truth lies in the 95 % ellipsoid) over the records that have both; None with fewer than 3."""
+    from scipy.stats import spearmanr
+
+    rows = [r for r in records if r.get("covariance_d2") is not None
+            and r.get("covariance_std_t_m") is not None and r.get("t_err_m") is not None]
+    if len(rows) < 3:
+        return {"covariance_rank_corr": None, "covariance_coverage_95": None}
+    sig = np.array([r["covariance_std_t_m"] for r in rows])
+    err = np.array([r["t_err_m"] for r in rows])
+    rho = spearmanr(sig, err).statistic
+    return {"covariance_rank_corr": _finite_or_none(rho),
+            "covariance_coverage_95": float(np.mean([r["covariance_d2"] <= COVERAGE_CHI2_6DOF_95
+                                                     for r in rows]))}
 
 
 def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "sift",
@@ -386,6 +433,9 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
         rec["t_err_m"], rec["r_err_deg"] = _errors(frame.T_world_cam, T_ref)
         rec["T_world_cam_pnp"] = None if T_pnp is None else np.asarray(T_pnp).tolist()
         rec["T_world_cam"] = None if T_ref is None else np.asarray(T_ref).tolist()
+        cal = covariance_calibration(frame.T_world_cam, T_ref, rec.get("covariance"))
+        rec["covariance_std_t_m"], rec["covariance_d2"] = ((None, None) if cal is None else
+                                                           tuple(map(_finite_or_none, cal)))
         _write_json(qdir / f"{i:05d}.json", rec)
         records[i] = rec
         if rec["t_err_m"] is not None:
@@ -396,6 +446,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["s_per_query"] = float(np.mean([r["seconds"] for r in timed])) if timed else None
     results["s_per_query_stages"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in timed]))
                                      for k in STAGES} if timed else {}
+    results.update(covariance_figures(ordered))
     results["score_threshold"] = config.score_threshold
     results["num_map_points"] = int(len(np.asarray(nmap.scores)))
     results["num_matched_points"] = int(len(loc.keep))
@@ -403,7 +454,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
                                                    "pnp_r_err_deg", "inliers", "status",
                                                    "status_detail", "warnings",
                                                    "pnp_std_t_m", "pnp_std_r_deg",
-                                                   "pose_std_t_m", "pose_std_r_deg")}
+                                                   "pose_std_t_m", "pose_std_r_deg",
+                                                   "covariance_std_t_m", "covariance_d2")}
                           for r in ordered]
     results["scene"] = {"name": scene.name, "root": str(scene.root), **scene.metadata}
     _write_json(out_dir / "results.json", results)

@@ -104,3 +104,31 @@ def test_cli_help_lists_the_dataset_flag():
     p = subprocess.run([sys.executable, "-m", "jaxloc.eval", "--help"], capture_output=True,
                        text=True, timeout=120)
     assert p.returncode == 0 and "--dataset" in p.stdout and "--map" in p.stdout
+
+
+def test_covariance_calibration_is_the_mahalanobis_distance_of_a_known_offset():
+    """T_cam_world_gt = exp(eps) T_cam_world_est: d2 = eps^T Sigma^-1 eps in closed form for a
+    diagonal covariance, and the camera-centre std is the root of the translation trace."""
+    from jaxloc.eval import covariance_calibration
+    from jaxloc.geometry import se3_exp
+
+    T_gt = np.asarray(se3_exp(np.array([0.3, -0.1, 0.2, 0.1, 0.2, -0.3])), np.float64)
+    eps = np.array([0.01, -0.02, 0.005, 0.003, -0.001, 0.002])
+    T_est = T_gt @ np.asarray(se3_exp(eps), np.float64)
+    var = np.array([1e-4, 4e-4, 1e-4, 1e-5, 1e-5, 4e-6])
+    std_t, d2 = covariance_calibration(T_gt, T_est, np.diag(var))
+    np.testing.assert_allclose(d2, np.sum(eps**2 / var), rtol=1e-6)
+    np.testing.assert_allclose(std_t, np.sqrt(var[:3].sum()), rtol=1e-9)
+    assert covariance_calibration(T_gt, T_est, None) is None
+
+
+def test_covariance_figures_rank_correlation_and_coverage():
+    from jaxloc.eval import COVERAGE_CHI2_6DOF_95, covariance_figures
+
+    recs = [{"t_err_m": e, "covariance_std_t_m": s, "covariance_d2": d}
+            for e, s, d in ((0.01, 0.02, 3.0), (0.02, 0.03, 20.0), (0.03, 0.05, 1.0),
+                            (0.04, 0.04, COVERAGE_CHI2_6DOF_95 + 1))]
+    got = covariance_figures(recs + [{"t_err_m": None}])
+    np.testing.assert_allclose(got["covariance_rank_corr"], 0.8)   # ranks (1,2,4,3) vs (1,2,3,4)
+    assert got["covariance_coverage_95"] == 0.5
+    assert covariance_figures(recs[:2])["covariance_rank_corr"] is None
