@@ -19,6 +19,12 @@ Two scenes:
   name. The photometric baseline, far slower there (it renders at every step), runs on 2
   of them.
 
+* full mode only, real frames: the TUM RGB-D recording ``../shared/data/tum-fr1-rpy``
+  (freiburg1 rpy; Sturm et al., IROS 2012, CC BY 4.0) with its map (``--real-map RUN``, else
+  the cached one, trained on first use), from its ground-truth query poses perturbed 3-5 cm /
+  1-3 deg (the box protocol's perturbation, :func:`_perturb`): LM alone (``real_refine_*``
+  keys), skipped when the recording is absent.
+
 ``run(quick, render_fn=None, queries=None)``: pass a real ``render_fn`` (e.g.
 ``jax.tree_util.Partial(render_pixels, nmap)``) and ``queries = (query_rgbs (B,H,W,3), camera,
 T_world_cam_gt (B,4,4), T_world_cam_init (B,4,4))`` to measure on another map.
@@ -32,6 +38,7 @@ import argparse
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -162,6 +169,61 @@ def scene_queries(num_queries: int):
     return jax.tree_util.Partial(render_pixels, nmap), queries
 
 
+TUM_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum-fr1-rpy"
+REAL_QUERIES = 12
+
+
+def real_queries(num_queries: int, map_dir=None, seed: int = 0, t_range=(0.03, 0.05),
+                 r_range=(1.0, 3.0)):
+    """The TUM recording's map render_fn and its first queries, each from its ground-truth
+    pose perturbed by ``t_range`` m / ``r_range`` deg; None without the recording."""
+    from jaxloc import neural_map
+    from jaxloc.data import load_scene
+    from jaxloc.eval import cached_map, check_map_fits
+    from jaxloc.features import get_extractor
+    from jaxloc.render import render_pixels
+
+    if not TUM_DIR.is_dir():
+        return None
+    scene = load_scene("tum", data_dir=TUM_DIR)
+    extractor = get_extractor("sift")
+    if map_dir is not None:
+        nmap = neural_map.load_map(Path(map_dir))
+        check_map_fits(nmap, scene, extractor, f"map {map_dir}")
+    else:
+        nmap, _ = cached_map("tum", scene, extractor)
+    rng = np.random.default_rng(seed)
+    frames = list(scene.queries)[:num_queries]
+    T_gt = np.stack([np.asarray(f.T_world_cam, np.float64) for f in frames])
+    T_init = np.stack([_perturb(T, rng.uniform(*t_range), rng.uniform(*r_range), rng)
+                       for T in T_gt])
+    queries = (np.stack([f.rgb() for f in frames]), frames[0].camera, T_gt, T_init)
+    return jax.tree_util.Partial(render_pixels, nmap), queries
+
+
+def measure_real(map_dir=None, num_queries: int = REAL_QUERIES, repeats: int = 1) -> dict:
+    """``real_refine_*``: LM on real frames from perturbed ground truth (module docstring)."""
+    got = real_queries(num_queries, map_dir)
+    if got is None:
+        return {}
+    render_fn, queries = got
+    _, _, T_gt, T_init = queries
+    t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
+    (compile_s, render_s, run_s, results), = _time_variants(
+        render_fn, queries, {"lm": (RefineConfig(num_pixels=8192), None)}, repeats).values()
+    t_m, r_deg = _errors(queries, results)
+    out = {"real_refine_init_t_m": float(np.median(np.asarray(t0))),
+           "real_refine_init_r_deg": float(np.median(np.asarray(r0))),
+           "real_refine_lm_t_m": t_m, "real_refine_lm_r_deg": r_deg,
+           "real_refine_lm_s": run_s, "real_refine_lm_compile_s": compile_s,
+           "real_refine_render_s": render_s,
+           "real_refine_lm_refined_frac": float(np.mean([int(r.status) == STATUS_REFINED
+                                                        for r in results]))}
+    out["real_lm_t_reduction"] = out["real_refine_init_t_m"] / max(t_m, 1e-12)
+    out["real_lm_r_reduction"] = out["real_refine_init_r_deg"] / max(r_deg, 1e-12)
+    return out
+
+
 def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
     _, _, T_gt, T_init = queries
     t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
@@ -189,7 +251,7 @@ def _measure(render_fn, queries, variants, repeats, prefix) -> dict[str, float]:
     return out
 
 
-def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
+def run(quick: bool = True, render_fn=None, queries=None, real_map=None) -> dict[str, float]:
     num_queries = 4 if quick else 12
     repeats = 3
     if queries is None:
@@ -231,14 +293,23 @@ def run(quick: bool = True, render_fn=None, queries=None) -> dict[str, float]:
             "photometric": (dataclasses.replace(base, solver="photometric"), 2),
         }
         out.update(_measure(scene_fn, scene_q, scene_variants, repeats, "scene_refine_"))
+        out.update(measure_real(real_map, repeats=repeats))
     return out
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--real-map", default=None,
+                        help="map trained on the TUM recording (default: the cached one)")
+    parser.add_argument("--real-only", action="store_true",
+                        help="only the real-frame entry (real_refine_*)")
+    parser.add_argument("--real-queries", type=int, default=REAL_QUERIES)
     args = parser.parse_args()
-    print(json.dumps(run(args.quick), indent=1))
+    if args.real_only:
+        print(json.dumps(measure_real(args.real_map, args.real_queries), indent=1))
+        return
+    print(json.dumps(run(args.quick, real_map=args.real_map), indent=1))
 
 
 if __name__ == "__main__":

@@ -60,33 +60,108 @@ def sharpness(rgb) -> float:
     return float(lap.var())
 
 
-def diagnose_query(loc, frame, rcfg):
+def reference_reprojection_psnr(frame, refs, uv) -> float | None:
+    """PSNR of the query's colour at pixels ``uv`` against the nearest reference frame's colour
+    at the same surface point, found with the query's sensor depth and both ground-truth
+    poses (no learned map): how consistent the recording's poses, exposure and blur are; a
+    map rendered from the references can hardly agree with a query better."""
+    import numpy as np
+
+    from jaxloc.pointcloud import sample_bilinear
+
+    T_q = np.asarray(frame.T_world_cam, np.float64)
+    k = int(np.argmin([np.linalg.norm(np.asarray(r.T_world_cam)[:3, 3] - T_q[:3, 3])
+                       + 0.5 * np.arccos(np.clip((np.trace(np.asarray(r.T_world_cam)[:3, :3].T
+                                                           @ T_q[:3, :3]) - 1) / 2, -1, 1))
+                       for r in refs]))
+    ref = refs[k]
+    cam, depth = frame.camera, frame.depth()
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1)
+    z = depth[vi, ui]
+    ok = z > 0
+    x = np.stack([(uv[:, 0] - float(cam.cx)) / float(cam.fx) * z,
+                  (uv[:, 1] - float(cam.cy)) / float(cam.fy) * z, z], -1)
+    T_ref_q = np.linalg.inv(np.asarray(ref.T_world_cam, np.float64)) @ T_q
+    xr = x @ T_ref_q[:3, :3].T + T_ref_q[:3, 3]
+    rc = ref.camera
+    ur = np.stack([xr[:, 0] / xr[:, 2] * float(rc.fx) + float(rc.cx),
+                   xr[:, 1] / xr[:, 2] * float(rc.fy) + float(rc.cy)], -1)
+    ok &= (xr[:, 2] > 0.1) & (ur[:, 0] >= 0) & (ur[:, 0] <= rc.width - 1) \
+        & (ur[:, 1] >= 0) & (ur[:, 1] <= rc.height - 1)
+    if ok.sum() < 10:
+        return None
+    a = sample_bilinear(frame.rgb(), uv[ok])
+    b = sample_bilinear(ref.rgb(), ur[ok])
+    return float(-10 * np.log10(max(np.mean((a - b) ** 2), 1e-12)))
+
+
+def diagnose_query(loc, frame, rcfg, refs):
     """One query's record (see the module docstring)."""
     import jax.numpy as jnp
     import numpy as np
 
     from jaxloc import refine
     from jaxloc.geometry import pose_error, se3_log
-    from jaxloc.refine.robust import robust_rho
+    from jaxloc.refine.robust import robust_rho, robust_weight, scale_from
     from jaxloc.refine.solve import problem_from
     from jaxloc.warp import residual_and_mask
 
-    rec, T_pnp, T_out, _ = loc.localise(frame)
-    row = {"name": Path(frame.name).stem, "status": rec["status"],
-           "detail": rec.get("status_detail", ""), "inliers": rec.get("inliers", 0),
-           "stat": rec.get("consistency_stat")}
-    if T_pnp is None:
+    import jax
+
+    from jaxloc.eval import covariance_calibration
+    from jaxloc.refine.covariance import covariance_from, log_left_jacobian
+    from jaxloc.warp import residual_and_jacobian
+
+    # the stages of Localiser.localise, kept apart so that the rejected candidate is visible
+    cfg, rgb = loc.config, frame.rgb()
+    row = {"name": Path(frame.name).stem}
+    kps = loc.extractor.detect(rgb, cfg.max_keypoints)
+    idx, _, valid = loc._match.match_descriptors(kps.descriptors, loc.match_map)
+    idx, valid = np.asarray(idx), np.asarray(valid)
+    uv_m, xyz_m = kps.uv[valid].astype(np.float64), loc.map_xyz[idx[valid]]
+    res = loc._pnp.solve_pnp(uv_m, xyz_m, frame.camera, iterations=cfg.ransac_iterations,
+                             threshold_px=cfg.ransac_threshold_px,
+                             tight_threshold_px=cfg.ransac_tight_threshold_px)
+    row["inliers"] = int(res.num_inliers)
+    if not res.ok:
+        row.update(status=res.status.value, detail=res.detail)
         return row
-    rgb, depth_q = frame.rgb(), frame.depth()
+    T_pnp = np.asarray(res.T_world_cam, np.float64)
+    depth_q = frame.depth()
     cam, T_gt = frame.camera, np.asarray(frame.T_world_cam, np.float64)
-    out = refine.refine_pose(loc.render_fn, rgb, cam, T_pnp, rcfg, loc.key)
+    rendered = refine.render_reference(loc.render_fn, rgb, cam, T_pnp, rcfg, loc.key)
+    out = refine.refine_pose(loc.render_fn, rgb, cam, T_pnp, rcfg, loc.key, rendered=rendered)
     T_ref = np.asarray(out.T_world_cam, np.float64)
-    row["refine_status"] = out.status_names().value
+    st = out.status_names()
+    row["status"], row["detail"], row["stat"] = st.value, "", None
+    if st.value == "refined":
+        inl = np.asarray(res.inliers)
+        ok, stat = loc._pnp.consistent_with_inliers(T_ref, T_pnp, uv_m[inl], xyz_m[inl], cam,
+                                                     core_px=cfg.ransac_threshold_px / 6.0)
+        row["stat"] = stat
+        if not ok:
+            row["status"] = "fallback: inconsistent with PnP inliers"
+            row["detail"] = f"statistic {stat:.1f} > {loc._pnp.CONSISTENCY_CHI2_6DOF_99}"
+    elif st.value == "fallback: cost increased":
+        row["detail"] = f"cost {float(out.cost_initial):.4g} -> {float(out.cost_final):.4g}"
     row["pnp_err"] = [float(x) for x in pose_error(T_gt, T_pnp)]
     row["ref_err"] = [float(x) for x in pose_error(T_gt, T_ref)]
+    # covariance calibration of the candidate (block sandwich and i.i.d.) and of PnP's
+    row["cal_pnp"] = covariance_calibration(T_gt, T_pnp, res.covariance)
+    uv, rgb_r, depth_r = rendered
+    prob0 = problem_from(jnp.asarray(rgb, jnp.float32), cam, uv, rgb_r, depth_r, rcfg)
+    T_new_init = jnp.asarray(np.linalg.inv(T_ref) @ T_pnp, jnp.float32)
+    rf, Jf, vf = residual_and_jacobian(se3_log(T_new_init), prob0)
+    e2f = jnp.sum(rf * rf, 0)
+    w = jnp.sqrt(robust_weight(e2f, rcfg, scale_from(e2f, vf, rcfg)))  # as the solver weighs
+    D = log_left_jacobian(T_new_init)
+    for name, extra in (("iid", {}), ("sandwich", {"uv_pixels": uv})):
+        cov = covariance_from(rf * w, Jf * w, vf, D, **extra)
+        row[f"cal_{name}"] = covariance_calibration(T_gt, T_ref, np.asarray(cov))
+    del jax
     # costs on the PnP rendering at three poses (delta = log(T_cam_world_new @ T_world_cam_pnp))
-    uv, rgb_r, depth_r = refine.render_reference(loc.render_fn, rgb, cam, T_pnp, rcfg, loc.key)
-    prob = problem_from(jnp.asarray(rgb, jnp.float32), cam, uv, rgb_r, depth_r, rcfg)
+    prob = prob0
 
     def e2_at(T):
         d = se3_log(jnp.asarray(np.linalg.inv(T) @ T_pnp, jnp.float32))
@@ -129,6 +204,7 @@ def diagnose_query(loc, frame, rcfg):
     row["share"] = {k: (float(m[hit].mean()), float(e2_gt[hit & m].sum() / tot))
                     for k, m in cls.items()}
     row["sharpness"] = sharpness(rgb)
+    row["psnr_ref"] = reference_reprojection_psnr(frame, refs, uv_np)
     row["_maps"] = (uv_np, e2_gt, hit)
     return row
 
@@ -198,7 +274,7 @@ def main(argv=None):
     queries = list(scene.queries)[:args.max_queries]
     rows = []
     for i, fr in enumerate(queries):
-        rows.append(diagnose_query(loc, fr, loc.refine_config))
+        rows.append(diagnose_query(loc, fr, loc.refine_config, list(scene.references)))
         print(i, {k: v for k, v in rows[-1].items() if k not in ("_maps", "share")}, flush=True)
 
     def cm(x):
@@ -206,11 +282,12 @@ def main(argv=None):
 
     lines = ["| query | status (gate) | gate numbers | PnP err cm / deg | refined cand. err cm / deg "
              "| cost PnP / refined / GT | PSNR at GT (dB): all / affine-corrected / depth within 2 cm "
-             "| depth err at GT (cm); share within 2 cm | beyond robust scale | blank | sharpness |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| nearest reference reprojected (dB) | depth err at GT (cm); share within 2 cm "
+             "| beyond robust scale | blank | sharpness |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "pnp_err" not in r:
-            lines.append(f"| {r['name']} | {r['status']} | {r['detail']} |" + " - |" * 8)
+            lines.append(f"| {r['name']} | {r['status']} | {r['detail']} |" + " - |" * 9)
             continue
         gate = r["detail"] or (f"stat {r['stat']:.1f}" if r["stat"] is not None else "")
         dz = "-" if r["depth_err_gt"] is None else cm(r["depth_err_gt"])
@@ -218,7 +295,8 @@ def main(argv=None):
             f"| {r['name']} | {r['status']} | {gate}; {r['inliers']} inliers | "
             f"{cm(r['pnp_err'][0])} / {r['pnp_err'][1]:.2f} | {cm(r['ref_err'][0])} / "
             f"{r['ref_err'][1]:.2f} | {r['cost_pnp']:.3g} / {r['cost_ref']:.3g} / {r['cost_gt']:.3g} "
-            f"| {r['psnr_gt']:.1f} / {r['psnr_gt_affine']:.1f} / {r['psnr_gt_depth_ok']:.1f} | {dz}; "
+            f"| {r['psnr_gt']:.1f} / {r['psnr_gt_affine']:.1f} / {r['psnr_gt_depth_ok']:.1f} "
+            f"| {'-' if r['psnr_ref'] is None else format(r['psnr_ref'], '.1f')} | {dz}; "
             f"{r['depth_ok_frac'] * 100:.0f} % | {r['saturated'] * 100:.0f} % "
             f"| {r['blank_frac'] * 100:.0f} % | {r['sharpness'] * 1e3:.2f} |")
     rs = [r for r in rows if "pnp_err" in r]
@@ -249,8 +327,34 @@ def main(argv=None):
         "the pixels whose rendered depth is within 2 cm of the sensor's), median blank "
         f"{np.median([r['blank_frac'] for r in rs]) * 100:.0f} %; a median "
         f"{np.median([r['saturated'] for r in rs]) * 100:.0f} % of the pixels lie beyond the "
-        "robust scale at the truth, where the Geman-McClure cost is flat.",
+        "robust scale at the truth, where the Geman-McClure cost is flat;",
+        "- the nearest reference frame reprojected into the query with the sensor depth and the "
+        "ground-truth poses (no map) agrees to a median "
+        f"{np.median([r['psnr_ref'] for r in rs if r['psnr_ref'] is not None]):.1f} dB: the "
+        "recording's own consistency (pose and time-sync error, exposure, blur, rolling shutter) "
+        "bounds what a map rendered from the references can reach.",
     ]
+    from jaxloc.eval import COVERAGE_CHI2_6DOF_95
+    from scipy.stats import spearmanr
+
+    cov_lines = ["", "Covariance as an error bar: Spearman rank correlation between the predicted "
+                 "camera-centre std and the actual error, and the share of queries whose truth "
+                 "lies in the 95 % ellipsoid (6 dof), for PnP's covariance at the PnP pose and "
+                 "the refinement's (i.i.d. and block sandwich, robust-weighted as the solver "
+                 "weighs) at the refined candidate.", "",
+                 "| covariance | median predicted std (mm) | median error (mm) | rank corr. | "
+                 "95 % coverage |", "|---|---|---|---|---|"]
+    for key, err_key, label in (("cal_pnp", "pnp_err", "PnP"), ("cal_iid", "ref_err", "refined, i.i.d."),
+                                ("cal_sandwich", "ref_err", "refined, block sandwich")):
+        ok = [r for r in rs if r.get(key) is not None]
+        if len(ok) < 3:
+            continue
+        sig = np.array([r[key][0] for r in ok])
+        err = np.array([r[err_key][0] for r in ok])
+        cov_lines.append(f"| {label} | {np.median(sig) * 1e3:.2f} | {np.median(err) * 1e3:.2f} | "
+                         f"{spearmanr(sig, err).statistic:.2f} | "
+                         f"{np.mean([r[key][1] <= COVERAGE_CHI2_6DOF_95 for r in ok]) * 100:.0f} % |")
+    summary += cov_lines
     fig_path = RESULTS / f"{args.name}.png"
     RESULTS.mkdir(parents=True, exist_ok=True)
     figure(rows, fig_path)
