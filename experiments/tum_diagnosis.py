@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # this checkout's jaxloc
 
 from common import RESULTS, add_out_argument, out_root, write_result  # noqa: E402
 
@@ -61,20 +62,26 @@ def sharpness(rgb) -> float:
 
 
 def reference_reprojection_psnr(frame, refs, uv) -> float | None:
-    """PSNR of the query's colour at pixels ``uv`` against the nearest reference frame's colour
-    at the same surface point, found with the query's sensor depth and both ground-truth
-    poses (no learned map): how consistent the recording's poses, exposure and blur are; a
-    map rendered from the references can hardly agree with a query better."""
+    """The better :func:`reprojection_psnr` of the query against its two nearest reference
+    frames (by camera centre): how consistent the recording's poses, exposure and blur are,
+    with no learned map; a map rendered from the references can hardly agree better."""
+    import numpy as np
+
+    T_q = np.asarray(frame.T_world_cam, np.float64)
+    near = np.argsort([np.linalg.norm(np.asarray(r.T_world_cam)[:3, 3] - T_q[:3, 3]) for r in refs])
+    got = [reprojection_psnr(frame, refs[k], uv) for k in near[:2]]
+    got = [g for g in got if g is not None]
+    return max(got) if got else None
+
+
+def reprojection_psnr(frame, ref, uv) -> float | None:
+    """PSNR of ``frame``'s colour at ``uv`` against ``ref``'s at the same surface points (the
+    frame's sensor depth, both ground-truth poses)."""
     import numpy as np
 
     from jaxloc.pointcloud import sample_bilinear
 
     T_q = np.asarray(frame.T_world_cam, np.float64)
-    k = int(np.argmin([np.linalg.norm(np.asarray(r.T_world_cam)[:3, 3] - T_q[:3, 3])
-                       + 0.5 * np.arccos(np.clip((np.trace(np.asarray(r.T_world_cam)[:3, :3].T
-                                                           @ T_q[:3, :3]) - 1) / 2, -1, 1))
-                       for r in refs]))
-    ref = refs[k]
     cam, depth = frame.camera, frame.depth()
     ui = np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)
     vi = np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1)
@@ -105,13 +112,9 @@ def diagnose_query(loc, frame, rcfg, refs):
     from jaxloc.geometry import pose_error, se3_log
     from jaxloc.refine.robust import robust_rho, robust_weight, scale_from
     from jaxloc.refine.solve import problem_from
-    from jaxloc.warp import residual_and_mask
-
-    import jax
-
     from jaxloc.eval import covariance_calibration
     from jaxloc.refine.covariance import covariance_from, log_left_jacobian
-    from jaxloc.warp import residual_and_jacobian
+    from jaxloc.warp import residual_and_jacobian, residual_and_mask
 
     # the stages of Localiser.localise, kept apart so that the rejected candidate is visible
     cfg, rgb = loc.config, frame.rgb()
@@ -159,7 +162,6 @@ def diagnose_query(loc, frame, rcfg, refs):
     for name, extra in (("iid", {}), ("sandwich", {"uv_pixels": uv})):
         cov = covariance_from(rf * w, Jf * w, vf, D, **extra)
         row[f"cal_{name}"] = covariance_calibration(T_gt, T_ref, np.asarray(cov))
-    del jax
     # costs on the PnP rendering at three poses (delta = log(T_cam_world_new @ T_world_cam_pnp))
     prob = prob0
 
