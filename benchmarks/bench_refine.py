@@ -201,8 +201,10 @@ def real_queries(num_queries: int, map_dir=None, seed: int = 0, t_range=(0.03, 0
     return jax.tree_util.Partial(render_pixels, nmap), queries
 
 
-def measure_real(map_dir=None, num_queries: int = REAL_QUERIES, repeats: int = 1) -> dict:
-    """``real_refine_*``: LM on real frames from perturbed ground truth (module docstring)."""
+def measure_real(map_dir=None, num_queries: int = REAL_QUERIES, repeats: int = 1,
+                 config: RefineConfig | None = None) -> dict:
+    """``real_refine_*``: LM on real frames from perturbed ground truth (module docstring),
+    with ``config`` (default: the default one at 8192 pixels)."""
     got = real_queries(num_queries, map_dir)
     if got is None:
         return {}
@@ -210,7 +212,7 @@ def measure_real(map_dir=None, num_queries: int = REAL_QUERIES, repeats: int = 1
     _, _, T_gt, T_init = queries
     t0, r0 = pose_error(jnp.asarray(T_gt), jnp.asarray(T_init))
     (compile_s, render_s, run_s, results), = _time_variants(
-        render_fn, queries, {"lm": (RefineConfig(num_pixels=8192), None)}, repeats).values()
+        render_fn, queries, {"lm": (config or RefineConfig(num_pixels=8192), None)}, repeats).values()
     t_m, r_deg = _errors(queries, results)
     out = {"real_refine_init_t_m": float(np.median(np.asarray(t0))),
            "real_refine_init_r_deg": float(np.median(np.asarray(r0))),
