@@ -65,13 +65,45 @@ class EvalConfig:
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
 
 
-class Localiser:
-    """Holds the map, the extractor and the compiled stages; ``localise(frame)`` does one query."""
+@dataclasses.dataclass
+class _Query:
+    """One query between the stages of :meth:`Localiser.localise_batch` (scratch state);
+    ``result`` is set once the query is done (failed, PnP only, or refined)."""
 
-    def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None):
+    frame: object
+    record: dict
+    times: dict
+    rgb: np.ndarray | None = None
+    kps: object = None
+    uv_m: np.ndarray | None = None
+    xyz_m: np.ndarray | None = None
+    pnp: object = None
+    T_pnp: np.ndarray | None = None
+    result: tuple | None = None
+
+    def fail(self, status: Status, detail: str) -> None:
+        self.times.update({k: self.times.get(k, 0.0) for k in STAGES})
+        self.record["status"], self.record["status_detail"] = status.value, detail
+        self.result = (self.record, None, None, self.times)
+
+
+class Localiser:
+    """Holds the map, the extractor and the compiled stages; ``localise(frame)`` does one
+    query, ``localise_batch(frames)`` several at once.
+
+    Without a ``mesh`` each query is matched and refined alone (``refine_pose``). With a
+    :func:`jaxloc.distributed.local_mesh`, a batch of ``batch_size`` queries (rounded up to a
+    multiple of the mesh's devices, the last batch padded) is matched and refined in one
+    compiled call each, split over the devices along the query axis (``shard_map`` of the
+    vmapped stage); PnP runs on a thread pool meanwhile. Every query samples its pixels with
+    the same key in both modes, so a query's result does not depend on its batch or device.
+    """
+
+    def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None, mesh=None,
+                 batch_size: int = 1):
         import jax
 
-        from jaxloc import match, pnp, refine, render
+        from jaxloc import distributed, match, pnp, refine, render
 
         self.nmap, self.extractor, self.config = nmap, extractor, config
         self._match, self._pnp, self._refine = match, pnp, refine
@@ -88,6 +120,19 @@ class Localiser:
         self.refine_config = refine_config or refine.RefineConfig()
         self.render_fn = jax.tree_util.Partial(render.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
+        self.mesh = mesh
+        self.batch_size = 1 if mesh is None else distributed.batch_size_for(batch_size, mesh)
+        if mesh is not None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            rcfg = self.refine_config
+
+            def refine_rows(render_fn, camera, rgbs, T_inits, keys):
+                return refine.refine_batch(render_fn, rgbs, camera, T_inits, rcfg, keys=keys)
+
+            self._match_sharded = distributed.shard_over_axis(match.batch_kernel(), mesh, 1)
+            self._refine_sharded = distributed.shard_over_axis(refine_rows, mesh, 2)
+            self._pool = ThreadPoolExecutor(max(self.batch_size, 1))
 
     def localise(self, frame) -> tuple[dict, np.ndarray | None, np.ndarray | None, dict]:
         """-> (record, T_world_cam_pnp or None, T_world_cam_refined or None, stage seconds).
@@ -97,67 +142,163 @@ class Localiser:
         ``warnings`` lists why a returned pose may still be wrong (few PnP inliers, a poorly
         constrained PnP pose: :func:`jaxloc.pnp.solve_pnp`); empty when none.
         """
-        import jax
+        return self.localise_batch([frame])[0]
 
-        from jaxloc.geometry import is_rigid
+    def localise_batch(self, frames) -> list[tuple]:
+        """:meth:`localise` of each frame (at most ``batch_size``); a query that fails or
+        raises gets its status (``Status.ERROR`` with the exception for the latter) and the
+        others go on."""
+        if len(frames) > self.batch_size:
+            raise JaxlocError(f"Localiser.localise_batch: {len(frames)} frames exceed the batch "
+                              f"of {self.batch_size}; pass at most that many")
+        queries = [self._guarded(self._detect, f) for f in frames]
+        self._guarded_stage(self._match_all, [q for q in queries if q.result is None])
+        pending = [q for q in queries if q.result is None]
+        if self.mesh is None:
+            for q in pending:
+                self._guarded(self._solve_pnp, q)
+        else:
+            list(self._pool.map(lambda q: self._guarded(self._solve_pnp, q), pending))
+        pending = [q for q in queries if q.result is None]
+        self._guarded_stage(self._refine_all, pending)
+        return [q.result for q in queries]
 
-        cfg, times = self.config, {}
+    def _guarded(self, stage, arg):
+        """``stage(arg)`` (a frame -> new :class:`_Query`, or a query); an exception fails
+        that query alone."""
+        q = arg if isinstance(arg, _Query) else _Query(arg, {"name": arg.name, "inliers": 0,
+                                                              "warnings": []}, {})
+        try:
+            out = stage(arg)
+            return q if out is None else out
+        except Exception as e:  # noqa: BLE001 - one bad query never ends the run
+            q.fail(Status.ERROR, str(e))
+            return q
+
+    def _guarded_stage(self, stage, queries: list[_Query]) -> None:
+        """A batched stage over ``queries``; if it raises, each query again alone."""
+        if not queries:
+            return
+        try:
+            stage(queries)
+        except Exception:  # noqa: BLE001 - find the query that raised
+            for q in queries:
+                if q.result is None:
+                    self._guarded(lambda q: stage([q]), q)
+
+    def _detect(self, frame) -> _Query:
+        """Read the image and detect keypoints; a textureless or unreadable view is done."""
+        q = _Query(frame, {"name": frame.name, "inliers": 0, "warnings": []}, {})
         t0 = time.perf_counter()
         try:
-            rgb = frame.rgb()
+            q.rgb = frame.rgb()
         except JaxlocError as e:  # one unreadable query fails alone
-            times.update({k: 0.0 for k in STAGES})
-            return ({"name": frame.name, "inliers": 0, "status": Status.ERROR.value,
-                     "status_detail": str(e), "warnings": []}, None, None, times)
-        kps = self.extractor.detect(rgb, cfg.max_keypoints)
-        times["features"] = time.perf_counter() - t0
-        record = {"name": frame.name, "num_keypoints": int(len(kps.uv)), "num_matches": 0,
-                  "inliers": 0, "warnings": []}
-        if len(kps.uv) < 4:  # a textureless view (a blank wall): nothing to match
-            times.update(matching=0.0, pnp=0.0, render=0.0, refine=0.0)
-            record["status"] = Status.PNP_TOO_FEW_MATCHES.value
-            record["status_detail"] = (f"{len(kps.uv)} keypoints in the image, need at least 4 "
-                                       "(a textureless view?)")
-            return record, None, None, times
+            q.fail(Status.ERROR, str(e))
+            return q
+        q.kps = self.extractor.detect(q.rgb, self.config.max_keypoints)
+        q.times["features"] = time.perf_counter() - t0
+        n = int(len(q.kps.uv))
+        q.record.update(num_keypoints=n, num_matches=0)
+        if n < 4:  # a textureless view (a blank wall): nothing to match
+            q.fail(Status.PNP_TOO_FEW_MATCHES,
+                   f"{n} keypoints in the image, need at least 4 (a textureless view?)")
+        return q
 
+    def _match_all(self, queries: list[_Query]) -> None:
+        """2D-3D matches of each query (one sharded kernel call with a mesh)."""
         t0 = time.perf_counter()
-        idx, _, valid = self._match.match_descriptors(kps.descriptors, self.match_map)
-        idx, valid = np.asarray(idx), np.asarray(valid)
-        times["matching"] = time.perf_counter() - t0
+        if self.mesh is None or len(queries) == 1 and self.batch_size == 1:
+            found = [self._match.match_descriptors(q.kps.descriptors, self.match_map)
+                     for q in queries]
+        else:
+            rows = -(-self.config.max_keypoints // self._match.QUERY_BUCKET) * self._match.QUERY_BUCKET
+            found = self._match.match_batch([q.kps.descriptors for q in queries], self.match_map,
+                                            rows, self.batch_size, self._match_sharded)
+        seconds = (time.perf_counter() - t0) / len(queries)
+        for q, (idx, _, valid) in zip(queries, found):
+            idx, valid = np.asarray(idx), np.asarray(valid)
+            q.times["matching"] = seconds
+            q.uv_m, q.xyz_m = q.kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]]
+            q.record["num_matches"] = int(valid.sum())
 
-        uv_m, xyz_m = kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]]
+    def _solve_pnp(self, q: _Query) -> None:
+        """PnP-RANSAC; a failure is done, and so is the query when refinement is off."""
+        from jaxloc.geometry import is_rigid
+
+        cfg = self.config
         t0 = time.perf_counter()
-        res = self._pnp.solve_pnp(uv_m, xyz_m, frame.camera, iterations=cfg.ransac_iterations,
+        res = self._pnp.solve_pnp(q.uv_m, q.xyz_m, q.frame.camera,
+                                  iterations=cfg.ransac_iterations,
                                   threshold_px=cfg.ransac_threshold_px,
                                   tight_threshold_px=cfg.ransac_tight_threshold_px)
-        times["pnp"] = time.perf_counter() - t0
-        record.update(num_matches=int(valid.sum()), inliers=int(res.num_inliers))
+        q.times["pnp"] = time.perf_counter() - t0
+        q.record["inliers"] = int(res.num_inliers)
         T_pnp = np.asarray(res.T_world_cam, dtype=np.float64)
         if res.ok and not is_rigid(T_pnp):  # never from solve_pnp; the last guard on poses
             res = dataclasses.replace(res, status=Status.PNP_DEGENERATE,
                                       detail="the PnP pose is not a finite rigid transform")
         if not res.ok:
-            record["status"], record["status_detail"] = res.status.value, res.detail
+            detail = res.detail
             if res.status is Status.PNP_TOO_FEW_MATCHES:
-                record["status_detail"] += f"; {len(kps.uv)} keypoints"
-            times.update(render=0.0, refine=0.0)
-            return record, None, None, times
-        record["warnings"] = list(res.warnings)
-        record["pnp_std_t_m"], record["pnp_std_r_deg"] = (_finite_or_none(res.std_t_m),
-                                                          _finite_or_none(res.std_r_deg))
-        record["status"] = Status.PNP_ONLY.value
+                detail += f"; {len(q.kps.uv)} keypoints"
+            q.fail(res.status, detail)
+            return
+        q.pnp, q.T_pnp = res, T_pnp
+        q.record["warnings"] = list(res.warnings)
+        q.record["pnp_std_t_m"], q.record["pnp_std_r_deg"] = (_finite_or_none(res.std_t_m),
+                                                              _finite_or_none(res.std_r_deg))
+        q.record["status"] = Status.PNP_ONLY.value
         if not cfg.refine:
-            times.update(render=0.0, refine=0.0)
-            return record, T_pnp, T_pnp, times
-        t0 = time.perf_counter()
-        rendered = jax.block_until_ready(self._refine.render_reference(
-            self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key))
-        times["render"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(self._refine.refine_pose(
-            self.render_fn, rgb, frame.camera, T_pnp, self.refine_config, self.key,
-            rendered=rendered))
-        times["refine"] = time.perf_counter() - t0
+            q.times.update(render=0.0, refine=0.0)
+            q.result = (q.record, T_pnp, T_pnp, q.times)
+
+    def _refine_all(self, queries: list[_Query]) -> None:
+        """Rendering-based refinement of the PnP poses: each query alone without a mesh; with
+        one, the queries of each camera in one sharded call (padded to the static batch; its
+        render-once step is inside, so the batch's time is all ``refine``)."""
+        import jax
+
+        if self.mesh is None:
+            for q in queries:
+                t0 = time.perf_counter()
+                rendered = jax.block_until_ready(self._refine.render_reference(
+                    self.render_fn, q.rgb, q.frame.camera, q.T_pnp, self.refine_config,
+                    self.key))
+                q.times["render"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(self._refine.refine_pose(
+                    self.render_fn, q.rgb, q.frame.camera, q.T_pnp, self.refine_config,
+                    self.key, rendered=rendered))
+                q.times["refine"] = time.perf_counter() - t0
+                self._accept(q, out)
+            return
+        from jaxloc.distributed import pad_batch
+
+        groups: dict = {}
+        for q in queries:  # one compiled call per camera (its size and intrinsics)
+            c = q.frame.camera
+            groups.setdefault((c.width, c.height, float(c.fx), float(c.fy), float(c.cx),
+                               float(c.cy)), []).append(q)
+        for group in groups.values():
+            t0 = time.perf_counter()
+            dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+            rgbs = pad_batch([np.asarray(q.rgb, dtype) for q in group], self.batch_size)
+            T_inits = pad_batch([q.T_pnp.astype(dtype) for q in group], self.batch_size)
+            keys = np.broadcast_to(np.asarray(self.key), (self.batch_size,) + self.key.shape)
+            out = jax.device_get(self._refine_sharded(self.render_fn, group[0].frame.camera,
+                                                      rgbs, T_inits, keys))
+            seconds = (time.perf_counter() - t0) / len(group)
+            for b, q in enumerate(group):
+                q.times.update(render=0.0, refine=seconds)
+                self._accept(q, jax.tree_util.tree_map(lambda x: x[b], out))
+
+    def _accept(self, q: _Query, out) -> None:
+        """The refined pose's gate (rigid, finite covariance, consistent with the PnP inliers)
+        and the query's record; the query is done."""
+        from jaxloc.geometry import is_rigid
+
+        cfg, record, res, T_pnp = self.config, q.record, q.pnp, q.T_pnp
+        uv_m, xyz_m, frame = q.uv_m, q.xyz_m, q.frame
         T_cand = np.asarray(out.T_world_cam, dtype=np.float64)
         cov = np.asarray(out.covariance, dtype=np.float64)
         status, detail = out.status_names(), ""
@@ -193,7 +334,7 @@ class Localiser:
         std_m, std_deg = self._pnp.pose_std(cov)
         record["pose_std_t_m"], record["pose_std_r_deg"] = (_finite_or_none(std_m),
                                                             _finite_or_none(std_deg))
-        return record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), times
+        q.result = (record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), q.times)
 
 
 def _finite_or_none(x) -> float | None:
@@ -335,12 +476,21 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
-             max_queries: int | None = None, progress: bool = True) -> dict:
+             max_queries: int | None = None, progress: bool = True, mesh=None,
+             batch_size: int = 1) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
-    a map of other references or features is refused first (:func:`check_map_fits`)."""
+    a map of other references or features is refused first (:func:`check_map_fits`).
+
+    ``mesh`` (:func:`jaxloc.distributed.local_mesh`) and ``batch_size``: localise that many
+    queries at once, split over the mesh's devices (:class:`Localiser`). In a run of several
+    processes (:func:`jaxloc.distributed.initialize`) each localises its share of the queries
+    (:func:`jaxloc.distributed.process_share`) into its own ``out_dir``; process 0 gathers
+    every record and writes the outputs, the others return the same results and write
+    only their records."""
+    import jax
     from tqdm import tqdm
 
-    from jaxloc import report, viewer
+    from jaxloc import distributed, report, viewer
 
     out_dir = Path(out_dir)
     qdir = out_dir / "queries"
@@ -349,53 +499,66 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if not queries:
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
     check_map_fits(nmap, scene, extractor)
-    loc = Localiser(nmap, extractor, config, refine_config)
+    loc = Localiser(nmap, extractor, config, refine_config, mesh=mesh, batch_size=batch_size)
     _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
-    records = {}
-    for i, frame in enumerate(queries):
-        p = qdir / f"{i:05d}.json"
-        if p.is_file():
-            try:
-                rec = json.loads(p.read_text())
-                if rec.get("name") == frame.name:
-                    records[i] = rec
-            except json.JSONDecodeError:
-                pass  # a half-written record: recompute it
-    todo = [i for i in range(len(queries)) if i not in records]
+    mine = distributed.process_share(len(queries))
+    records = _read_records(qdir, queries, mine)
+    todo = [i for i in mine if i not in records]
     if records:
-        print(f"resuming: {len(records)} of {len(queries)} queries already localised")
-    if todo:  # warm-up: compile every stage once, so timings exclude compilation
+        print(f"resuming: {len(records)} of {len(mine)} queries already localised")
+    batches = distributed.chunks(todo, loc.batch_size)
+    if batches:  # warm-up: compile every stage once, so timings exclude compilation
         try:
-            loc.localise(queries[todo[0]])
+            loc.localise_batch([queries[i] for i in batches[0]])
         except Exception:  # noqa: BLE001 - the timed pass records the failure
             pass
-    bar = tqdm(todo, desc="localising", unit="query", disable=not progress)
-    for i in bar:
-        frame = queries[i]
+    bar = tqdm(total=len(todo), desc="localising", unit="query", disable=not progress)
+    t_loop = time.perf_counter()
+    for batch in batches:
         t0 = time.perf_counter()
         try:
-            rec, T_pnp, T_ref, times = loc.localise(frame)
-        except Exception as e:  # noqa: BLE001 - one bad query never ends the run
-            rec = {"name": frame.name, "inliers": 0, "status": Status.ERROR.value,
-                   "status_detail": str(e)}
-            T_pnp, T_ref = None, None
-            times = {k: 0.0 for k in STAGES}
-        rec["seconds"] = time.perf_counter() - t0
-        rec["stage_seconds"] = times
-        rec["pnp_t_err_m"], rec["pnp_r_err_deg"] = _errors(frame.T_world_cam, T_pnp)
-        rec["t_err_m"], rec["r_err_deg"] = _errors(frame.T_world_cam, T_ref)
-        rec["T_world_cam_pnp"] = None if T_pnp is None else np.asarray(T_pnp).tolist()
-        rec["T_world_cam"] = None if T_ref is None else np.asarray(T_ref).tolist()
-        _write_json(qdir / f"{i:05d}.json", rec)
-        records[i] = rec
-        if rec["t_err_m"] is not None:
-            bar.set_postfix(t_cm=f"{rec['t_err_m'] * 100:.2f}", r_deg=f"{rec['r_err_deg']:.2f}")
+            done = loc.localise_batch([queries[i] for i in batch])
+        except Exception as e:  # noqa: BLE001 - one bad batch never ends the run
+            done = [({"name": queries[i].name, "inliers": 0, "status": Status.ERROR.value,
+                      "status_detail": str(e)}, None, None, {k: 0.0 for k in STAGES})
+                    for i in batch]
+        seconds = (time.perf_counter() - t0) / len(batch)
+        for i, (rec, T_pnp, T_ref, times) in zip(batch, done):
+            frame = queries[i]
+            rec["seconds"] = seconds
+            rec["stage_seconds"] = times
+            if loc.batch_size > 1:
+                rec["batch_size"] = loc.batch_size
+            rec["pnp_t_err_m"], rec["pnp_r_err_deg"] = _errors(frame.T_world_cam, T_pnp)
+            rec["t_err_m"], rec["r_err_deg"] = _errors(frame.T_world_cam, T_ref)
+            rec["T_world_cam_pnp"] = None if T_pnp is None else np.asarray(T_pnp).tolist()
+            rec["T_world_cam"] = None if T_ref is None else np.asarray(T_ref).tolist()
+            _write_json(qdir / f"{i:05d}.json", rec)
+            records[i] = rec
+            if rec["t_err_m"] is not None:
+                bar.set_postfix(t_cm=f"{rec['t_err_m'] * 100:.2f}", r_deg=f"{rec['r_err_deg']:.2f}")
+        bar.update(len(batch))
+    bar.close()
+    loop_s = time.perf_counter() - t_loop
+    records = distributed.gather_records(records)
+    if jax.process_index() == 0:
+        for i, rec in records.items():  # the other processes' records, for a resumed run
+            if i not in mine:
+                _write_json(qdir / f"{i:05d}.json", rec)
+    missing = [i for i in range(len(queries)) if i not in records]
+    if missing:
+        raise JaxlocError(f"{out_dir}: no record of {len(missing)} queries (first: "
+                          f"{queries[missing[0]].name}); rerun with the same processes")
     ordered = [records[i] for i in range(len(queries))]
     results = report.summarise(ordered)
     timed = [r for r in ordered if "stage_seconds" in r]
     results["s_per_query"] = float(np.mean([r["seconds"] for r in timed])) if timed else None
     results["s_per_query_stages"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in timed]))
                                      for k in STAGES} if timed else {}
+    results["queries_per_s"] = len(todo) / loop_s if todo and jax.process_count() == 1 else None
+    results["devices"] = 1 if mesh is None else int(mesh.devices.size)
+    results["processes"] = jax.process_count()
+    results["batch_size"] = loc.batch_size
     results["score_threshold"] = config.score_threshold
     results["num_map_points"] = int(len(np.asarray(nmap.scores)))
     results["num_matched_points"] = int(len(loc.keep))
@@ -406,6 +569,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
                                                    "pose_std_t_m", "pose_std_r_deg")}
                           for r in ordered]
     results["scene"] = {"name": scene.name, "root": str(scene.root), **scene.metadata}
+    if jax.process_index() != 0:
+        return results
     _write_json(out_dir / "results.json", results)
     report.write_poses(out_dir / "poses.txt", [(r["name"], np.array(r["T_world_cam"]))
                                                for r in ordered if r.get("T_world_cam")])
@@ -430,6 +595,21 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
                           "t_err_m": r.get("t_err_m")} for f, r in zip(queries, ordered)],
                         title=f"{scene.name} ({len(ordered)} queries)")
     return results
+
+
+def _read_records(qdir: Path, queries, indices) -> dict[int, dict]:
+    """The finished per-query records among ``indices`` (a half-written one is recomputed)."""
+    records = {}
+    for i in indices:
+        p = qdir / f"{i:05d}.json"
+        if p.is_file():
+            try:
+                rec = json.loads(p.read_text())
+                if rec.get("name") == queries[i].name:
+                    records[i] = rec
+            except json.JSONDecodeError:
+                pass  # a half-written record: recompute it
+    return records
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -479,6 +659,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep every refined pose, even one the PnP inliers reject")
     p.add_argument("--max-queries", type=positive_int, default=None,
                    help="only the first N queries")
+    p.add_argument("--batch-size", type=positive_int, default=None,
+                   help="queries localised at once, split over --devices (rounded up to a "
+                        "multiple of them) [default: one per device]; one device and one query "
+                        "at a time is the unbatched path")
+    from jaxloc import distributed
+
+    distributed.add_args(p, "queries")
     return p
 
 
@@ -493,15 +680,28 @@ def refine_config_from_args(args):
     return dataclasses.replace(get_preset(args.refine_preset), **given)
 
 
+def process_out_dir(out: Path) -> Path:
+    """Where this process writes: ``out`` for process 0, ``out/processes/P`` for process P of
+    a run of several (its own records and lock; process 0 writes the merged outputs)."""
+    import jax
+
+    return out if jax.process_index() == 0 else out / "processes" / str(jax.process_index())
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    from jaxloc import distributed
     from jaxloc.io import out_dir_lock, prepare_out_dir
 
-    with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.eval"):
+    distributed.initialize_from_args(args)
+    with out_dir_lock(prepare_out_dir(process_out_dir(Path(args.out))), "python -m jaxloc.eval"):
         return _run(args)
 
 
 def _run(args: argparse.Namespace) -> int:
+    import jax
+
+    from jaxloc import distributed
     from jaxloc.features import get_extractor
 
     scene = scene_from_args(args)
@@ -514,8 +714,16 @@ def _run(args: argparse.Namespace) -> int:
                      ransac_tight_threshold_px=args.ransac_tight_threshold or None,
                      refine=not args.no_refine)
     rcfg = refine_config_from_args(args)
-    results = evaluate(scene, nmap, extractor, Path(args.out), cfg, refine_config=rcfg,
-                       max_queries=args.max_queries)
+    mesh = distributed.local_mesh(args.devices)
+    batch = args.batch_size or mesh.devices.size
+    results = evaluate(scene, nmap, extractor, process_out_dir(Path(args.out)), cfg,
+                       refine_config=rcfg, max_queries=args.max_queries,
+                       mesh=None if mesh.devices.size == 1 and batch == 1 else mesh,
+                       batch_size=batch)
+    if jax.process_index() != 0:
+        print(f"process {jax.process_index()}: records in {process_out_dir(Path(args.out))}; "
+              "process 0 writes the outputs")
+        return 0
     print((Path(args.out) / "summary.md").read_text())
     print(f"wrote {args.out}/results.json, poses.txt, error_cdf.png, strips.png, viewer.html")
     return 0 if results["num_failed"] < results["num_queries"] else 1

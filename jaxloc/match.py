@@ -34,6 +34,7 @@ Mutual test: query i and map point j = M(i) are kept only when i is also the bes
 from __future__ import annotations
 
 import functools
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -222,26 +223,41 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
         mmap = map_desc
     else:
         mmap = prepare_map(map_desc, chunk=chunk, map_mask=map_mask)
+    q, q_ok = _prepare_queries(query_desc, mmap)
+    m = q.shape[0]
+    if m == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
+    m_pad = -(-m // QUERY_BUCKET) * QUERY_BUCKET
+    q_pad = np.zeros((m_pad, q.shape[1]), np.float32)
+    q_pad[:m] = q
+    qv_pad = np.zeros(m_pad, bool)
+    qv_pad[:m] = q_ok
+    best, row, second, colbest = jax.device_get(
+        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual, ratio is not None))
+    return _matches(best[:m], row[:m], second[:m], colbest, q_ok, mmap, mutual, ratio)
+
+
+def _prepare_queries(query_desc: np.ndarray, mmap: MatchMap) -> tuple[np.ndarray, np.ndarray]:
+    """(normalised descriptors (m, d), usable (m,)): rows not finite or zero are zeroed."""
     query_desc = np.asarray(query_desc)
     d = mmap.desc.shape[2]
     if query_desc.ndim != 2 or query_desc.shape[1] != d:
         raise JaxlocError(f"match.match_descriptors: query descriptors have shape "
                           f"{query_desc.shape} but the map has dimension {d}; "
                           "use the same extractor for both")
-    m = query_desc.shape[0]
-    if m == 0:
-        return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
+    if query_desc.shape[0] == 0:
+        return np.zeros((0, d), np.float32), np.zeros(0, bool)
     q = _normalise(query_desc)
     q_ok = np.isfinite(q).all(1) & (np.abs(q).sum(1) > 0)
     q[~q_ok] = 0.0
-    m_pad = -(-m // QUERY_BUCKET) * QUERY_BUCKET
-    q_pad = np.zeros((m_pad, d), np.float32)
-    q_pad[:m] = q
-    qv_pad = np.zeros(m_pad, bool)
-    qv_pad[:m] = q_ok
-    best, row, second, colbest = jax.device_get(
-        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual, ratio is not None))
-    best, row, second = best[:m], row[:m], second[:m]
+    return q, q_ok
+
+
+def _matches(best, row, second, colbest, q_ok, mmap: MatchMap, mutual: bool,
+             ratio: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernel's output of one query's m rows -> (idx, similarity, valid) (see
+    :func:`match_descriptors`)."""
+    m = len(q_ok)
     has_candidate = int(mmap.num_points) > 0
     index = np.asarray(mmap.index)
     idx = np.where(has_candidate, index[row], -1).astype(np.int32)
@@ -256,5 +272,56 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     return idx, best.astype(np.float32), valid
 
 
+def batch_kernel(ratio: bool = False) -> Callable:
+    """``kernel(mmap, query (R, d), query_valid (R,)) -> (best, row, second)`` over the rows
+    of several queries at once, each row on its own (no mutual test: that one compares
+    a map point's queries, and rows of other queries would compete). Wrap it in
+    :func:`jaxloc.distributed.shard_over_axis` to split the rows over devices."""
+    def kernel(mmap, query, query_valid):
+        best, row, second, _ = _match_kernel(query, query_valid, mmap, False, ratio)
+        return best, row, second
+
+    return kernel
+
+
+@functools.lru_cache(maxsize=None)
+def _one_device_kernel(ratio: bool) -> Callable:
+    return jax.jit(batch_kernel(ratio))
+
+
+def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_query: int,
+                batch: int, kernel: Callable | None = None, ratio: float | None = None
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`match_descriptors` of several queries in one kernel call of static shape:
+    each query's descriptors padded to ``rows_per_query`` rows, the queries padded to
+    ``batch``; ``kernel`` (default :func:`batch_kernel` on one device) runs on the
+    ``(batch * rows_per_query, d)`` block."""
+    if len(query_descs) > batch:
+        raise JaxlocError(f"match.match_batch: {len(query_descs)} queries exceed the batch "
+                          f"of {batch}")
+    prepared = [_prepare_queries(q, mmap) for q in query_descs]
+    if any(len(ok) > rows_per_query for _, ok in prepared):
+        raise JaxlocError(f"match.match_batch: a query has more than {rows_per_query} "
+                          "descriptors; raise rows_per_query")
+    d = mmap.desc.shape[2]
+    q_pad = np.zeros((batch, rows_per_query, d), np.float32)
+    qv_pad = np.zeros((batch, rows_per_query), bool)
+    for b, (q, ok) in enumerate(prepared):
+        q_pad[b, :len(ok)], qv_pad[b, :len(ok)] = q, ok
+    if kernel is None:
+        kernel = _one_device_kernel(ratio is not None)
+    best, row, second = jax.device_get(kernel(
+        mmap, jnp.asarray(q_pad.reshape(batch * rows_per_query, d)),
+        jnp.asarray(qv_pad.reshape(-1))))
+    shape = (batch, rows_per_query)
+    best, row, second = best.reshape(shape), row.reshape(shape), second.reshape(shape)
+    out = []
+    for b, (_, ok) in enumerate(prepared):
+        m = len(ok)
+        out.append(_matches(best[b, :m], row[b, :m], second[b, :m], None, ok, mmap, False,
+                            ratio))
+    return out
+
+
 __all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "MatchMap", "filter_by_score", "prepare_map",
-           "match_descriptors"]
+           "match_descriptors", "match_batch", "batch_kernel"]

@@ -292,18 +292,34 @@ class FitLog:
 def fit(state: TrainState, data: RayData, sampling: Sampling, config: TrainConfig, key,
         *, end_step: int | None = None,
         checkpoint_fn: Callable[[TrainState], None] | None = None, progress: bool = True,
-        jit: bool = True, clock: Callable[[], float] = time.perf_counter
+        jit: bool = True, clock: Callable[[], float] = time.perf_counter, mesh=None
         ) -> tuple[TrainState, FitLog]:
     """Run steps ``state.step .. end_step`` (default ``config.steps``); step i draws its rays
     from ``fold_in(key, i)`` and the optimiser, running mean and log come from the state, so a
     resumed run repeats an uninterrupted one. ``checkpoint_fn`` gets the state after every
     ``checkpoint_every``-th step, after the first step that ends ``checkpoint_seconds`` after
-    the last checkpoint (``clock``, seconds) and at the end."""
+    the last checkpoint (``clock``, seconds) and at the end.
+
+    ``mesh`` (:func:`jaxloc.distributed.local_mesh`): data parallel, each step's rays split
+    over its devices, the parameters, optimiser state and frames replicated; the same rays
+    as on one device, so the same loss curve up to the order of the float sums."""
     from tqdm import tqdm
 
     end_step = config.steps if end_step is None else end_step
-    step_fn = make_train_step(config, sampling, jit=jit)
     params, opt_state, mse_avg = state.params, state.opt_state, state.mse_avg
+    grid = sampling.grid
+    if mesh is None or mesh.devices.size == 1:
+        step_fn = make_train_step(config, sampling, jit=jit)
+    else:
+        from jaxloc import distributed
+
+        if config.rays_per_step % mesh.devices.size:
+            raise JaxlocError(f"train: rays_per_step {config.rays_per_step} is not a multiple of "
+                              f"{mesh.devices.size} devices; change --rays-per-step or --devices")
+        step_fn = make_train_step(config, sampling, jit=True,
+                                  ray_sharding=distributed.ray_sharding(mesh))
+        params, opt_state, data, grid = jax.device_put((params, opt_state, data, grid),
+                                                       distributed.replicated(mesh))
     start_step, bad_total = state.step, state.bad_total
     bad_run, compile_s, history = 0, None, list(state.history)
     t_loop = t_checkpoint = clock()
@@ -324,7 +340,7 @@ def fit(state: TrainState, data: RayData, sampling: Sampling, config: TrainConfi
                desc="training", disable=not progress or None, leave=True)
     for step in bar:
         ts = clock()
-        new = step_fn(params, opt_state, data, sampling.grid, jax.random.fold_in(key, step))
+        new = step_fn(params, opt_state, data, grid, jax.random.fold_in(key, step))
         finite = bool(new[4])
         if compile_s is None:
             jax.block_until_ready(new[2])
@@ -438,7 +454,7 @@ def evaluate(nmap: NeuralMap, holdout_frames, labels: ScoreLabels,
 
 def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress: bool = True,
               jit: bool = True, max_steps: int | None = None,
-              rebuild_stale: bool = False) -> NeuralMap:
+              rebuild_stale: bool = False, mesh=None) -> NeuralMap:
     """Build, train and save the map of ``scene`` into ``out_dir``; resumes from RUN/ caches.
 
     The caches (``points.npz``, ``checkpoint.msgpack``) are reused only when they record the
@@ -447,7 +463,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     records the references and extractor it was trained with (``NeuralMap.provenance``).
 
     ``max_steps`` stops early after that many steps in total (for tests of resumption); the
-    map and train.json are then still written.
+    map and train.json are then still written. ``mesh``: data-parallel steps (:func:`fit`).
     """
     t_start = time.perf_counter()
     out_dir = prepare_out_dir(Path(out_dir))
@@ -471,7 +487,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     end_step = config.steps if max_steps is None else min(config.steps, max_steps)
     state, log = fit(state, data, sampling, config, key, end_step=end_step,
                      checkpoint_fn=partial(save_checkpoint, ck_path, provenance=ck_provenance),
-                     progress=progress, jit=jit)
+                     progress=progress, jit=jit, mesh=mesh)
 
     nmap = bake(state, cloud, sampling, config, extractor_name).replace(provenance=json.dumps(
         {"scene": refs.identity, "features": extractor_identity(extractor)}))
@@ -520,6 +536,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help="extractor weights (r2d2)")
     add_config_args(p, TrainConfig, _CLI_FIELDS, types={"steps": nonneg_int},
                     title="training overrides (default: the preset's value)")
+    from jaxloc import distributed
+
+    distributed.add_args(p, "rays of each step")
     return p
 
 
@@ -529,12 +548,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     from jaxloc.features import get_extractor
     from jaxloc.io import out_dir_lock, prepare_out_dir
 
+    from jaxloc import distributed
+
     args = _parser().parse_args(argv)
     config = config_from_args(get_preset(args.preset), args, _CLI_FIELDS)
+    if args.coordinator or (args.num_processes or 1) > 1:
+        raise JaxlocError("python -m jaxloc.train runs in one process (its --devices are that "
+                          "process's); run several processes for python -m jaxloc.eval only")
+    mesh = distributed.local_mesh(args.devices)
     with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.train"):
         extractor = get_extractor(args.features, args.weights)
         scene = scene_from_args(args)
-        train_map(scene, config, Path(args.out), extractor)
+        train_map(scene, config, Path(args.out), extractor, mesh=mesh)
     report = json.loads((Path(args.out) / TRAIN_JSON).read_text())
     print(f"map: {args.out}/map.npz  points {report['num_points']}  steps {report['steps']}  "
           f"psnr_holdout {report['psnr_holdout']:.2f} dB  {report['seconds']:.0f} s")

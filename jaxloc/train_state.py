@@ -212,8 +212,9 @@ def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainS
 # ----------------------------------------------------------------------------- the step
 
 def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: TrainConfig,
-            near: float, far: float, n_candidates: int, step_len: float):
-    """(loss, {"mse", "depth_l1", "bce"}) on the rays and labels drawn from ``key``."""
+            near: float, far: float, n_candidates: int, step_len: float, ray_sharding=None):
+    """(loss, {"mse", "depth_l1", "bce"}) on the rays and labels drawn from ``key``;
+    ``ray_sharding`` (:func:`jaxloc.distributed.ray_sharding`) splits the rays over devices."""
     patch_half = data.patch.shape[1] // 2
     fc = cfg.field
     k_f, k_u, k_v, k_s, k_l = jax.random.split(key, 5)
@@ -222,6 +223,8 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
     fi = jax.random.randint(k_f, (R,), 0, n_img)
     ui = jax.random.randint(k_u, (R,), 0, W)
     vi = jax.random.randint(k_v, (R,), 0, H)
+    if ray_sharding is not None:  # the same rays, each device rendering its block of them
+        fi, ui, vi = (jax.lax.with_sharding_constraint(x, ray_sharding) for x in (fi, ui, vi))
     rgb_gt = data.images[fi, vi, ui].astype(jnp.float32) / 255.0
     depth_gt = data.depths[fi, vi, ui].astype(jnp.float32)
     fx, fy, cx, cy = (data.intrinsics[fi, i] for i in range(4))
@@ -254,21 +257,23 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
     return loss, {"mse": mse, "depth_l1": depth_l1, "bce": bce}
 
 
-def make_loss(cfg: TrainConfig, sampling: Sampling):
+def make_loss(cfg: TrainConfig, sampling: Sampling, ray_sharding=None):
     """``loss(params, data, grid, key) -> (loss, aux)`` closed over the static set-up."""
     field, adapt = networks(cfg, sampling.voxel_size)
     return partial(loss_fn, field=field, adapt=adapt, cfg=cfg, near=sampling.near,
                    far=sampling.far, n_candidates=sampling.n_candidates,
-                   step_len=sampling.step_len)
+                   step_len=sampling.step_len, ray_sharding=ray_sharding)
 
 
-def make_train_step(cfg: TrainConfig, sampling: Sampling, jit: bool = True):
+def make_train_step(cfg: TrainConfig, sampling: Sampling, jit: bool = True, ray_sharding=None):
     """``step(params, opt_state, data, grid, key) -> (params, opt_state, loss, aux, finite)``.
 
     A step whose loss or gradient is non-finite leaves params and optimiser state unchanged
     (``finite`` False). ``jit=False`` runs the same code eagerly for debugging.
+    ``ray_sharding``: data parallel over its mesh, the rays split, every input and output
+    replicated; the compiler all-reduces the gradients.
     """
-    loss = make_loss(cfg, sampling)
+    loss = make_loss(cfg, sampling, ray_sharding)
     optimiser = make_optimiser(cfg)
 
     def step(params, opt_state, data, grid, key):
@@ -281,4 +286,9 @@ def make_train_step(cfg: TrainConfig, sampling: Sampling, jit: bool = True):
             lambda a, b: jnp.where(finite, a, b), new, old)
         return keep(new_params, params), keep(new_opt, opt_state), value, aux, finite
 
-    return jax.jit(step) if jit else step
+    if not jit:
+        return step
+    if ray_sharding is None:
+        return jax.jit(step)
+    whole = jax.sharding.NamedSharding(ray_sharding.mesh, jax.sharding.PartitionSpec())
+    return jax.jit(step, in_shardings=whole, out_shardings=whole)

@@ -363,17 +363,20 @@ def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init
 
 
 def refine_batch(render_fn: RenderFn, query_rgbs, camera: Camera, T_world_cam_inits,
-                 config: RefineConfig = RefineConfig(), key=None) -> RefineResult:
+                 config: RefineConfig = RefineConfig(), key=None, keys=None) -> RefineResult:
     """Refine B queries of one camera in one compiled call (vmap over queries).
 
-    Query b uses the key ``jax.random.split(key, B)[b]``, so ``refine_pose`` with that key gives
-    the same result. Pad a ragged set by repeating a query and dropping its result.
+    Query b uses the key ``jax.random.split(key, B)[b]``, or ``keys[b]`` when the (B,) keys
+    are given (then a query's result does not depend on its place in the batch), so
+    ``refine_pose`` with that key gives the same result. Pad a ragged set by repeating a query
+    and dropping its result.
     """
     query_rgbs = jnp.asarray(query_rgbs, _float_dtype())
     T = jnp.asarray(T_world_cam_inits, _float_dtype())
     _check_inputs(query_rgbs, camera, T, True, config)
-    key = jax.random.PRNGKey(0) if key is None else key
-    keys = jax.random.split(key, query_rgbs.shape[0])
+    if keys is None:
+        key = jax.random.PRNGKey(0) if key is None else key
+        keys = jax.random.split(key, query_rgbs.shape[0])
     return _refine_batch_jit(_as_pytree_fn(render_fn), query_rgbs, camera, T, keys, config)
 
 
