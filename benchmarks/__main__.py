@@ -17,7 +17,8 @@ import sys
 import time
 import traceback
 
-BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline")
+BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
+           "throughput")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),

@@ -99,6 +99,9 @@ class Localiser:
     the same key in both modes, so a query's result does not depend on its batch or device.
     """
 
+    mesh = None
+    batch_size = 1
+
     def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None, mesh=None,
                  batch_size: int = 1):
         import jax

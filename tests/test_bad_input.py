@@ -514,7 +514,8 @@ def test_zero_byte_first_query_fails_only_that_query(tmp_path):
     with pytest.raises(JaxlocError, match=r"query/results/frame000000.jpg: image file is empty"):
         scene.queries[0].rgb()
     # eval's per-query loop records the failure and goes on
-    stub = types.SimpleNamespace(config=EvalConfig())
+    stub = object.__new__(Localiser)  # only the config: the image read fails first
+    stub.config = EvalConfig()
     record, T_pnp, T_ref, times = Localiser.localise(stub, scene.queries[0])
     assert record["status"] == "error" and T_pnp is None and T_ref is None
     assert "frame000000.jpg" in record["status_detail"]
