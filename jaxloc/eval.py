@@ -94,8 +94,9 @@ class Localiser:
     Without a ``mesh`` each query is matched and refined alone (``refine_pose``). With a
     :func:`jaxloc.distributed.local_mesh`, a batch of ``batch_size`` queries (rounded up to a
     multiple of the mesh's devices, the last batch padded) is matched and refined in one
-    compiled call each, split over the devices along the query axis (``shard_map`` of the
-    vmapped stage); PnP runs on a thread pool meanwhile. Every query samples its pixels with
+    compiled call each, the vmapped stage jitted with the batch split over the devices along
+    the query axis (:func:`jaxloc.distributed.shard_over_axis`); the batch's PnP runs on a
+    thread pool (OpenCV releases the GIL). Every query samples its pixels with
     the same key in both modes, so a query's result does not depend on its batch or device.
     """
 

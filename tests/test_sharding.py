@@ -3,10 +3,12 @@ processes on localhost gives one merged results.json; the batching helpers.
 
 The sharded runs need 2 devices: ``tests/_sharding_run.py`` runs in a subprocess with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (it must be set before jax is imported).
+Those runs compile the pipeline afresh, more than a minute each on 2 cores: marked slow.
 """
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -24,6 +26,7 @@ POSE_R_TOL_DEG = 1e-5
 LOSS_RTOL = 1e-5      # float32 sums over the rays in another order
 PARAM_ATOL = 1e-5
 COST_RTOL = 1e-4
+BATCHED_STAT_RTOL = 1e-3  # vmapped against unbatched LM: float32 sums in another order
 
 
 def _run(*args, timeout=900):
@@ -47,11 +50,17 @@ def _rotation_deg(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
-def _assert_same_records(a: list[dict], b: list[dict]) -> None:
+def _words(detail: str | None) -> str:
+    return re.sub(r"[-+0-9.e]+", "#", detail or "")
+
+
+def _assert_same_records(a: list[dict], b: list[dict], stat_rtol: float = COST_RTOL) -> None:
+    """The same statuses, poses to the tolerances, costs and consistency statistics (of the
+    candidate pose, kept or not) to ``stat_rtol``."""
     assert [r["name"] for r in a] == [r["name"] for r in b]
     for ra, rb in zip(a, b):
         assert ra["status"] == rb["status"], (ra["name"], ra["status"], rb["status"])
-        assert ra.get("status_detail", "")[:20] == rb.get("status_detail", "")[:20]
+        assert _words(ra.get("status_detail")) == _words(rb.get("status_detail"))
         for key in ("T_world_cam_pnp", "T_world_cam"):
             if ra[key] is None:
                 assert rb[key] is None
@@ -59,9 +68,9 @@ def _assert_same_records(a: list[dict], b: list[dict]) -> None:
             Ta, Tb = np.array(ra[key]), np.array(rb[key])
             assert np.abs(Ta[:3, 3] - Tb[:3, 3]).max() <= POSE_T_TOL_M, (ra["name"], key)
             assert _rotation_deg(Ta, Tb) <= POSE_R_TOL_DEG, (ra["name"], key)
-        for key in ("cost_initial", "cost_final"):
+        for key in ("cost_initial", "cost_final", "consistency_stat"):
             if ra.get(key) is not None:
-                assert rb[key] == pytest.approx(ra[key], rel=COST_RTOL), (ra["name"], key)
+                assert rb[key] == pytest.approx(ra[key], rel=stat_rtol), (ra["name"], key)
 
 
 def _assert_outcome(d: Path, refined: bool) -> None:
@@ -77,6 +86,7 @@ def _assert_outcome(d: Path, refined: bool) -> None:
     assert json.loads((d / "results.json").read_text())["num_queries"] == 5
 
 
+@pytest.mark.slow
 def test_sharded_matching_and_pnp_equal_single_device(tmp_path):
     """Matching (one sharded kernel call for the batch) and PnP (thread pool), refinement off:
     the records on 1 and 2 devices equal the unbatched run's."""
@@ -91,13 +101,14 @@ def test_sharded_matching_and_pnp_equal_single_device(tmp_path):
 
 @pytest.mark.slow
 def test_sharded_refinement_equals_single_device(tmp_path):
-    """With the render-once + LM refinement vmapped and split over 2 devices (several
-    minutes of compilation on 2 cores)."""
+    """With the render-once + LM refinement vmapped and split over 2 devices: the batch on 2
+    devices equals it on 1; the unbatched run's poses are equal too, its statistics close."""
     _check(_run("eval", tmp_path, "refine"), timeout=1800)
     single = _records(tmp_path / "single")
     _assert_outcome(tmp_path / "single", refined=True)
-    for name in ("d1", "d2"):
-        _assert_same_records(single, _records(tmp_path / name))
+    d1, d2 = _records(tmp_path / "d1"), _records(tmp_path / "d2")
+    _assert_same_records(d1, d2)  # the same batch on 1 and on 2 devices
+    _assert_same_records(single, d1, BATCHED_STAT_RTOL)
 
 
 @pytest.mark.slow
@@ -116,6 +127,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_merge_one_results_json(tmp_path):
     """Two processes on localhost (jax.distributed, gloo): each localises every other query,
     process 0 writes the merged records; they equal the one-process run."""
