@@ -127,19 +127,6 @@ def local_mesh(devices: int | None = None) -> Mesh:
     return Mesh(np.array(local[:n]), (AXIS,))
 
 
-def global_mesh(devices_per_process: int | None = None) -> Mesh:
-    """1-D mesh over every process's first ``devices_per_process`` devices (training across
-    hosts); with one process the same as :func:`local_mesh`."""
-    if jax.process_count() == 1:
-        return local_mesh(devices_per_process)
-    n = jax.local_device_count() if devices_per_process is None else devices_per_process
-    by_process: dict[int, list] = {}
-    for d in jax.devices():
-        by_process.setdefault(d.process_index, []).append(d)
-    devs = [d for p in sorted(by_process) for d in by_process[p][:n]]
-    return Mesh(np.array(devs), (AXIS,))
-
-
 def replicated(mesh: Mesh) -> NamedSharding:
     """Every device holds the whole array (parameters, the map, the training frames)."""
     return NamedSharding(mesh, PartitionSpec())
@@ -196,5 +183,5 @@ def chunks(items: Sequence, size: int) -> list[list]:
 
 
 __all__ = ["AXIS", "add_args", "initialize", "initialize_from_args", "process_share",
-           "gather_records", "local_mesh", "global_mesh", "replicated", "ray_sharding",
+           "gather_records", "local_mesh", "replicated", "ray_sharding",
            "shard_over_axis", "batch_size_for", "pad_batch", "chunks"]
