@@ -11,8 +11,8 @@ What the figure means on a CPU: forced host devices are not extra hardware, they
 same cores. On a machine with few cores the 2-device figure measures the sharding's overhead
 (and the thread pool's overlap of PnP with other work), not a speed-up; on accelerators, or
 a host with cores to spare per device, the same code spreads the batch over real devices.
-The compile time of each configuration (the warm-up batch) is reported apart:
-``throughput_d{D}_b{B}_compile_s``.
+What lies outside the timed loop is reported apart, ``throughput_d{D}_b{B}_compile_s``:
+loading the map, the warm-up batch (compilation) and writing the outputs.
 """
 
 from __future__ import annotations
