@@ -18,7 +18,7 @@ import time
 import traceback
 
 BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
-           "scale")
+           "scale", "throughput")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
