@@ -14,6 +14,16 @@ so the point seen by the new camera is ``x'_i = se3_exp(delta) @ x_i`` and the w
 with ``I_q`` the query image sampled bilinearly, ``w_i`` the pixel's fixed weight (blank-depth
 mask times an optional robust weight) and ``m_i`` = 1 when ``W(p_i)`` lies inside the image and in
 front of the camera, else 0 (masked, not dropped: shapes stay fixed).
+
+With the query's photometric parameters (:mod:`jaxloc.appearance`) the unknowns are
+``[delta, theta]`` (6 + 6: pose tangent, then log gain and bias per channel, as in
+direct-alignment odometry) and the rendered colour is mapped to the query's exposure first:
+
+    r_i(delta, theta) = sqrt(w_i) * m_i(delta) * (I_q(W(p_i)) - A_theta(c_i)),
+    A_theta(c) = exp(g) * c + b.
+
+Every function here takes either a (6,) ``delta`` or a (12,) ``[delta, theta]`` (a static
+shape, so each is its own compiled code).
 """
 
 from __future__ import annotations
@@ -26,6 +36,8 @@ from jax.custom_derivatives import SymbolicZero
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxloc.appearance import NUM_PARAMS, apply_affine
+from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, project, se3_exp, unproject
 
 _MIN_WARPED_Z = 1e-6  # a warped point must lie this far in front of the camera (metres)
@@ -120,6 +132,9 @@ class WarpProblem:
         xyz_cam: (N, 3) rendered pixels back-projected into the initial camera frame.
         rgb_rendered: (N, 3) rendered colours c_i.
         weight: (N,) fixed per-pixel weights w_i >= 0 (blank-depth mask x robust weight).
+        photometric_start: (6,) the query's photometric parameters where the solve started,
+            the centre of their prior (:func:`jaxloc.refine.lm.reduced_terms`); None when
+            only the pose is solved for.
     """
 
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
@@ -129,14 +144,15 @@ class WarpProblem:
     xyz_cam: Float[Array, "n 3"]
     rgb_rendered: Float[Array, "n 3"]
     weight: Float[Array, "n"]
+    photometric_start: Float[Array, "6"] | None = None
 
 
 def make_problem(query_rgb, camera: Camera, uv_pixels: Float[Array, "n 2"],
                  rgb_rendered: Float[Array, "n 3"], depth_z: Float[Array, "n"],
-                 weight: Float[Array, "n"]) -> WarpProblem:
+                 weight: Float[Array, "n"], photometric_start=None) -> WarpProblem:
     """Back-project the rendered pixels (camera-z depth) and bundle the problem."""
     return WarpProblem(query_rgb, camera, unproject(camera, uv_pixels, depth_z), rgb_rendered,
-                       weight)
+                       weight, photometric_start)
 
 
 def first_pixels(problem: WarpProblem, n: int) -> WarpProblem:
@@ -146,10 +162,10 @@ def first_pixels(problem: WarpProblem, n: int) -> WarpProblem:
                            weight=problem.weight[:n])
 
 
-def warp(delta: Float[Array, "6"], problem: WarpProblem
+def warp(delta: Float[Array, "p"], problem: WarpProblem
          ) -> tuple[Float[Array, "n 2"], Bool[Array, "n"]]:
     """Eq. 11: warped pixels W(p_i) in the query, and whether each lies in front of the camera."""
-    T_new_init = se3_exp(delta)
+    T_new_init = se3_exp(delta[:6])
     xyz_new = problem.xyz_cam @ T_new_init[:3, :3].T + T_new_init[:3, 3]
     uv, z = project(problem.camera, xyz_new)
     return uv, z > _MIN_WARPED_Z
@@ -161,24 +177,35 @@ def _valid(problem: WarpProblem, inside: Bool[Array, "n"], in_front: Bool[Array,
     return inside & in_front & (problem.weight > 0)
 
 
-def residual_and_mask(delta: Float[Array, "6"], problem: WarpProblem
+def predicted(delta: Float[Array, "p"], rgb_rendered: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    """The rendered colours in the query's exposure: ``c_i``, or ``A_theta(c_i)`` when
+    ``delta`` carries the photometric parameters ``theta = delta[6:]``."""
+    if delta.shape[0] == 6:
+        return rgb_rendered
+    if delta.shape[0] != 6 + NUM_PARAMS:
+        raise JaxlocError(f"warp: delta has {delta.shape[0]} entries; use 6 (pose) or 12 "
+                         "(pose, then log gain and bias per channel)")
+    return apply_affine(delta[6:], rgb_rendered)
+
+
+def residual_and_mask(delta: Float[Array, "p"], problem: WarpProblem
                       ) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
-    """Unweighted colour residual ``I_q(W(p_i)) - c_i`` and the validity mask m_i."""
+    """Unweighted colour residual ``I_q(W(p_i)) - A_theta(c_i)`` and the validity mask m_i."""
     uv, in_front = warp(delta, problem)
     sampled, inside = bilinear_sample(problem.query_rgb, uv)
     valid = _valid(problem, inside, in_front)
-    r = jnp.where(valid[:, None], sampled - problem.rgb_rendered, 0.0)
+    r = jnp.where(valid[:, None], sampled - predicted(delta, problem.rgb_rendered), 0.0)
     return r, valid
 
 
-def residual(delta: Float[Array, "6"], problem: WarpProblem) -> Float[Array, "n 3"]:
+def residual(delta: Float[Array, "p"], problem: WarpProblem) -> Float[Array, "n 3"]:
     """The weighted warping residual ``r_i(delta)`` (optimistix ``fn(y, args)`` shape)."""
     r, _ = residual_and_mask(delta, problem)
     return r * jnp.sqrt(problem.weight)[:, None]
 
 
-def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
-                          ) -> tuple[Float[Array, "3 n"], Float[Array, "6 3 n"], Bool[Array, "n"]]:
+def residual_and_jacobian(delta: Float[Array, "p"], problem: WarpProblem
+                          ) -> tuple[Float[Array, "3 n"], Float[Array, "p 3 n"], Bool[Array, "n"]]:
     """:func:`residual` and its exact Jacobian d r / d delta in one pass, channel-first, with
     the validity mask m_i: ``r[c, i]`` is ``residual(delta, problem)[i, c]`` and
     ``J[k, c, i] = d r[c, i] / d delta_k``.
@@ -190,9 +217,13 @@ def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
     that every operation is a vectorised loop over them (XLA CPU runs (n, 3, 6)-shaped
     arithmetic several times slower). Costs about 1.5 residual evaluations, where
     ``jax.jacfwd(residual)`` pushes 6 tangents through the whole chain.
+
+    With the photometric parameters (a (12,) ``delta``) the rows 6..11 are
+    ``d r_c / d g_c = -scale exp(g_c) c_c`` and ``d r_c / d b_c = -scale`` (channel c only).
     """
-    T = se3_exp(delta)
-    dT = jax.jacfwd(se3_exp)(delta)                                   # (4, 4, 6)
+    pose = delta[:6]
+    T = se3_exp(pose)
+    dT = jax.jacfwd(se3_exp)(pose)                                    # (4, 4, 6)
     x = problem.xyz_cam.T                                             # (3, n)
     xyz_new = T[:3, :3] @ x + T[:3, 3:]                               # (3, n)
     # d x'_a / d delta_k = sum_j dR[a, j, k] x_j + dt[a, k]: (3, 6, n)
@@ -206,11 +237,15 @@ def residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem
     gu = d_du * (problem.camera.fx * inv_z * scale)                   # d r / d x'  (3, n)
     gv = d_dv * (problem.camera.fy * inv_z * scale)
     gz = -(gu * (xyz_new[0] * inv_z) + gv * (xyz_new[1] * inv_z))
-    r = (value - problem.rgb_rendered.T) * scale
+    r = (value - predicted(delta, problem.rgb_rendered).T) * scale
     J = gu[None] * dx[0][:, None] + gv[None] * dx[1][:, None] + gz[None] * dx[2][:, None]
+    if delta.shape[0] > 6:
+        eye = jnp.eye(3, dtype=r.dtype)[:, :, None]                  # (channel k, channel c)
+        d_gain = -(jnp.exp(delta[6:9])[:, None] * problem.rgb_rendered.T * scale)  # (3, n)
+        J = jnp.concatenate([J, eye * d_gain[None], eye * -scale], 0)
     return r, J, valid
 
 
-__all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "residual",
+__all__ = ["WarpProblem", "bilinear_sample", "make_problem", "warp", "predicted", "residual",
            "residual_and_mask", "residual_and_jacobian", "first_pixels"]
 

@@ -15,7 +15,7 @@ from jaxloc.refine.robust import lsq_residual
 from jaxloc.warp import WarpProblem, bilinear_sample, residual_and_mask
 
 
-def adam(loss_fn, delta0: Float[Array, "6"], config: RefineConfig) -> Float[Array, "6"]:
+def adam(loss_fn, delta0: Float[Array, "p"], config: RefineConfig) -> Float[Array, "p"]:
     """Adam on a scalar loss, keeping the best-loss iterate (the paper's optimiser)."""
     opt = optax.adam(config.adam_lr)
     value_and_grad = jax.value_and_grad(loss_fn)
@@ -36,7 +36,7 @@ def adam(loss_fn, delta0: Float[Array, "6"], config: RefineConfig) -> Float[Arra
     return jnp.where(final_loss < best_loss, delta, best_delta)
 
 
-def warping_loss(delta: Float[Array, "6"], problem: WarpProblem) -> Float[Array, ""]:
+def warping_loss(delta: Float[Array, "p"], problem: WarpProblem) -> Float[Array, ""]:
     """Eq. 10: mean over valid pixels of the colour-difference L2 norm (Adam ablation)."""
     r, valid = residual_and_mask(delta, problem)
     e = jnp.sqrt(jnp.sum(r * r, -1) + 1e-12) * problem.weight

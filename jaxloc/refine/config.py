@@ -82,6 +82,17 @@ class RefineConfig:
     pyramid_sigmas: tuple[float, ...] = (4.0,)
     """Gaussian blur sigmas (pixels) of the query pyramid levels solved coarse to fine before
     the sharp image, e.g. (8.0, 4.0); () = sharp image only. The rendered colours stay sharp."""
+    photometric: bool = False
+    """Estimate the query's affine colour (gain and bias per channel: exposure and white
+    balance, :mod:`jaxloc.appearance`) with the pose, a 6 + 6 parameter least-squares problem
+    (as direct-alignment odometry does), started from the gain and bias that match the means
+    and standard deviations of the rendered and the observed colours. Without it a brighter
+    or warmer query pulls the pose toward wherever its colours look most like the map's. The
+    "photometric" solver (re-rendering Adam) ignores it."""
+    photometric_prior: float = 1e-4
+    """Weight per pixel of the prior ``|theta - theta_start|^2`` on the photometric
+    parameters (log gain and bias, both in colour units): far below one pixel's data term, it
+    only steadies parameters that a textureless view barely constrains."""
     min_valid_pixels: int = 32
     """Fall back to the PnP pose with fewer valid pixels than this (initial or final)."""
     min_valid_fraction: float = 0.3
@@ -112,6 +123,8 @@ class RefineConfig:
         if min(counts) < 1:
             bad("rerenders, max_steps, coarse_max_steps, robust_iterations and adam_steps "
                 "must be >= 1")
+        if self.photometric_prior < 0:
+            bad(f"photometric_prior={self.photometric_prior} must be >= 0")
         if self.robust_scale <= 0:
             bad(f"robust_scale={self.robust_scale} must be > 0")
         if not isinstance(self.pyramid_sigmas, tuple):

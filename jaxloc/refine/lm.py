@@ -28,7 +28,7 @@ from jaxloc.refine.robust import robust_residual_and_jacobian
 from jaxloc.warp import WarpProblem, residual_and_jacobian
 
 step_norm = optx.rms_norm
-"""The norm of a step in the whitened tangent (RMS over its 6 entries)."""
+"""The norm of a step in the whitened tangent (RMS over its entries)."""
 
 
 class ReducedResidual(NamedTuple):
@@ -36,7 +36,7 @@ class ReducedResidual(NamedTuple):
     ``remainder = sqrt(|r|^2 - |L^-1 J^T r|^2)`` () that the Gauss-Newton model cannot
     reduce (:func:`reduced_terms`)."""
 
-    whitened_gradient: Float[Array, "6"]
+    whitened_gradient: Float[Array, "p"]
     remainder: Float[Array, ""]
 
 
@@ -51,22 +51,34 @@ def termination_norm(x) -> Float[Array, ""]:
     return step_norm(x)
 
 
-def normal_matrix(J: Float[Array, "6 3 n"]) -> Float[Array, "6 6"]:
-    """``J^T J`` (6, 6) of a Jacobian (6, 3, n) as a broadcast product summed over residuals:
+def normal_matrix(J: Float[Array, "p 3 n"]) -> Float[Array, "p p"]:
+    """``J^T J`` (p, p) of a Jacobian (p, 3, n) as a broadcast product summed over residuals:
     XLA CPU fuses it into the loop that computes J, where a matrix product of the reshaped
     (6, 3n) J would wait for J in memory, in its own layout."""
     return jnp.sum(J[:, None] * J[None], axis=(2, 3))
 
 
-def _cholesky(H: Float[Array, "6 6"]) -> Float[Array, "6 6"]:
-    """Lower Cholesky factor of a symmetric PSD 6x6, with a relative jitter of 1e-7 (and an
+def _cholesky(H: Float[Array, "p p"]) -> Float[Array, "p p"]:
+    """Lower Cholesky factor of a symmetric PSD matrix, with a relative jitter of 1e-7 (and an
     absolute floor) so that a singular H (no valid pixel) gives a finite factor."""
-    jitter = 1e-7 * jnp.trace(H) / 6 + 1e-30
-    return jnp.linalg.cholesky(H + jitter * jnp.eye(6, dtype=H.dtype))
+    p = H.shape[0]
+    jitter = 1e-7 * jnp.trace(H) / p + 1e-30
+    return jnp.linalg.cholesky(H + jitter * jnp.eye(p, dtype=H.dtype))
 
 
-def reduced_terms(delta: Float[Array, "6"], problem: WarpProblem, k, config: RefineConfig
-                  ) -> tuple[ReducedResidual, Float[Array, "6 6"]]:
+def photometric_prior(delta: Float[Array, "p"], problem: WarpProblem, config: RefineConfig):
+    """The prior on the query's photometric parameters as ``(lam, e)``: the cost
+    ``lam |e|^2`` with ``e = theta - problem.photometric_start``, ``lam =
+    RefineConfig.photometric_prior`` times the pixels (so its weight against the data does
+    not change with ``num_pixels``); None without photometric parameters."""
+    if delta.shape[0] == 6 or problem.photometric_start is None:
+        return None
+    lam = config.photometric_prior * problem.weight.shape[0]
+    return jnp.asarray(lam, delta.dtype), delta[6:] - problem.photometric_start
+
+
+def reduced_terms(delta: Float[Array, "p"], problem: WarpProblem, k, config: RefineConfig
+                  ) -> tuple[ReducedResidual, Float[Array, "p p"]]:
     """The least-squares problem of :func:`jaxloc.refine.robust.lsq_residual` at ``delta``
     reduced to 7 residuals -> (f, L (6, 6)): ``f = [L^-1 J^T r, sqrt(|r|^2 - |L^-1 J^T r|^2)]``
     with ``L L^T = J^T J``; its Jacobian is ``[L^T; 0]``.
@@ -76,22 +88,33 @@ def reduced_terms(delta: Float[Array, "6"], problem: WarpProblem, k, config: Ref
     have the same cost, gradient ``J^T r`` and Gauss-Newton model as the 3n, so
     Levenberg-Marquardt takes the same steps and accepts the same ones. What it no longer does
     is carry, copy and multiply the (6, 3n) Jacobian inside its loop (its copies, products and
-    materialisation cost more than computing it)."""
+    materialisation cost more than computing it).
+
+    With the photometric parameters, their prior (:func:`photometric_prior`) adds
+    ``lam |e|^2`` to the cost, ``lam I`` to their block of ``J^T J`` and ``lam e`` to the
+    gradient: the residuals ``sqrt(lam) e``, appended, without being materialised."""
     r, J = robust_residual_and_jacobian(delta, problem, k, config)
     H = normal_matrix(J)
     g = jnp.sum(J * r, axis=(1, 2))
+    cost = jnp.sum(r * r)
+    prior = photometric_prior(delta, problem, config)
+    if prior is not None:
+        lam, e = prior
+        H = H.at[6:, 6:].add(lam * jnp.eye(e.shape[0], dtype=H.dtype))
+        g = g.at[6:].add(lam * e)
+        cost = cost + lam * jnp.sum(e * e)
     L = _cholesky(H)
     c = jax.scipy.linalg.solve_triangular(L, g, lower=True)
-    s = jnp.sqrt(jnp.maximum(jnp.sum(r * r) - jnp.sum(c * c), 0.0))
+    s = jnp.sqrt(jnp.maximum(cost - jnp.sum(c * c), 0.0))
     return ReducedResidual(c, s), L
 
 
-def _unwhiten(W: Float[Array, "6 6"], y: Float[Array, "6"]) -> Float[Array, "6"]:
+def _unwhiten(W: Float[Array, "p p"], y: Float[Array, "p"]) -> Float[Array, "p"]:
     return jax.scipy.linalg.solve_triangular(W, y, lower=False)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
-def reduced_residual(y: Float[Array, "6"], args, config: RefineConfig) -> ReducedResidual:
+def reduced_residual(y: Float[Array, "p"], args, config: RefineConfig) -> ReducedResidual:
     """What optimistix minimises: :func:`reduced_terms` as a function of the whitened tangent
     ``y = W delta`` (``args = (problem, k, W)``, ``W`` upper triangular, see :func:`metric`);
     its JVP is ``[L^T W^-1; 0]``."""
@@ -107,15 +130,15 @@ def _reduced_residual_jvp(config, primals, tangents):
     return f, ReducedResidual(L.T @ d_delta, jnp.zeros_like(f.remainder))
 
 
-def metric(J: Float[Array, "6 3 n"], valid: Bool[Array, "n"]) -> Float[Array, "6 6"]:
-    """``W`` (6, 6, upper triangular) with ``W^T W = J^T J / (3 n_valid)`` from a Jacobian
-    (6, 3, n) of the plain warping residual: ``|W s|`` is the RMS change that a step ``s``
+def metric(J: Float[Array, "p 3 n"], valid: Bool[Array, "n"]) -> Float[Array, "p p"]:
+    """``W`` (p, p, upper triangular) with ``W^T W = J^T J / (3 n_valid)`` from a Jacobian
+    (p, 3, n) of the plain warping residual: ``|W s|`` is the RMS change that a step ``s``
     makes to the valid residuals (to first order), in colour units."""
     n_res = 3 * jnp.maximum(jnp.sum(valid), 1)
     return _cholesky(normal_matrix(J) / n_res).T
 
 
-def solve_lm(problem: WarpProblem, delta0: Float[Array, "6"], config: RefineConfig,
+def solve_lm(problem: WarpProblem, delta0: Float[Array, "p"], config: RefineConfig,
              max_steps: int, k=None, coarse: bool = False, W=None):
     """One optimistix solve ("lm" or "gauss_newton") from ``delta0`` -> (delta, ok,
     num_steps); ``k``: robust scale (None: plain residual); ``coarse``: a blurred level, at
@@ -137,5 +160,5 @@ def solve_lm(problem: WarpProblem, delta0: Float[Array, "6"], config: RefineConf
     return _unwhiten(W, sol.value), ok, sol.stats["num_steps"]
 
 
-__all__ = ["ReducedResidual", "reduced_terms", "reduced_residual", "metric", "normal_matrix",
+__all__ = ["ReducedResidual", "reduced_terms", "photometric_prior", "reduced_residual", "metric", "normal_matrix",
            "termination_norm", "step_norm", "solve_lm"]

@@ -72,13 +72,13 @@ def scale_from(e2: Float[Array, "n"], valid: Bool[Array, "n"], config: RefineCon
     return k
 
 
-def adaptive_scale(delta: Float[Array, "6"], problem: WarpProblem, config: RefineConfig):
+def adaptive_scale(delta: Float[Array, "p"], problem: WarpProblem, config: RefineConfig):
     """:func:`scale_from` the residuals at ``delta`` (of the first ``SCALE_SAMPLE`` pixels)."""
     r, valid = residual_and_mask(delta, first_pixels(problem, SCALE_SAMPLE))
     return scale_from(jnp.sum(r * r, -1), valid, config)
 
 
-def robust_residual(delta: Float[Array, "6"], args, config: RefineConfig) -> Float[Array, "n 3"]:
+def robust_residual(delta: Float[Array, "p"], args, config: RefineConfig) -> Float[Array, "n 3"]:
     """The warping residual scaled so that its squared norm is the robust cost:
     ``r_i sqrt(rho(e_i^2) / e_i^2)`` at the fixed scale ``k`` (``args = (problem, k)``)."""
     problem, k = args
@@ -87,10 +87,10 @@ def robust_residual(delta: Float[Array, "6"], args, config: RefineConfig) -> Flo
     return r * jnp.sqrt(s2)[:, None]
 
 
-def robust_residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem, k,
+def robust_residual_and_jacobian(delta: Float[Array, "p"], problem: WarpProblem, k,
                                  config: RefineConfig
-                                 ) -> tuple[Float[Array, "3 n"], Float[Array, "6 3 n"]]:
-    """:func:`lsq_residual` (3, n) and its exact Jacobian (6, 3, n),
+                                 ) -> tuple[Float[Array, "3 n"], Float[Array, "p 3 n"]]:
+    """:func:`lsq_residual` (3, n) and its exact Jacobian (p, 3, n),
     ``d(s r)/d delta = s J + r (ds/dx) (2 r^T J / k^2)``, from the warp's analytic one."""
     r, J, _ = residual_and_jacobian(delta, problem)
     if k is None:
@@ -98,13 +98,13 @@ def robust_residual_and_jacobian(delta: Float[Array, "6"], problem: WarpProblem,
     # explicit sums over the 3 channels: XLA CPU reduces a middle axis slowly
     s2, ds2 = robust_s2((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (k * k), config)  # (n,)
     s = jnp.sqrt(s2)
-    dx = (2.0 / (k * k)) * (r[0] * J[:, 0] + r[1] * J[:, 1] + r[2] * J[:, 2])  # dx/d delta (6, n)
+    dx = (2.0 / (k * k)) * (r[0] * J[:, 0] + r[1] * J[:, 1] + r[2] * J[:, 2])  # dx/d delta (p, n)
     J = s * J + r * ((0.5 * ds2 / s) * dx)[:, None]
     return r * s, J
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
-def lsq_residual(delta: Float[Array, "6"], args, config: RefineConfig) -> Float[Array, "3 n"]:
+def lsq_residual(delta: Float[Array, "p"], args, config: RefineConfig) -> Float[Array, "3 n"]:
     """What the least-squares solvers minimise, channel-first (3, n): ``args = (problem, k)``,
     the robust residual at scale ``k`` (``k = None``: the plain warping residual). Its JVP
     comes from the analytic Jacobian (:func:`jaxloc.warp.residual_and_jacobian`): a solver's

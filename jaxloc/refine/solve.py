@@ -14,7 +14,12 @@ up to ``robust_iterations`` robust solves on the sharp image, optionally R re-re
 refined pose is kept only if the cost went down on the pixels valid before and after and
 enough pixels stayed valid; otherwise the PnP pose is returned with a status code saying why
 (:data:`jaxloc.status.REFINE_CODES`), with the covariance of the returned pose
-(:mod:`jaxloc.refine.covariance`).
+(:mod:`jaxloc.refine.covariance`). With ``RefineConfig.photometric`` the unknowns are
+``[delta, theta]``, theta the query's affine colour (:mod:`jaxloc.appearance`), started from
+the moment match of the rendered and observed colours (:func:`start_of`); the initial cost
+of the acceptance test is the one at the initial pose with its own best affine
+(:func:`initial_photometric`), so a refined pose is kept for a better alignment, not for a
+better colour fit alone.
 
 ``render_fn(camera, T_world_cam, uv_pixels) -> (rgb (N, 3), depth_z (N,))``: camera-z depth,
 0 = blank. Pass the neural map as ``jax.tree_util.Partial(render_pixels, nmap)`` so that its
@@ -32,6 +37,7 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Float, Int
 
+from jaxloc.appearance import affine_fit, apply_affine, moment_start
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, invert_pose, se3_exp, se3_log
 from jaxloc.refine import ablations, lm
@@ -40,8 +46,8 @@ from jaxloc.refine.covariance import covariance_from, log_left_jacobian
 from jaxloc.refine.image import pyramid_level, sample_pixels
 from jaxloc.refine.robust import adaptive_scale, robust_rho, robust_weight, scale_from
 from jaxloc.status import REFINE_CODES, Status
-from jaxloc.warp import (WarpProblem, first_pixels, make_problem, residual_and_jacobian,
-                         residual_and_mask)
+from jaxloc.warp import (WarpProblem, bilinear_sample, first_pixels, make_problem,
+                         residual_and_jacobian, residual_and_mask)
 
 RenderFn = Callable[[Camera, Array, Array], tuple[Array, Array]]
 
@@ -157,11 +163,44 @@ def _render_problem(render_fn, query_rgb, camera, T_world_cam, uv, config):
 
 def problem_from(query_rgb, camera: Camera, uv, rgb, depth, config: RefineConfig
                  ) -> WarpProblem:
-    """The warping problem of a rendering (the blank-depth mask as the pixels' weight)."""
+    """The warping problem of a rendering (the blank-depth mask as the pixels' weight); with
+    ``config.photometric``, the photometric start is the moment match of the rendered colours
+    and the query's at the same pixels (:func:`jaxloc.appearance.moment_start`)."""
     rgb = rgb.astype(query_rgb.dtype)
     depth = depth.astype(query_rgb.dtype)
     keep = (depth >= config.min_depth) if config.depth_mask else jnp.ones_like(depth, bool)
-    return make_problem(query_rgb, camera, uv, rgb, depth, keep.astype(query_rgb.dtype))
+    theta0 = None
+    if config.photometric:
+        observed, inside = bilinear_sample(query_rgb, uv)
+        theta0 = moment_start(rgb, observed, keep & inside)
+    return make_problem(query_rgb, camera, uv, rgb, depth, keep.astype(query_rgb.dtype), theta0)
+
+
+def start_of(problem: WarpProblem):
+    """Where a solve of ``problem`` starts: the pose tangent 0, followed by the photometric
+    start when the problem has one -> (6,) or (12,)."""
+    zero = jnp.zeros(6, problem.rgb_rendered.dtype)
+    if problem.photometric_start is None:
+        return zero
+    return jnp.concatenate([zero, problem.photometric_start])
+
+
+_FIT_ROUNDS = 3  # re-weighted least-squares rounds of the initial pose's affine
+
+
+def initial_photometric(problem: WarpProblem, config: RefineConfig):
+    """The query's affine colour that best fits the rendering at the initial pose (``delta =
+    0``) under the acceptance test's robust cost (re-weighted least squares from the
+    photometric start, :func:`jaxloc.appearance.affine_fit`) -> (6,)."""
+    r_pose, valid = residual_and_mask(jnp.zeros(6, problem.rgb_rendered.dtype), problem)
+    observed = r_pose + problem.rgb_rendered  # the query's colours there (where valid)
+    theta = problem.photometric_start
+    for _ in range(_FIT_ROUNDS):
+        e = observed - apply_affine(theta, problem.rgb_rendered)
+        w = robust_weight(jnp.sum(e * e, -1), config, config.robust_scale)
+        theta = affine_fit(problem.rgb_rendered, observed,
+                           jnp.where(valid, w * problem.weight, 0.0))
+    return theta
 
 
 def mean_costs(e2_a, valid_a, e2_b, valid_b, config: RefineConfig):
@@ -181,8 +220,8 @@ def mean_costs(e2_a, valid_a, e2_b, valid_b, config: RefineConfig):
 def coarse_or_start(delta, base: WarpProblem, e2_start, valid_start, n: int,
                     config: RefineConfig):
     """Where the sharp solve starts: the blurred levels' pose ``delta`` if it lowers the sharp
-    cost on the first ``n`` pixels (the levels' own), else zero (the start), with the squared
-    residual norms and mask there (n,), for the first robust scale.
+    cost on the first ``n`` pixels (the levels' own), else the start (:func:`start_of`), with
+    the squared residual norms and mask there (n,), for the first robust scale.
 
     The blurred levels' optimum is biased and loose (few pixels, weak gradients): from a good
     start it can be farther off than the start. Judged on the level's pixels, a fraction of
@@ -192,7 +231,7 @@ def coarse_or_start(delta, base: WarpProblem, e2_start, valid_start, n: int,
     e2_s, valid_s = e2_start[:n], valid_start[:n]
     cost_start, cost_coarse = mean_costs(e2_s, valid_s, e2_c, valid_c, config)
     take = cost_coarse < cost_start
-    return (jnp.where(take, delta, jnp.zeros_like(delta)), jnp.where(take, e2_c, e2_s),
+    return (jnp.where(take, delta, start_of(base)), jnp.where(take, e2_c, e2_s),
             jnp.where(take, valid_c, valid_s))
 
 
@@ -203,9 +242,9 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
         rendered = _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config)
     uv, rgb_r, depth_r = rendered
     problem0 = problem_from(query_rgb, camera, uv, rgb_r, depth_r, config)
-    zero = jnp.zeros(6, query_rgb.dtype)
+    start0 = start_of(problem0)
     # residuals (3, n) and Jacobian at the start: its acceptance cost and fallback covariance
-    r0, J0, valid0 = residual_and_jacobian(zero, problem0)
+    r0, J0, valid0 = residual_and_jacobian(start0, problem0)
     e2_0 = jnp.sum(r0 * r0, 0)
     ok, steps = jnp.asarray(True), jnp.asarray(0, jnp.int32)
     # The "adam" ablation is the paper's: one level, its own (L2-norm) loss, no re-weighting.
@@ -214,6 +253,7 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     if config.solver == "photometric":
         T_final = ablations.photometric(render_fn, query_rgb, camera, T_world_cam_init, uv, config)
         steps = jnp.asarray(config.adam_steps, jnp.int32)
+        photometric_final = start0[6:]
     else:
         sigmas = () if config.solver == "adam" else config.pyramid_sigmas
         coarse = [pyramid_level(query_rgb, camera, s) for s in sigmas]
@@ -224,9 +264,9 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
                 base, e2_start, valid_start, J_start = problem0, e2_0, valid0, J0
             else:
                 base = _render_problem(render_fn, query_rgb, camera, T, uv, config)
-                r_start, J_start, valid_start = residual_and_jacobian(zero, base)
+                r_start, J_start, valid_start = residual_and_jacobian(start_of(base), base)
                 e2_start = jnp.sum(r_start * r_start, 0)
-            delta = zero
+            delta = start_of(base)
             e2_k, valid_k = e2_start, valid_start  # residuals where the sharp rounds start
             # coarse to fine: blurred levels on a subset of the pixels (one solve each), then
             # the sharp image; a robust solve takes its scale from the residuals where it
@@ -243,16 +283,22 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
             k0 = scale_from(e2_k, valid_k, config) if robust else None
             delta, ok, steps = _sharp_rounds(base, delta, ok, steps, config, robust,
                                              lm.metric(J_start, valid_start), k0)
-            T = T @ invert_pose(se3_exp(delta))
+            T = T @ invert_pose(se3_exp(delta[:6]))
         T_final = T
+        photometric_final = delta[6:]
 
     # Acceptance and covariance on the first rendering, from one residual + Jacobian pass at
     # the candidate: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
     T_new_init = invert_pose(T_final) @ T_world_cam_init
-    delta_total = se3_log(T_new_init)
+    delta_total = jnp.concatenate([se3_log(T_new_init), photometric_final])
     rf, Jf, validf = residual_and_jacobian(delta_total, problem0)
     e2_f = jnp.sum(rf * rf, 0)
-    cost_initial, cost_final = mean_costs(e2_0, valid0, e2_f, validf, config)
+    e2_accept, valid_accept = e2_0, valid0
+    if problem0.photometric_start is not None:
+        start_fit = jnp.concatenate([start0[:6], initial_photometric(problem0, config)])
+        r_fit, _, valid_accept = residual_and_jacobian(start_fit, problem0)
+        e2_accept = jnp.sum(r_fit * r_fit, 0)
+    cost_initial, cost_final = mean_costs(e2_accept, valid_accept, e2_f, validf, config)
     n0, nf = jnp.sum(valid0), jnp.sum(validf)
     finite = jnp.all(jnp.isfinite(T_final))
     enough_final = (nf >= config.min_valid_pixels) & (nf >= config.min_valid_fraction * n0)
