@@ -20,7 +20,9 @@ fallback). Colour averages a 4-sample rotated grid per pixel; depth is the camer
 extra ray through the pixel centre, exact up to float32 ray casting and the 1/6553.5 m PNG step.
 Deterministic: the same seed gives byte-identical files.
 
-CLI: ``python -m jaxloc.data.synthetic OUT --seed N``.
+CLI: ``python -m jaxloc.data.synthetic OUT --seed N``. ``--query-exposure F`` and
+``--query-temperature K`` light the queries differently from the references (a brighter or
+warmer camera, :func:`lighting_gain`); the references stay byte-identical.
 
 One module though over 400 lines: the ray caster, the trajectories and the writer are the
 one generator of the one synthetic layout; its room (geometry, textures) is ``_room.py``.
@@ -146,12 +148,55 @@ class World:
     lights: _room.Lights
 
 
+REFERENCE_TEMPERATURE = 6500.0
+"""Colour temperature (K) of the references' light: a query at this temperature keeps their
+white balance."""
+
+
+def _illuminant_rgb(temperature: float) -> np.ndarray:
+    """RGB (0-255) of a black body at ``temperature`` K, Tanner Helland's fit of the CIE
+    colour-matching data (1000-40000 K)."""
+    t = float(np.clip(temperature, 1000.0, 40000.0)) / 100.0
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = (99.4708025861 * np.log(t) - 161.1195681661 if t <= 66
+         else 288.1221695283 * (t - 60) ** -0.0755148492)
+    b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
+    return np.clip(np.array([r, g, b]), 1.0, 255.0)
+
+
+def lighting_gain(exposure: float = 1.0, temperature: float | None = None) -> np.ndarray:
+    """Per-channel colour gain (3,) of a camera with ``exposure`` times the references' and a
+    light of colour ``temperature`` K: ``exposure * wb``, ``wb`` the illuminant's RGB at
+    ``temperature`` over its RGB at :data:`REFERENCE_TEMPERATURE`, scaled to geometric mean 1
+    (so the temperature changes the white balance and ``exposure`` alone the brightness). A
+    lower temperature is warmer (red up, blue down)."""
+    if not exposure > 0:
+        raise JaxlocError(f"synthetic: query exposure {exposure} must be > 0")
+    if temperature is None:
+        return np.full(3, float(exposure))
+    if not 1000.0 <= temperature <= 40000.0:
+        raise JaxlocError(f"synthetic: query temperature {temperature} K is outside the "
+                          "1000-40000 K the illuminant model covers; pick one inside")
+    wb = _illuminant_rgb(temperature) / _illuminant_rgb(REFERENCE_TEMPERATURE)
+    return float(exposure) * wb / np.exp(np.mean(np.log(wb)))
+
+
+def relight(rgb: np.ndarray, gain: np.ndarray | None) -> np.ndarray:
+    """Linear colour (H, W, 3) in [0, 1] under the per-channel ``gain`` (None: unchanged),
+    clipped to [0, 1] as a sensor saturates."""
+    if gain is None:
+        return rgb
+    return np.clip(rgb * np.asarray(gain, rgb.dtype), 0.0, 1.0)
+
+
 def render_frame(world: World, caster: RayCaster, cam: Intrinsics, T_world_cam: np.ndarray,
-                 antialias: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                 antialias: bool = True, gain: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Render (H, W, 3) uint8 RGB and (H, W) float32 camera-z depth (0 where a ray misses).
 
     Colour: the mean of 4 rotated-grid samples per pixel (or the centre sample alone without
-    ``antialias``); depth: the centre sample's ray parameter, i.e. its camera z.
+    ``antialias``), under the per-channel ``gain`` (:func:`relight`; None: the references'
+    lighting); depth: the centre sample's ray parameter, i.e. its camera z.
     """
     offsets = _RGSS_OFFSETS if antialias else np.zeros((1, 2))
     rgb = np.zeros((cam.height, cam.width, 3), np.float32)
@@ -174,7 +219,7 @@ def render_frame(world: World, caster: RayCaster, cam: Intrinsics, T_world_cam: 
             else:
                 acc[hit] += _room.shade(world.mesh, world.textures, world.lights, face, xyz, dirs)
         rgb[rows] = (acc / len(offsets)).reshape(-1, cam.width, 3)
-    return np.round(rgb * 255.0).astype(np.uint8), depth
+    return np.round(relight(rgb, gain) * 255.0).astype(np.uint8), depth
 
 
 def cast_depth(caster: RayCaster, cam: Intrinsics, T_world_cam: np.ndarray) -> np.ndarray:
@@ -389,9 +434,10 @@ def _worker_init(world: World, cam: Intrinsics, antialias: bool, ray_backend: st
                    caster=RayCaster(world.mesh.vertices, world.mesh.faces, ray_backend))
 
 
-def _render_task(folder: str, index: int, T_world_cam: np.ndarray) -> int:
+def _render_task(folder: str, index: int, T_world_cam: np.ndarray, gain=None) -> int:
     w = _WORKER
-    rgb, depth = render_frame(w["world"], w["caster"], w["cam"], T_world_cam, w["antialias"])
+    rgb, depth = render_frame(w["world"], w["caster"], w["cam"], T_world_cam, w["antialias"],
+                              gain)
     _write_frame(Path(folder), index, rgb, depth)
     return int(rgb.shape[0] * rgb.shape[1] * (len(_RGSS_OFFSETS) if w["antialias"] else 1))
 
@@ -428,7 +474,8 @@ def _workers_can_start() -> bool:
 def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
              num_references: int = 200, num_queries: int = 60, focal: Optional[float] = None,
              antialias: bool = True, workers: Optional[int] = None,
-             progress: bool = True, ray_backend: str = "auto") -> Path:
+             progress: bool = True, ray_backend: str = "auto", query_exposure: float = 1.0,
+             query_temperature: Optional[float] = None) -> Path:
     """Write the synthetic scene of ``seed`` to ``out_dir`` (layout in the module docstring).
 
     Args:
@@ -443,6 +490,8 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         progress: show a tqdm bar.
         ray_backend: ``"auto"``, ``"embree"`` or ``"trimesh"`` (see :class:`RayCaster`); the
             backends agree to float32 precision, so the files do not depend on it in practice.
+        query_exposure, query_temperature: the queries' lighting (:func:`lighting_gain`); the
+            defaults light them as the references, and the references never change.
     Returns:
         ``out_dir``. ``scene.json`` is written last, so its presence marks a complete scene.
     """
@@ -453,6 +502,8 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
     if num_references < 2 or num_queries < 0:
         raise JaxlocError(f"synthetic: need >= 2 references and >= 0 queries (got "
                           f"{num_references}, {num_queries})")
+    relit = query_exposure != 1.0 or query_temperature is not None
+    gain = lighting_gain(query_exposure, query_temperature) if relit else None
     out_dir = prepare_out_dir(Path(out_dir))
     spec, caster = build_scene(seed, width, height, num_references, num_queries, focal,
                                ray_backend)
@@ -463,7 +514,7 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
         for stale in [*f.glob("frame[0-9]*.jpg"), *f.glob("depth[0-9]*.png")]:
             stale.unlink()   # frames of an earlier, longer scene would be read as ours
     tasks = [(str(folders["ref"]), i, T) for i, T in enumerate(spec.refs_T)]
-    tasks += [(str(folders["query"]), i, T) for i, T in enumerate(spec.queries_T)]
+    tasks += [(str(folders["query"]), i, T, gain) for i, T in enumerate(spec.queries_T)]
     workers = min(os.cpu_count() or 1, 8) if workers is None else max(1, int(workers))
     if workers > 1 and not _workers_can_start():
         print(f"synthetic: rendering in one process: {sys.modules['__main__'].__file__} calls "
@@ -497,6 +548,9 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
              "cy": spec.camera.cy, "png_depth_scale": PNG_DEPTH_SCALE,
              "num_references": num_references, "num_queries": num_queries,
              "antialias_samples": len(_RGSS_OFFSETS) if antialias else 1, **spec.facts}
+    if relit:
+        facts.update(query_exposure=float(query_exposure), query_temperature=query_temperature,
+                     query_gain=[float(x) for x in gain])
     atomic_write_text(out_dir / "scene.json", json.dumps(facts, indent=2) + "\n")
     return out_dir
 
@@ -504,7 +558,7 @@ def generate(out_dir: Path, seed: int = 0, width: int = 600, height: int = 340,
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``python -m jaxloc.data.synthetic OUT [...]`` (wrap it in :func:`jaxloc.cli.main_guard`
     for one-line errors, as ``__main__`` does)."""
-    from jaxloc.cli import nonneg_int, positive_int  # CLI plumbing, only for the CLI
+    from jaxloc.cli import nonneg_int, positive_float, positive_int  # CLI plumbing
 
     parser = argparse.ArgumentParser(
         prog="python -m jaxloc.data.synthetic",
@@ -524,6 +578,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="one colour sample per pixel instead of 4 (faster, aliased)")
     parser.add_argument("--workers", type=positive_int, default=None,
                         help="rendering processes (default: CPU count, at most 8)")
+    parser.add_argument("--query-exposure", type=positive_float, default=1.0,
+                        help="queries' exposure, times the references' (default: %(default)s)")
+    parser.add_argument("--query-temperature", type=positive_float, default=None,
+                        help="colour temperature (K) of the queries' light; the references' is "
+                        f"{REFERENCE_TEMPERATURE:.0f} K, lower is warmer (default: unchanged)")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     args = parser.parse_args(argv)
     import time
@@ -532,7 +591,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     t0 = time.perf_counter()
     out = generate(args.out, seed=args.seed, width=args.width, height=args.height,
                    num_references=args.num_references, num_queries=args.num_queries,
-                   antialias=not args.no_antialias, workers=args.workers)
+                   antialias=not args.no_antialias, workers=args.workers,
+                   query_exposure=args.query_exposure, query_temperature=args.query_temperature)
     print(f"wrote {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
