@@ -137,6 +137,8 @@ PRESETS: dict[str, RefineConfig] = {
     "fast": RefineConfig(num_pixels=2048, max_steps=8, robust_iterations=2),
     # twice the pixels and a second rendering at the refined pose: for the final figures
     "accurate": RefineConfig(num_pixels=8192, max_steps=15, rerenders=2),
+    # the query's exposure and white balance solved with its pose (6 + 6): other lighting
+    "photometric": RefineConfig(photometric=True),
     # the paper's optimiser: Adam on the warping loss (one level, its L2-norm loss)
     "paper": RefineConfig(solver="adam"),
 }
