@@ -94,6 +94,13 @@ class TrainConfig:
     """Weight of the score BCE (cross-view matchability labels)."""
     score_batch: int = 512
     """Labelled points per step for the score loss."""
+    appearance: bool = False
+    """Learn an affine colour (exposure and white balance: gain and bias per channel) per
+    reference image with the field (:mod:`jaxloc.appearance`): a patch texel is mapped to the
+    canonical colour by its source image's inverse, the rendered colour to the ray's image by
+    that image's affine. The map then renders canonical colour."""
+    appearance_weight: float = 1e-5
+    """Weight of the mean squared per-image parameter (log gain, bias) in the loss."""
     label_points: int = 20_000
     """Points whose matchability labels are computed (subset of the cloud)."""
     label_views: int = 3

@@ -196,7 +196,8 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
 def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_attrs: Callable,
                 origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"], near: float, far: float,
                 n_samples: int, n_candidates: int, key: jax.Array | None = None,
-                step_len: float | None = None, patch_half: int = 0
+                step_len: float | None = None, patch_half: int = 0,
+                patch_colour_fn: Callable | None = None
                 ) -> tuple[Float[Array, "r 3"], Float[Array, "r"], Float[Array, "r"]]:
     """Colour, depth and opacity along rays: the rendering core of training and the map.
 
@@ -211,6 +212,8 @@ def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_att
     move with ``origins`` and ``dirs``. ``step_len`` (default (far - near) / n_candidates, the
     candidate spacing) is the interval of the last sample and the cap on every interval, so
     that a sample before a jump over empty space does not absorb the gap.
+    ``patch_colour_fn(colour (r, s, k, 3), idx)``, when given, maps each neighbour's patch
+    colour before the blend (training: its source image's colour to canonical).
 
     Returns rgb, depth_t (distance along the unit ray, Eq. 2 at the surface the neighbours'
     planes define) and acc (:func:`composite`).
@@ -230,6 +233,8 @@ def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_att
     if patch_half > 0:  # blend by the distance from each point to where its texel is read
         hit = rel + surf_shift[..., None] * dirs[:, None, None, :]
         c, cw, own = point_colours(hit, patch, patch_A, patch_mask)
+        if patch_colour_fn is not None:
+            c = patch_colour_fn(c, idx)
         cw = cw * idw_weights(hit, gamma, nvalid)
     else:
         c, cw, own = jnp.clip(rgb, 0.0, 1.0), None, jnp.ones_like(w)

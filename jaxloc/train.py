@@ -44,8 +44,9 @@ from jaxloc.neural_map import NeuralMap, save_map
 from jaxloc.render import render_pixels_chunked
 from jaxloc.pointcloud import PointCloud, build_point_cloud
 from jaxloc.provenance import accept_cache, extractor_identity
-from jaxloc.train_state import (RayData, Sampling, TrainState, far_for_depths, init_state,
-                                make_train_step, n_field_points, networks, ray_data, scene_box)
+from jaxloc.train_state import (RayData, Sampling, TrainState, canonical_patches,
+                                far_for_depths, init_state, make_train_step, n_field_points,
+                                networks, ray_data, scene_box)
 
 POINTS_FILE = "points.npz"
 CHECKPOINT_FILE = "checkpoint.msgpack"
@@ -384,8 +385,9 @@ def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: Train
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
-        patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
-        normal=jnp.asarray(cloud.normal[:n_dense]),
+        patch=jnp.asarray(canonical_patches(params, cloud.patch[:n_dense],
+                                            cloud.source[:n_dense])),
+        patch_A=jnp.asarray(cloud.patch_A[:n_dense]), normal=jnp.asarray(cloud.normal[:n_dense]),
         patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
         confidence=jax.nn.sigmoid(pts["confidence"]), grid=sampling.grid,
         field_params=params["field"], field_config=config.field,
@@ -462,7 +464,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
                     labels.idx[train_labels], labels.value[train_labels])
 
     key = jax.random.PRNGKey(config.seed)
-    state = init_state(cloud, config, key)
+    state = init_state(cloud, config, key, num_images=len(refs.rgbs))
     ck_path = out_dir / CHECKPOINT_FILE
     ck_provenance = checkpoint_provenance(refs.identity, extractor, config)
     if ck_path.is_file():

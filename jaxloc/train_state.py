@@ -7,7 +7,10 @@ pixels with valid depth + ``score_weight`` * BCE(score, matchability label), ove
 ``rays_per_step`` random rays drawn uniformly over all training pixels and ``score_batch``
 random labelled points. Trained jointly: the radiance field (:mod:`jaxloc.field`), the
 adaptation module (:mod:`jaxloc.adapt`, whose features feed the field, "fine-tuned with the
-field" as in Sec. 3.2) and the per-point colour, colour gradient and confidence.
+field" as in Sec. 3.2) and the per-point colour, colour gradient and confidence. With
+``TrainConfig.appearance``, also an affine colour per reference image (:mod:`jaxloc.appearance`,
+``params["appearance"]`` (N, 6), identity at start, gauge-fixed when used) and its regulariser
+``appearance_weight * mean(theta^2)`` in the loss.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from jaxloc import appearance
 from jaxloc.adapt import Adaptation, bce_with_logits
 from jaxloc.configs import FieldConfig, TrainConfig
 from jaxloc.geometry import Camera
@@ -102,6 +106,7 @@ class RayData:
     patch_A: jax.Array       # (P_f, 2, 3) float32
     normal: jax.Array        # (P_f, 3) float32 unit normals
     patch_mask: jax.Array    # (P_f, w) uint32 own-surface texel bits
+    source: jax.Array        # (P_f,) int32 source frame of each field point (index into images)
 
 
 def ray_data(cloud: PointCloud, rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
@@ -120,7 +125,8 @@ def ray_data(cloud: PointCloud, rgbs: Sequence[np.ndarray], depths: Sequence[np.
         label_idx=jnp.asarray(label_idx, jnp.int32), label=jnp.asarray(label, jnp.float32),
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
         normal=jnp.asarray(cloud.normal[:n_dense]),
-        patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]))
+        patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]),
+        source=jnp.asarray(cloud.source[:n_dense], jnp.int32))
 
 
 # ----------------------------------------------------------------------------- the state
@@ -131,7 +137,9 @@ class TrainState:
     the cloud size that a checkpoint must match are static.
 
     ``params``: ``{"field": flax params, "adapt": flax params, "points": {"colour": (P_f, 3)
-    logits, "confidence": (P_f,) logits}}``.
+    logits, "confidence": (P_f,) logits}}``, and with ``TrainConfig.appearance``
+    ``"appearance"``: (N, 6) raw per-reference-image affine parameters (trained at the MLPs'
+    rate; :func:`reference_appearance` gives the gauge-fixed ones).
     """
 
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
@@ -192,9 +200,30 @@ def make_optimiser(cfg: TrainConfig) -> optax.GradientTransformation:
         labels)
 
 
-def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainState:
+def reference_appearance(params: dict) -> jax.Array | None:
+    """The gauge-fixed per-reference-image affine parameters (N, 6), or None without them."""
+    if "appearance" not in params:
+        return None
+    return appearance.gauge_fixed(jnp.asarray(params["appearance"]))
+
+
+def canonical_patches(params: dict, patch: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """Source patches (P_f, n, n, 3) uint8 mapped to canonical colour by their source images'
+    inverse affine (the map renders canonical colour); unchanged without appearance."""
+    theta = reference_appearance(params)
+    if theta is None:
+        return patch
+    rgb = appearance.to_canonical(theta[np.asarray(source)][:, None, None, :],
+                                  jnp.asarray(patch, jnp.float32) / 255.0)
+    return np.asarray(jnp.clip(jnp.round(rgb * 255.0), 0, 255)).astype(np.uint8)
+
+
+def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array,
+               num_images: int | None = None) -> TrainState:
     """Fresh parameters for ``cloud`` (field and adaptation MLPs from ``key``; point colours and
-    gradients from the cloud, confidences mostly opaque) and a fresh optimiser state."""
+    gradients from the cloud, confidences mostly opaque; with ``config.appearance`` the
+    identity affine for each of the ``num_images`` reference images, default one more than
+    the cloud's last source frame) and a fresh optimiser state."""
     k_field, k_adapt = jax.random.split(key)
     n_dense = n_field_points(cloud)
     voxel = cloud.voxel_size
@@ -205,6 +234,9 @@ def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainS
               "adapt": adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3))),
               "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
                          "confidence": jnp.full((n_dense,), _INIT_CONFIDENCE_LOGIT, jnp.float32)}}
+    if config.appearance:
+        n_img = int(cloud.source.max()) + 1 if num_images is None else num_images
+        params["appearance"] = appearance.identity(n_img)
     return TrainState(params=params, opt_state=make_optimiser(config).init(params),
                       num_points=cloud.num_points)
 
@@ -238,9 +270,16 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
         return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
                 data.patch[idx], data.patch_A[idx], data.normal[idx], data.patch_mask[idx])
 
+    theta = reference_appearance(params)
+    to_canonical = None
+    if theta is not None:  # source texel -> canonical -> the ray's image
+        to_canonical = lambda c, idx: appearance.to_canonical(  # noqa: E731
+            theta[data.source[idx]], c)
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,
                                     fc.n_samples, n_candidates, k_s, step_len=step_len,
-                                    patch_half=patch_half)
+                                    patch_half=patch_half, patch_colour_fn=to_canonical)
+    if theta is not None:
+        rgb = appearance.apply_affine(theta[fi], rgb)
     mse = jnp.mean((rgb - rgb_gt) ** 2)
     dvalid = depth_gt > 0
     depth_l1 = jnp.sum(jnp.where(dvalid, jnp.abs(depth_t / norm - depth_gt), 0.0)) / jnp.maximum(
@@ -251,6 +290,8 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
                            data.xyz_unit[pidx])
     bce = bce_with_logits(logit, data.label[li])
     loss = mse + cfg.depth_weight * depth_l1 + cfg.score_weight * bce
+    if theta is not None:
+        loss = loss + cfg.appearance_weight * appearance.regulariser(theta)
     return loss, {"mse": mse, "depth_l1": depth_l1, "bce": bce}
 
 
