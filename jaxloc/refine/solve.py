@@ -17,9 +17,9 @@ enough pixels stayed valid; otherwise the PnP pose is returned with a status cod
 (:mod:`jaxloc.refine.covariance`). With ``RefineConfig.photometric`` the unknowns are
 ``[delta, theta]``, theta the query's affine colour (:mod:`jaxloc.appearance`), started from
 the moment match of the rendered and observed colours (:func:`start_of`); the initial cost
-of the acceptance test is the one at the initial pose with its own best affine
-(:func:`initial_photometric`), so a refined pose is kept for a better alignment, not for a
-better colour fit alone.
+of the acceptance test compares the initial and the refined pose each with its own best
+affine (:func:`best_photometric`), so a refined pose is kept for a better alignment, not for
+a better colour fit alone.
 
 ``render_fn(camera, T_world_cam, uv_pixels) -> (rgb (N, 3), depth_z (N,))``: camera-z depth,
 0 = blank. Pass the neural map as ``jax.tree_util.Partial(render_pixels, nmap)`` so that its
@@ -188,13 +188,15 @@ def start_of(problem: WarpProblem):
 _FIT_ROUNDS = 3  # re-weighted least-squares rounds of the initial pose's affine
 
 
-def initial_photometric(problem: WarpProblem, config: RefineConfig):
-    """The query's affine colour that best fits the rendering at the initial pose (``delta =
-    0``) under the acceptance test's robust cost (re-weighted least squares from the
-    photometric start, :func:`jaxloc.appearance.affine_fit`) -> (6,)."""
-    r_pose, valid = residual_and_mask(jnp.zeros(6, problem.rgb_rendered.dtype), problem)
+def best_photometric(pose: Float[Array, "6"], theta, problem: WarpProblem,
+                     config: RefineConfig):
+    """The query's affine colour that best fits the rendering warped by ``pose`` under the
+    acceptance test's robust cost (re-weighted least squares from ``theta``,
+    :func:`jaxloc.appearance.affine_fit`) -> (6,). The acceptance test compares the initial
+    and the refined pose each with its own best affine: the solver's affine minimises the
+    robust cost at its adaptive scale, not the acceptance test's."""
+    r_pose, valid = residual_and_mask(pose, problem)
     observed = r_pose + problem.rgb_rendered  # the query's colours there (where valid)
-    theta = problem.photometric_start
     for _ in range(_FIT_ROUNDS):
         e = observed - apply_affine(theta, problem.rgb_rendered)
         w = robust_weight(jnp.sum(e * e, -1), config, config.robust_scale)
@@ -290,14 +292,17 @@ def _refine_one(render_fn, query_rgb, camera, T_world_cam_init, key, config: Ref
     # Acceptance and covariance on the first rendering, from one residual + Jacobian pass at
     # the candidate: exp(delta_total) = T_cam_world_final @ T_world_cam_init.
     T_new_init = invert_pose(T_final) @ T_world_cam_init
-    delta_total = jnp.concatenate([se3_log(T_new_init), photometric_final])
-    rf, Jf, validf = residual_and_jacobian(delta_total, problem0)
-    e2_f = jnp.sum(rf * rf, 0)
+    pose_total = se3_log(T_new_init)
     e2_accept, valid_accept = e2_0, valid0
     if problem0.photometric_start is not None:
-        start_fit = jnp.concatenate([start0[:6], initial_photometric(problem0, config)])
+        photometric_final = best_photometric(pose_total, photometric_final, problem0, config)
+        start_fit = jnp.concatenate([start0[:6], best_photometric(start0[:6], start0[6:],
+                                                                  problem0, config)])
         r_fit, _, valid_accept = residual_and_jacobian(start_fit, problem0)
         e2_accept = jnp.sum(r_fit * r_fit, 0)
+    delta_total = jnp.concatenate([pose_total, photometric_final])
+    rf, Jf, validf = residual_and_jacobian(delta_total, problem0)
+    e2_f = jnp.sum(rf * rf, 0)
     cost_initial, cost_final = mean_costs(e2_accept, valid_accept, e2_f, validf, config)
     n0, nf = jnp.sum(valid0), jnp.sum(validf)
     finite = jnp.all(jnp.isfinite(T_final))
