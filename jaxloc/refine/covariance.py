@@ -4,8 +4,9 @@ Two estimators of the covariance of the tangent (translation first) of a left pe
 ``T_cam_world`` at the returned pose, both from the weighted residuals ``r`` and their
 Jacobian ``J`` there:
 
-* **i.i.d.** ``Sigma = sigma^2 (J^T J)^-1`` with ``sigma^2 = r^T r / (3 n_valid - 6)`` (three
-  colour residuals per pixel): right when every pixel's residual is independent noise;
+* **i.i.d.** ``Sigma = sigma^2 (J^T J)^-1`` with ``sigma^2 = r^T r / (3 n_valid - p)`` (three
+  colour residuals per pixel, p parameters): right when every pixel's residual is independent
+  noise;
 * **block-clustered sandwich** (the cluster-robust "HC" estimator; Conley's spatial HAC with
   a block kernel): ``Sigma = H^-1 M H^-1`` with ``H = J^T J`` and ``M = sum_b g_b g_b^T``,
   ``g_b = sum_{i in b} J_i^T r_i`` over square pixel blocks ``b``, times the small-sample
@@ -16,6 +17,9 @@ Jacobian ``J`` there:
   a block before squaring keeps whatever correlation lives inside a block; blocks are taken as
   independent. Where the residuals are independent, ``E[M] = sigma^2 H`` and the sandwich
   reduces to the i.i.d. estimate.
+
+With the query's photometric parameters solved for as well (p = 12), the pose covariance is the
+pose block of the p x p one (marginal over them).
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ def block_ids(uv_pixels: Float[Array, "n 2"], block_px: float = BLOCK_PX) -> Arr
     return b[:, 0] + _MAX_BLOCKS_PER_AXIS * b[:, 1]
 
 
-def sandwich_meat(g: Float[Array, "n 6"], ids, num_blocks: int) -> tuple[Float[Array, "6 6"], Array]:
+def sandwich_meat(g: Float[Array, "n p"], ids, num_blocks: int) -> tuple[Float[Array, "p p"], Array]:
     """``M = sum_b g_b g_b^T`` with ``g_b`` the sum of the rows of ``g`` with block id b, and
     the number of occupied blocks (rows of ``g`` that are zero occupy none)."""
     gb = jax.ops.segment_sum(g, ids, num_segments=num_blocks)
@@ -54,7 +58,7 @@ def sandwich_meat(g: Float[Array, "n 6"], ids, num_blocks: int) -> tuple[Float[A
     return gb.T @ gb, occupied
 
 
-def covariance_from(r: Float[Array, "3 n"], J_delta: Float[Array, "6 3 n"],
+def covariance_from(r: Float[Array, "3 n"], J_delta: Float[Array, "p 3 n"],
                     valid: Bool[Array, "n"], D: Float[Array, "6 6"],
                     uv_pixels: Float[Array, "n 2"] | None = None,
                     block_px: float = BLOCK_PX) -> Float[Array, "6 6"]:
@@ -64,21 +68,25 @@ def covariance_from(r: Float[Array, "3 n"], J_delta: Float[Array, "6 3 n"],
     :func:`log_left_jacobian` (the identity at ``delta = 0``) and ``n_valid`` the pixels valid
     there. Without ``uv_pixels`` (the pixels' positions) the i.i.d. estimate, with them the
     block-clustered sandwich (module docstring), never below the i.i.d. one in any direction's
-    variance trace. Fewer than 7 valid pixels, or a non-finite result, give
+    variance trace. Rows of ``J_delta`` beyond the 6 of the pose (the photometric parameters)
+    are marginalised out. Fewer than 7 valid pixels, or a non-finite result, give
     ``UNINFORMATIVE_VARIANCE * I``."""
     num_valid = jnp.sum(valid)
-    H = D.T @ normal_matrix(J_delta) @ D
-    dof = jnp.maximum(3 * num_valid - 6, 1)
+    p = J_delta.shape[0]
+    D_all = jax.scipy.linalg.block_diag(D, jnp.eye(p - 6, dtype=D.dtype)) if p > 6 else D
+    H = D_all.T @ normal_matrix(J_delta) @ D_all
+    dof = jnp.maximum(3 * num_valid - p, 1)
     sigma2 = jnp.sum(r * r) / dof
-    scale = jnp.trace(H) / 6 + 1e-30
-    H_inv = jnp.linalg.inv(H + 1e-9 * scale * jnp.eye(6, dtype=H.dtype))
+    scale = jnp.trace(H) / p + 1e-30
+    H_inv = jnp.linalg.inv(H + 1e-9 * scale * jnp.eye(p, dtype=H.dtype))
     cov = sigma2 * H_inv
     if uv_pixels is not None:
-        g = jnp.einsum("kci,ci->ik", J_delta, jnp.where(valid[None], r, 0)) @ D   # (n, 6)
+        g = jnp.einsum("kci,ci->ik", J_delta, jnp.where(valid[None], r, 0)) @ D_all   # (n, p)
         M, G = sandwich_meat(g, block_ids(uv_pixels, block_px), _MAX_BLOCKS_PER_AXIS ** 2)
         sandwich = H_inv @ M @ H_inv * (G / jnp.maximum(G - 1, 1))
         # the larger of the two: with few pixels per block the sandwich is itself noisy
         cov = jnp.where(jnp.trace(sandwich[:3, :3]) > jnp.trace(cov[:3, :3]), sandwich, cov)
+    cov = cov[:6, :6]
     cov = 0.5 * (cov + cov.T)
     ok = (num_valid >= 7) & jnp.all(jnp.isfinite(cov))
     return jnp.where(ok, cov, UNINFORMATIVE_VARIANCE * jnp.eye(6, dtype=cov.dtype))
