@@ -27,6 +27,9 @@ Data structure (built once on the host with numpy, :func:`build_grid`):
   without extra masking; cells that are not in the table map to an all-sentinel row.
 * A second, smaller table (or, for a small bounding box, a dense mask) holds only the
   occupied cells (those containing a point) for :func:`cell_occupied`.
+* With the dense mask comes a dense distance field: for every cell of the box, the Chebyshev
+  (L-infinity) distance in cells to the nearest occupied cell (clipped to int8), so that a ray
+  can skip the empty space around it (:func:`empty_cells`, :func:`jaxloc.render.march_rays`).
 
 Query (:func:`query_neighbours`): hash -> row -> gather ``L`` candidate positions -> squared
 distances -> the ``K`` smallest by ``K`` rounds of (row min, lowest column at it, mask it)
@@ -62,6 +65,7 @@ _COORD_CLIP = 2.0**30  # query cell coordinates are clipped to +-2^30 (far from 
 _MAX_CELLS_PER_AXIS = 2**28  # cloud extent / cell size must stay below this (int32 headroom)
 _MAX_DENSE_CELLS = 2**24  # bounding boxes up to this many cells also get a dense occupancy mask
 _HASH_PRIMES = (73856093, 19349663, 83492791)  # Teschner et al. 2003 spatial hash
+_MAX_EMPTY_CELLS = 127  # the empty-space distance field is int8: distances clip here
 
 
 @struct.dataclass
@@ -89,6 +93,9 @@ class HashGrid:
             most ``_MAX_DENSE_CELLS`` cells (one gather per ray candidate), else (1,) unused.
         max_probe, occupied_probe: longest probe distance of any key in each table, static.
         dense_dims: (nx, ny, nz) of ``occupied_dense``, or None (use ``occupied_keys``).
+        empty_dense: (nx ny nz,) int8 Chebyshev distance (cells) of each cell of the box to the
+            nearest occupied cell, clipped to ``_MAX_EMPTY_CELLS`` (0 = occupied), with the
+            dense mask; else (1,) unused.
     """
 
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
@@ -104,6 +111,7 @@ class HashGrid:
     occupied: Bool[Array, "c1"]
     occupied_keys: Int[Array, "to 3"]
     occupied_dense: Bool[Array, "v"]
+    empty_dense: Int[Array, "ve"]
     radius: float = struct.field(pytree_node=False)
     cell_size: float = struct.field(pytree_node=False)
     k: int = struct.field(pytree_node=False)
@@ -322,9 +330,10 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
         dense_dims = tuple(int(d) for d in dims_box)
         occupied_dense = np.zeros(dense_dims, bool)
         occupied_dense[own[:, 0], own[:, 1], own[:, 2]] = True
+        empty_dense = _chebyshev_distance(occupied_dense).reshape(-1)
         occupied_dense = occupied_dense.reshape(-1)
     else:
-        dense_dims, occupied_dense = None, np.zeros(1, bool)
+        dense_dims, occupied_dense, empty_dense = None, np.zeros(1, bool), np.zeros(1, np.int8)
     table_rows = np.where(table_rows < 0, n_cells, table_rows).astype(np.int32)
     xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
     return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()),
@@ -333,9 +342,19 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
                     cell_row=jnp.asarray(cell_row), cell_split=jnp.asarray(cell_split),
                     candidates=jnp.asarray(cand), occupied=jnp.asarray(occupied),
                     occupied_keys=jnp.asarray(occupied_keys),
-                    occupied_dense=jnp.asarray(occupied_dense), dense_dims=dense_dims,
+                    occupied_dense=jnp.asarray(occupied_dense),
+                    empty_dense=jnp.asarray(empty_dense), dense_dims=dense_dims,
                     radius=float(radius), cell_size=s, k=int(k), max_probe=int(max_probe),
                     occupied_probe=int(occupied_probe))
+
+
+def _chebyshev_distance(occupied: np.ndarray) -> np.ndarray:
+    """int8 L-infinity distance (cells) of every cell to the nearest True cell of ``occupied``
+    (3-D bool, at least one True), clipped to ``_MAX_EMPTY_CELLS``."""
+    from scipy.ndimage import distance_transform_cdt
+
+    d = distance_transform_cdt(~occupied, metric="chessboard")
+    return np.minimum(d, _MAX_EMPTY_CELLS).astype(np.int8)
 
 
 def _cells(grid: HashGrid, x: Float[Array, "n 3"]
@@ -377,6 +396,18 @@ def _is_occupied(grid: HashGrid, x: Float[Array, "n 3"]) -> Bool[Array, "n"]:
         flat = jnp.where(inside, (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2], 0)
         return grid.occupied_dense.at[flat].get(mode="promise_in_bounds") & inside
     return jnp.any(_probe(grid.occupied_keys, grid.occupied_probe, cell)[1], -1) & finite
+
+
+def _empty_cells(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
+    """Chebyshev distance (cells) from the cell of ``x`` to the nearest occupied cell, a lower
+    bound where clipped or outside the box (there, the distance to the box); 0 = occupied."""
+    cell, _, finite = _cells(grid, x)
+    dims = jnp.array(grid.dense_dims, jnp.int32)
+    outside = jnp.max(jnp.maximum(-cell, cell - (dims - 1)), -1)
+    inside = finite & (outside <= 0)
+    flat = jnp.where(inside, (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2], 0)
+    inner = grid.empty_dense.at[flat].get(mode="promise_in_bounds").astype(jnp.int32)
+    return jnp.where(inside, inner, jnp.maximum(outside, 1))
 
 
 def _candidate_rows(grid: HashGrid, x: Float[Array, "n 3"]) -> Int[Array, "n"]:
@@ -479,3 +510,18 @@ def cell_occupied(grid: HashGrid, xyz: Float[Array, "... 3"], *, chunk: int = 16
     batch = xyz.shape[:-1]
     x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
     return _chunked(partial(_is_occupied, grid), x, chunk).reshape(batch)
+
+
+def empty_cells(grid: HashGrid, xyz: Float[Array, "... 3"]) -> Int[Array, "..."]:
+    """Empty space around each position: the Chebyshev (L-infinity) distance in cells from its
+    cell to the nearest occupied cell (0 exactly where :func:`cell_occupied` is True), or a
+    lower bound of it (clipped to ``_MAX_EMPTY_CELLS``, or the distance to the occupied box
+    outside it; NaN/inf positions get a huge one). Every position whose cell lies within
+    ``D - 1`` cells of this one on each axis is empty, which is what
+    :func:`jaxloc.render.march_rays` skips. Needs the dense box (``grid.dense_dims``)."""
+    if grid.dense_dims is None:
+        raise JaxlocError("neighbours.py: empty_cells needs the dense occupancy box, which a "
+                          "grid over this many cells lacks; use cell_occupied instead")
+    batch = xyz.shape[:-1]
+    x = jnp.asarray(xyz, jnp.float32).reshape(-1, 3)
+    return _empty_cells(grid, x).reshape(batch)

@@ -39,7 +39,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jaxloc.configs import FieldConfig
 from jaxloc.field import PointField, idw_weights, make_field, plane_shift, point_colours
 from jaxloc.geometry import Camera, pixel_rays
-from jaxloc.neighbours import HashGrid, cell_occupied, query_neighbours
+from jaxloc.neighbours import HashGrid, cell_occupied, empty_cells, query_neighbours
 from jaxloc.neural_map import NeuralMap
 
 _MAX_DENSITY = 1e30  # densities are clipped here so that sigma * delta stays finite
@@ -191,7 +191,90 @@ def sample_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array,
     return t, valid
 
 
+def march_steps_for(n_samples: int) -> int:
+    """Iteration budget of :func:`march_rays`: one per sample plus the skips over empty space
+    (a ray grazing a surface skips little per step, hence the margin)."""
+    return 4 * n_samples + 32
+
+
+@partial(jax.jit, static_argnames=("n_samples", "n_candidates", "max_steps"))
+def march_rays(grid: HashGrid, origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"],
+               near: Float[ArrayLike, ""], far: Float[ArrayLike, ""], n_samples: int,
+               n_candidates: int, max_steps: int
+               ) -> tuple[Float[Array, "r s"], Bool[Array, "r s"], Bool[Array, "r"]]:
+    """The samples of :func:`sample_rays` (without jitter) found by skipping empty space.
+
+    The same candidates ``t_j = near + (j + 1/2) step`` are visited in order, but from a
+    candidate whose cell is ``D`` cells (Chebyshev) from the nearest occupied one
+    (:func:`jaxloc.neighbours.empty_cells`) the next ``floor((D - 1) s / step)`` candidates
+    (s the cell size) are skipped: they move at most ``(D - 1) s`` along every axis, so their
+    cells are empty. An occupied candidate is kept and the march moves to the next one. Each
+    step costs one gather per ray, so a ray costs about its samples plus a few skips, whatever
+    the size of the map, instead of ``n_candidates`` occupancy lookups. Rays still marching
+    after ``max_steps`` steps (grazing ones) keep the samples found so far.
+
+    Returns t (R, S) (``far`` in invalid slots), valid (R, S) (valid first in each row), as
+    :func:`sample_rays` returns them, and finished (R,): False where ``max_steps`` cut a ray.
+    Needs the grid's dense box (``grid.dense_dims``).
+    """
+    n_rays = origins.shape[0]
+    step = (far - near) / n_candidates
+    skip_per_cell = np.float32(grid.cell_size) / step
+    slot = jnp.arange(n_samples, dtype=jnp.int32)
+
+    def body(carry):
+        i, j, count, t = carry
+        tj = near + (j.astype(jnp.float32) + np.float32(0.5)) * step
+        d_empty = empty_cells(grid, origins + tj[:, None] * dirs)
+        active = (j < n_candidates) & (count < n_samples)
+        hit = active & (d_empty == 0)
+        t = jnp.where(hit[:, None] & (slot == count[:, None]), tj[:, None], t)
+        # a margin against float32 rounding of the cell coordinates
+        free = jnp.maximum(d_empty.astype(jnp.float32) - np.float32(1.001), 0.0)
+        advance = 1 + jnp.floor(free * skip_per_cell).astype(jnp.int32)
+        j = jnp.where(active, jnp.minimum(j + advance, n_candidates), j)
+        return i + 1, j, count + hit, t
+
+    def cond(carry):
+        i, j, count, _ = carry
+        return (i < max_steps) & jnp.any((j < n_candidates) & (count < n_samples))
+
+    zeros = jnp.zeros(n_rays, jnp.int32)
+    t0 = jnp.full((n_rays, n_samples), far, jnp.float32)
+    _, j, count, t = jax.lax.while_loop(cond, body, (jnp.asarray(0), zeros, zeros, t0))
+    valid = slot[None, :] < count[:, None]
+    return t, valid, (j >= n_candidates) | (count >= n_samples)
+
+
 # ----------------------------------------------------------------------------- the field on rays
+
+def _shade(field: PointField, field_params: dict, grid: HashGrid, point_attrs: Callable,
+           origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"], t: Float[Array, "r s"],
+           svalid: Bool[Array, "r s"], patch_half: int
+           ) -> tuple[Float[Array, "r s"], Float[Array, "r s 3"], Float[Array, "r s"]]:
+    """The field at the samples ``t`` of rays: (sigma, colour, the distance ``t_surf`` along
+    the ray to the surface its neighbours' planes define, Eq. 2's depth). See render_rays."""
+    t = jax.lax.stop_gradient(t)
+    x = origins[:, None, :] + t[..., None] * dirs[:, None, :]
+    idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
+    nvalid = nvalid & svalid[..., None]
+    p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
+    f, gamma, rgb, patch, patch_A, normal, patch_mask = point_attrs(idx)
+    rel = x[:, :, None, :] - p
+    w = idw_weights(rel, gamma, nvalid)
+    shift, facing = plane_shift(rel, normal, dirs, max_shift=field.radius)
+    surf_shift = jnp.where(facing, shift, 0.0)
+    if patch_half > 0:  # blend by the distance from each point to where its texel is read
+        hit = rel + surf_shift[..., None] * dirs[:, None, None, :]
+        c, cw, own = point_colours(hit, patch, patch_A, patch_mask)
+        cw = cw * idw_weights(hit, gamma, nvalid)
+    else:
+        c, cw, own = jnp.clip(rgb, 0.0, 1.0), None, jnp.ones_like(w)
+    sigma, rgb_s = field.apply(field_params, x, dirs, p, f, w, c, nvalid, cw, normal=normal,
+                               shift=shift, own=own)
+    t_surf = jnp.where(svalid, t + jnp.sum(w * surf_shift, -1), t)
+    return sigma, rgb_s, t_surf
+
 
 def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_attrs: Callable,
                 origins: Float[Array, "r 3"], dirs: Float[Array, "r 3"], near: float, far: float,
@@ -213,35 +296,91 @@ def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_att
     that a sample before a jump over empty space does not absorb the gap.
 
     Returns rgb, depth_t (distance along the unit ray, Eq. 2 at the surface the neighbours'
-    planes define) and acc (:func:`composite`).
+    planes define) and acc (:func:`composite`). :func:`render_rays_marched` renders the same
+    (without jitter) at a fraction of the cost.
     """
     t, svalid = sample_rays(grid, jax.lax.stop_gradient(origins), jax.lax.stop_gradient(dirs),
                             near, far, n_samples, n_candidates, key)
-    t = jax.lax.stop_gradient(t)
-    x = origins[:, None, :] + t[..., None] * dirs[:, None, :]
-    idx, _, nvalid = query_neighbours(grid, jax.lax.stop_gradient(x))
-    nvalid = nvalid & svalid[..., None]
-    p = grid.xyz[idx]                                  # distances recomputed: differentiable in x
-    f, gamma, rgb, patch, patch_A, normal, patch_mask = point_attrs(idx)
-    rel = x[:, :, None, :] - p
-    w = idw_weights(rel, gamma, nvalid)
-    shift, facing = plane_shift(rel, normal, dirs, max_shift=field.radius)
-    surf_shift = jnp.where(facing, shift, 0.0)
-    if patch_half > 0:  # blend by the distance from each point to where its texel is read
-        hit = rel + surf_shift[..., None] * dirs[:, None, None, :]
-        c, cw, own = point_colours(hit, patch, patch_A, patch_mask)
-        cw = cw * idw_weights(hit, gamma, nvalid)
-    else:
-        c, cw, own = jnp.clip(rgb, 0.0, 1.0), None, jnp.ones_like(w)
-    sigma, rgb_s = field.apply(field_params, x, dirs, p, f, w, c, nvalid, cw, normal=normal,
-                               shift=shift, own=own)
+    sigma, rgb_s, t_surf = _shade(field, field_params, grid, point_attrs, origins, dirs, t,
+                                  svalid, patch_half)
     if step_len is None:
         step_len = (far - near) / n_candidates
-    # depth (Eq. 2) at the surface the sample's neighbours define: t + the blended plane shift
-    t_surf = jnp.where(svalid, t + jnp.sum(w * surf_shift, -1), t)
     rgb_r, depth_t, _, acc = composite(sigma, rgb_s, t, svalid, last_delta=step_len,
                                        max_delta=step_len, t_depth=t_surf)
     return rgb_r, depth_t, acc
+
+
+FIRST_PASS_SAMPLES = 0.5  # render_rays_marched: share of the samples shaded on every ray
+SECOND_PASS_BUCKETS = (0.25, 1.0)  # ... shares of the rays whose later samples it shades
+LEFT_OUT_TRANSMITTANCE = 1e-4  # ... a ray more opaque than this after the first pass is done
+
+
+def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
+                        point_attrs: Callable, origins: Float[Array, "r 3"],
+                        dirs: Float[Array, "r 3"], near: float, far: float, n_samples: int,
+                        n_candidates: int, patch_half: int = 0,
+                        first_samples: int | None = None
+                        ) -> tuple[Float[Array, "r 3"], Float[Array, "r"], Float[Array, "r"],
+                                   Bool[Array, "r"]]:
+    """:func:`render_rays` (no jitter, default ``step_len``) at a cost that does not grow with
+    the map: the samples come from :func:`march_rays`, and the field shades only those that
+    can still contribute.
+
+    Two passes: the field shades the first ``first_samples`` samples of every ray (default
+    ``FIRST_PASS_SAMPLES`` of them); the rays with further samples whose transmittance after
+    them exceeds ``LEFT_OUT_TRANSMITTANCE`` get the rest shaded too, and all of it is
+    composited as :func:`render_rays` does. The second pass runs on the smallest share of the
+    rays in ``SECOND_PASS_BUCKETS`` that holds them all (static shapes, one compiled branch
+    per bucket, only one runs), those of highest transmittance first. A ray left out loses
+    only the weight of its later samples, at most its transmittance after the first pass (the
+    intervals of the samples kept do not change: every interval is capped at the candidate
+    spacing, which also separates consecutive samples): colour within that of
+    :func:`render_rays`, depth within that times ``far``.
+
+    Returns rgb, depth_t, acc as :func:`render_rays`, and the rays the march finished
+    (:func:`march_rays`; with the dense box of the grid, which this needs).
+    """
+    n_rays = origins.shape[0]
+    s1 = first_samples if first_samples is not None else max(
+        1, int(round(FIRST_PASS_SAMPLES * n_samples)))
+    s1 = min(s1, n_samples)
+    step = (far - near) / n_candidates
+    t, svalid, finished = march_rays(grid, jax.lax.stop_gradient(origins),
+                                     jax.lax.stop_gradient(dirs), near, far, n_samples,
+                                     n_candidates, march_steps_for(n_samples))
+
+    def shade(o, d, t, valid):
+        return _shade(field, field_params, grid, point_attrs, o, d, t, valid, patch_half)
+
+    sigma, rgb_s, t_surf = shade(origins, dirs, t[:, :s1], svalid[:, :s1])
+    if s1 < n_samples:
+        # transmittance after the first pass (its intervals are those of the full ray)
+        sig1 = jax.lax.stop_gradient(jnp.where(svalid[:, :s1], sigma, 0.0))
+        delta1 = sample_deltas(t[:, :s1], svalid[:, :s1], step, step)
+        trans1 = jnp.exp(-jnp.sum(jnp.minimum(sig1 * delta1, _MAX_OPTICAL_DEPTH), -1))
+        score = jnp.where(svalid[:, s1] & (trans1 > LEFT_OUT_TRANSMITTANCE), trans1, -1.0)
+        sizes = sorted({max(1, min(n_rays, int(np.ceil(f * n_rays))))
+                        for f in SECOND_PASS_BUCKETS} | {n_rays})
+        pad = ((0, 0), (0, n_samples - s1))
+        first = (jnp.pad(sigma, pad), jnp.pad(rgb_s, pad + ((0, 0),)), jnp.pad(t_surf, pad))
+
+        def second_pass(size):
+            def run(first):
+                top, sel = jax.lax.top_k(score, size)
+                chosen = jnp.zeros(n_rays, bool).at[sel].set(top > 0)
+                later = shade(origins[sel], dirs[sel], t[sel, s1:], svalid[sel, s1:])
+                out = tuple(a.at[sel, s1:].set(b) for a, b in zip(first, later))
+                return out + (chosen,)
+            return run
+
+        need = jnp.sum(score > 0)
+        bucket = jnp.sum(need > jnp.array(sizes[:-1]))
+        sigma, rgb_s, t_surf, chosen = jax.lax.switch(
+            bucket, [second_pass(n) for n in sizes], first)
+        svalid = svalid & ((jnp.arange(n_samples) < s1)[None, :] | chosen[:, None])
+    rgb_r, depth_t, _, acc = composite(sigma, rgb_s, t, svalid, last_delta=step,
+                                       max_delta=step, t_depth=t_surf)
+    return rgb_r, depth_t, acc, finished
 
 
 def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
@@ -249,8 +388,26 @@ def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 
     """Render colour and camera-z depth at pixels (Eq. 1-2); pure, jit-able, differentiable
     w.r.t. ``T_world_cam`` (sample placement is held fixed, positions move with the pose).
 
+    By :func:`render_rays_marched` where the grid has its dense box, else (and in
+    :func:`render_pixels_reference`) by :func:`render_rays`.
+
     Returns rgb (N, 3) in [0, 1] (0 on blank rays) and depth_z (N,) camera z, 0 = blank.
     """
+    return _render_pixels(nmap, camera, T_world_cam, uv_pixels,
+                          marched=nmap.grid.dense_dims is not None)
+
+
+def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
+                            uv_pixels: Float[Array, "n 2"]
+                            ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
+    """:func:`render_pixels` by :func:`render_rays` (every occupancy candidate, every sample
+    shaded): the reference of the marched rendering."""
+    return _render_pixels(nmap, camera, T_world_cam, uv_pixels, marched=False)
+
+
+def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
+                   uv_pixels: Float[Array, "n 2"], marched: bool
+                   ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     T = jnp.asarray(T_world_cam, jnp.float32)
     o, d, z_per_t = pixel_rays(camera, T, jnp.asarray(uv_pixels, jnp.float32))
 
@@ -258,10 +415,12 @@ def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 
         return (nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.patch[idx],
                 nmap.patch_A[idx], nmap.normal[idx], nmap.patch_mask[idx])
 
-    rgb, depth_t, _ = render_rays(make_field(nmap.field_config, nmap.voxel_size),
-                                  nmap.field_params, nmap.grid, attrs, o, d, nmap.near, nmap.far,
-                                  nmap.field_config.n_samples, nmap.n_candidates,
-                                  patch_half=nmap.patch_half)
+    args = (make_field(nmap.field_config, nmap.voxel_size), nmap.field_params, nmap.grid, attrs,
+            o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
+    if marched:
+        rgb, depth_t, _, _ = render_rays_marched(*args, patch_half=nmap.patch_half)
+    else:
+        rgb, depth_t, _ = render_rays(*args, patch_half=nmap.patch_half)
     return rgb, depth_t * z_per_t
 
 

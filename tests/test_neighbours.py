@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.neighbours import build_grid, cell_occupied, query_neighbours
+from jaxloc.neighbours import build_grid, cell_occupied, empty_cells, query_neighbours
 
 DIST_TOL = 1e-6  # metres, float32 distances vs the numpy reference
 
@@ -165,3 +165,32 @@ def test_smallest_k_matches_lexsort_with_ties(k):
         want = np.lexsort((np.arange(d2.shape[1]), d2[i]))[:k]
         assert np.array_equal(cols[i], want), (i, cols[i], want)
         assert np.array_equal(vals[i], d2[i][want])
+
+
+def test_empty_cells_is_the_chebyshev_distance_to_the_occupied_cells():
+    """Brute force over the occupied cells: exact inside the box below the int8 clip, 0 exactly
+    where cell_occupied is True, and a lower bound outside the box and for NaN/inf."""
+    from jaxloc.neighbours import _MAX_EMPTY_CELLS
+
+    rng = np.random.default_rng(9)
+    xyz = np.concatenate([rng.uniform(0, 1, (40, 3)),
+                          rng.uniform(0, 0.2, (40, 3)) + [0.8, 0.0, 0.0]]).astype(np.float32)
+    grid = build_grid(xyz, 0.1, cell_size=0.02)
+    q = np.concatenate([rng.uniform(-0.3, 1.3, (3000, 3)), xyz[:20],
+                        [[np.nan, 0, 0], [np.inf, 0, 0]]]).astype(np.float32)
+    origin, inv = np.asarray(grid.origin), np.float32(1.0 / grid.cell_size)
+    occ_cells = np.unique(np.floor((xyz - origin) * inv).astype(np.int64), axis=0)
+    got = np.asarray(empty_cells(grid, jnp.asarray(q)))
+    occupied = np.asarray(cell_occupied(grid, jnp.asarray(q)))
+    np.testing.assert_array_equal(got == 0, occupied)
+    finite = np.all(np.isfinite(q), 1)
+    qc = np.floor((q[finite] - origin) * inv).astype(np.int64)
+    want = np.abs(qc[:, None] - occ_cells[None]).max(-1).min(1)
+    dims = np.asarray(grid.dense_dims)
+    inside = np.all((qc >= 0) & (qc < dims), 1)
+    np.testing.assert_array_equal(got[finite][inside], np.minimum(want[inside], _MAX_EMPTY_CELLS))
+    assert np.all(got[finite] <= np.maximum(want, 1)) and np.all(got[finite][~inside] >= 1)
+    assert np.all(got[~finite] > 1000)
+    assert inside.mean() > 0.1 and (got[finite][inside] > 3).any()  # the test covers far cells
+    with pytest.raises(JaxlocError):
+        empty_cells(grid.replace(dense_dims=None), jnp.asarray(q))

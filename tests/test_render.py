@@ -9,7 +9,9 @@ import pytest
 
 from jaxloc.geometry import pixel_rays, se3_exp
 from jaxloc.neighbours import build_grid, query_neighbours
-from jaxloc.render import composite, render_pixels, sample_deltas, sample_rays
+from jaxloc.render import (LEFT_OUT_TRANSMITTANCE, composite, march_rays, render_pixels,
+                           render_pixels_reference, render_rays, render_rays_marched,
+                           sample_deltas, sample_rays)
 
 from _map_fixtures import PLANE_Z, camera, plane_map
 
@@ -17,6 +19,8 @@ CLOSED_FORM_RTOL = 1e-4  # float32 sums of S terms vs the analytic slab integral
 _DEPTH_TOL_VOXELS = 2.5   # untrained field (opaque from its first sample, which lies up to one
 # radius = 2 voxels before the surface): depth within 2.5 voxels of the plane; the trained tiny map
 # in test_train.py is held to a tighter median error
+_MARCHED_RGB_ATOL = LEFT_OUT_TRANSMITTANCE + 1e-5  # the marched rendering vs the reference: a
+# ray it leaves out loses at most that transmittance of colour (in [0, 1]), plus float32 noise
 _FD_STEP = 5e-5  # pose step (m, rad) of the central differences of the float32 rendering
 _FD_ATOL = 0.03  # their rounding noise ulp(2 m) / (2 step) ~ 2.4e-3, plus the kinks of the
 _FD_RTOL = 0.02  # clipped plane shifts inside +-step; the Jacobian's entries reach ~1.5
@@ -184,6 +188,22 @@ def test_sample_rays_matches_reference():
     assert np.all(np.diff(tv, axis=1)[valid[:, 1:]] > 0)  # increasing along the ray
 
 
+def test_march_rays_finds_the_samples_of_sample_rays():
+    """Skipping empty space keeps every sample of the dense occupancy test, exactly (same
+    candidates), also with more samples than the walls give and on a finer cell grid."""
+    xyz, origins, dirs = _wall_scene()
+    for cell, n_s in ((None, 16), (0.02, 4)):
+        grid = build_grid(xyz, 0.05, cell_size=cell)
+        args = (grid, jnp.asarray(origins), jnp.asarray(dirs), 0.1, 3.0, n_s, 200)
+        t, valid = (np.asarray(a) for a in sample_rays(*args))
+        t_m, v_m, done = (np.asarray(a) for a in march_rays(*args, max_steps=200))
+        np.testing.assert_array_equal(v_m, valid)
+        np.testing.assert_array_equal(t_m, t)
+        assert done.all() and valid.sum() > len(origins)
+    cut = np.asarray(march_rays(*args, max_steps=2)[2])  # a budget too small: rays cut, said so
+    assert not cut.all()
+
+
 def test_sample_rays_jitter_stays_in_strata():
     xyz, origins, dirs = _wall_scene()
     grid = build_grid(xyz, 0.05)
@@ -275,3 +295,57 @@ def test_render_plane_depth_exact_and_no_fattening_beyond_its_edge():
     depth = np.asarray(depth)
     np.testing.assert_allclose(depth[:2], PLANE_Z, rtol=1e-2)
     np.testing.assert_array_less(depth[2:], 0.15 * PLANE_Z)
+
+
+def _two_layer_map():
+    """The plane map plus a sparse second layer in front of it (every 4th point, 10 cm nearer):
+    rays cross a thin surface before the plane, so later samples carry weight."""
+    nmap = plane_map(voxel=0.02, half=0.4)
+    xyz = np.asarray(nmap.xyz_world)
+    front = xyz[::4] - np.array([0.0, 0.0, 0.1], np.float32)
+    idx = np.concatenate([np.arange(len(xyz)), np.arange(len(xyz))[::4]])
+    every = {k: jnp.asarray(np.asarray(getattr(nmap, k))[idx])
+             for k in ("descriptors", "scores", "is_keypoint", "features", "rgb", "patch",
+                       "patch_A", "normal", "patch_mask", "confidence")}
+    both = np.concatenate([xyz, front])
+    return nmap.replace(xyz_world=jnp.asarray(both), **every,
+                        grid=build_grid(both, nmap.grid.radius, nmap.grid.k,
+                                        cell_size=nmap.grid.cell_size))
+
+
+@pytest.mark.parametrize("first_samples", [None, 1])
+def test_marched_rendering_equals_the_reference(first_samples):
+    """render_rays_marched against render_rays on a two-layer map: colour within
+    _MARCHED_RGB_ATOL, depth within that times far; first_samples=1 puts nearly every ray
+    through the second pass."""
+    from jaxloc.field import make_field
+
+    nmap = _two_layer_map()
+    cam = camera()
+    rng = np.random.default_rng(4)
+    uv = np.column_stack([rng.uniform(0, cam.width, 512), rng.uniform(0, cam.height, 512)])
+    uv[:384] = uv[:384] * [16 / cam.width, 16 / cam.height] + [16, 10]  # on the patch
+    uv = jnp.asarray(uv, jnp.float32)
+    o, d, _ = pixel_rays(cam, _pose(0.013, -0.021), uv)
+
+    def attrs(idx):
+        return (nmap.features[idx], nmap.confidence[idx], nmap.rgb[idx], nmap.patch[idx],
+                nmap.patch_A[idx], nmap.normal[idx], nmap.patch_mask[idx])
+
+    args = (make_field(nmap.field_config, nmap.voxel_size), nmap.field_params, nmap.grid, attrs,
+            o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
+    rgb, depth, acc = (np.asarray(a) for a in render_rays(*args))
+    rgb_m, depth_m, acc_m, done = (np.asarray(a) for a in jax.jit(
+        lambda o, d: render_rays_marched(*args[:4], o, d, *args[6:],
+                                         first_samples=first_samples))(o, d))
+    assert done.all()
+    assert (acc > 0.5).mean() > 0.3 and (depth == 0).any()  # surfaces and blank rays
+    np.testing.assert_allclose(rgb_m, rgb, atol=_MARCHED_RGB_ATOL)
+    np.testing.assert_allclose(acc_m, acc, atol=_MARCHED_RGB_ATOL)
+    np.testing.assert_allclose(depth_m, depth, atol=_MARCHED_RGB_ATOL * nmap.far)
+    # render_pixels takes the marched path on this (dense-box) grid
+    rgb_p, depth_p = jax.jit(render_pixels)(nmap, cam, _pose(0.013, -0.021), uv)
+    rgb_r, depth_r = jax.jit(render_pixels_reference)(nmap, cam, _pose(0.013, -0.021), uv)
+    np.testing.assert_allclose(np.asarray(rgb_p), np.asarray(rgb_r), atol=_MARCHED_RGB_ATOL)
+    np.testing.assert_allclose(np.asarray(depth_p), np.asarray(depth_r),
+                               atol=_MARCHED_RGB_ATOL * nmap.far)
