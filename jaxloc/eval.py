@@ -364,9 +364,10 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     todo = [i for i in range(len(queries)) if i not in records]
     if records:
         print(f"resuming: {len(records)} of {len(queries)} queries already localised")
+    first_stages = {}  # the warm-up's stage seconds: compile + run, reported apart
     if todo:  # warm-up: compile every stage once, so timings exclude compilation
         try:
-            loc.localise(queries[todo[0]])
+            first_stages = loc.localise(queries[todo[0]])[3]
         except Exception:  # noqa: BLE001 - the timed pass records the failure
             pass
     bar = tqdm(todo, desc="localising", unit="query", disable=not progress)
@@ -396,6 +397,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["s_per_query"] = float(np.mean([r["seconds"] for r in timed])) if timed else None
     results["s_per_query_stages"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in timed]))
                                      for k in STAGES} if timed else {}
+    results["first_query_stage_seconds"] = {k: float(v) for k, v in first_stages.items()}
     results["score_threshold"] = config.score_threshold
     results["num_map_points"] = int(len(np.asarray(nmap.scores)))
     results["num_matched_points"] = int(len(loc.keep))

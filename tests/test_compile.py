@@ -1,0 +1,63 @@
+"""Compile once: localising several queries of one image size compiles every stage during the
+first query only (counted by JAX's backend-compile events). Slow: it trains a tiny map."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxloc.data.types import Scene
+from jaxloc.eval import EvalConfig, Localiser
+from jaxloc.refine import RefineConfig
+from jaxloc.train import train_map
+
+from _map_fixtures import PatchExtractor, plane_frame, plane_scene
+from test_train import TINY
+
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+class CompileCounter:
+    """Names of the functions XLA compiles while ``active``; a module-wide listener, because
+    JAX offers no way to unregister one."""
+
+    def __init__(self):
+        self.active, self.names = False, []
+        jax.monitoring.register_event_duration_secs_listener(self._on_event)
+
+    def _on_event(self, event: str, duration: float, **kwargs) -> None:
+        if self.active and event == _COMPILE_EVENT:
+            self.names.append(kwargs.get("fun_name", "?"))
+
+
+@pytest.fixture(scope="module")
+def localiser(tmp_path_factory):
+    root = tmp_path_factory.mktemp("compile")
+    refs = plane_scene(9, spacing=0.05)
+    queries = tuple(plane_frame(90 + i, x, y) for i, (x, y) in
+                    enumerate([(0.05, 0.03), (0.02, 0.06), (0.08, 0.01)]))
+    scene = Scene(name="plane", root=Path(root), references=refs.references, queries=queries)
+    nmap = train_map(scene, dataclasses.replace(TINY, steps=20), root / "map", PatchExtractor(),
+                     progress=False)
+    rcfg = RefineConfig(num_pixels=256, margin_px=4)
+    loc = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500), rcfg)
+    return loc, queries
+
+
+@pytest.mark.slow
+def test_no_compile_after_the_first_query(localiser):
+    loc, queries = localiser
+    counter = CompileCounter()
+    counter.active = True
+    first = loc.localise(queries[0])
+    compiled_first = list(counter.names)
+    counter.names.clear()
+    later = [loc.localise(q) for q in queries[1:]]
+    counter.active = False
+    # the queries ran every stage, so the test covers the render and the refinement
+    for record, T_pnp, _, times in [first, *later]:
+        assert T_pnp is not None and times["render"] > 0, record
+    assert compiled_first, "the first query compiled nothing: the counter is not listening"
+    assert counter.names == [], f"recompiled after the first query: {counter.names}"
