@@ -24,6 +24,7 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "neighbour_queries_per_s": (">=", 1e6, "#3"),
     "train_seconds_to_28db": ("<=", 300.0, "#3"),
     "structure_s_per_query": ("<=", 0.3, "#4"),
+    "render_once_s_vga": ("<=", 0.06, "#18"),
     # quick mode's stand-ins for #5 on the textured box (the issue states its targets on the
     # default scene, below). Not its photometric ratio: the box renders by a texture lookup,
     # 1/50 of a map's cost, which flatters the re-rendering baseline (~60-80x there).

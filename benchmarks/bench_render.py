@@ -8,6 +8,18 @@
 * ``render_composite_rays_per_s``: :func:`jaxloc.render.composite` alone on (R, 24) inputs,
   and ``render_composite_grad_rays_per_s`` its value-and-gradient w.r.t. sigma and colour.
 * ``render_compile_s``: compile time of the whole rendering function, apart.
+* ``render_once_s_vga``: the refinement's render-once step on a trained map,
+  :func:`jaxloc.render.render_pixels` (marched, :func:`jaxloc.render.render_rays_marched`) at
+  4096 pixels of a 640x480 camera after compilation (``render_once_compile_s`` apart), side by
+  side with the old path (:func:`jaxloc.render.render_pixels_reference`,
+  ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and the largest colour
+  and depth differences between the two (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
+  ``render_once_cpu_s_vga`` is the process CPU time of one render (less sensitive than the wall
+  time to other load on a shared machine). ``render_once_s_vga_map_1_4`` / ``_1_2`` / ``_1_1``
+  (and ``render_once_reference_s_vga_map_*``): the same on the map's field points subsampled,
+  to show how the cost grows with the map. Map: the default synthetic scene's cached map
+  (full mode; quick mode only when it is cached); with ``JAXLOC_BENCH_TUM_MAP=RUN`` (a map of
+  ``../shared/data/tum-fr1-rpy`` trained with ``--dataset tum``) also ``tum_render_once_*``.
 """
 
 from __future__ import annotations
@@ -16,10 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import os
+import time
+from pathlib import Path
+
 from benchmarks.bench_neighbours import room_points
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
-from jaxloc.render import composite, sample_rays
+from jaxloc.render import composite, render_pixels, render_pixels_reference, sample_rays
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -43,6 +59,110 @@ def make_render(grid: nb.HashGrid):
         return composite(sigma, rgb, t, has, last_delta=step, max_delta=step)[:2]
 
     return render
+
+
+VGA = (640, 480)
+RENDER_ONCE_PIXELS = 4096
+MAP_FRACTIONS = ((1, 4), (1, 2), (1, 1))
+
+
+def subsample_map(nmap, fraction: float, seed: int = 0):
+    """The map with a random ``fraction`` of its field points (grid rebuilt alike)."""
+    n_f = nmap.num_field_points
+    keep = np.sort(np.random.default_rng(seed).choice(n_f, max(1, int(n_f * fraction)),
+                                                     replace=False))
+    per_point = {k: getattr(nmap, k)[keep] for k in ("features", "rgb", "patch", "patch_A",
+                                                     "normal", "patch_mask", "confidence")}
+    g = nmap.grid
+    xyz = np.asarray(g.xyz)[:-1][keep]
+    return nmap.replace(**per_point, grid=nb.build_grid(xyz, g.radius, g.k, cell_size=g.cell_size))
+
+
+def _cpu_seconds(fn, *args, repeats: int) -> float:
+    runs = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.process_time() - c0)
+    return float(np.median(runs))
+
+
+def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> dict:
+    """Marched against reference render-once at 4096 pixels of ``camera`` scaled to VGA."""
+    cam = camera.scaled(*VGA)
+    rng = np.random.default_rng(0)
+    uv = jnp.asarray(np.column_stack([rng.uniform(16, VGA[0] - 16, RENDER_ONCE_PIXELS),
+                                      rng.uniform(16, VGA[1] - 16, RENDER_ONCE_PIXELS)]),
+                     jnp.float32)
+    T = jnp.asarray(T_world_cam, jnp.float32)
+    out = {}
+    fast, ref = jax.jit(render_pixels), jax.jit(render_pixels_reference)
+    for name, fn in (("", fast), ("reference_", ref)):
+        compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
+        out[f"{prefix}render_once_{name}s_vga"] = run_s
+        out[f"{prefix}render_once_{name}compile_s"] = compile_s
+    out[f"{prefix}render_once_cpu_s_vga"] = _cpu_seconds(fast, nmap, cam, T, uv, repeats=repeats)
+    out[f"{prefix}render_once_reference_cpu_s_vga"] = _cpu_seconds(ref, nmap, cam, T, uv,
+                                                                   repeats=repeats)
+    out[f"{prefix}render_once_speedup"] = (out[f"{prefix}render_once_reference_s_vga"]
+                                           / out[f"{prefix}render_once_s_vga"])
+    (rgb_f, dep_f), (rgb_r, dep_r) = fast(nmap, cam, T, uv), ref(nmap, cam, T, uv)
+    out[f"{prefix}render_once_max_rgb_diff"] = float(jnp.max(jnp.abs(rgb_f - rgb_r)))
+    out[f"{prefix}render_once_max_depth_diff_m"] = float(jnp.max(jnp.abs(dep_f - dep_r)))
+    out[f"{prefix}render_once_blank_fraction"] = float(jnp.mean(dep_r < 0.01))
+    return out
+
+
+def render_once_growth(nmap, camera, T_world_cam, repeats: int, full: dict,
+                       prefix: str = "") -> dict:
+    """render_once at 1/4, 1/2 and all of the map's field points (``full``: its result on all)."""
+    out = {}
+    for num, den in MAP_FRACTIONS:
+        part = nmap if num == den else subsample_map(nmap, num / den)
+        r = full if num == den else render_once(part, camera, T_world_cam, repeats)
+        tag = f"map_{num}_{den}"
+        out[f"{prefix}render_once_s_vga_{tag}"] = r["render_once_s_vga"]
+        out[f"{prefix}render_once_reference_s_vga_{tag}"] = r["render_once_reference_s_vga"]
+        out[f"{prefix}render_once_points_{tag}"] = part.grid.num_points
+    return out
+
+
+def _synthetic_map(quick: bool):
+    from jaxloc.data import load_scene, map_cache_dir
+    from jaxloc.eval import cached_map
+    from jaxloc.features import get_extractor
+
+    scene = load_scene("synthetic")
+    if quick and not (map_cache_dir("synthetic", scene.name, 0, "sift", "cpu")
+                      / "train.json").is_file():
+        return None, None
+    nmap, _ = cached_map("synthetic", scene, get_extractor("sift"))
+    return nmap, scene.queries[0]
+
+
+def run_render_once(quick: bool) -> dict:
+    repeats = 3 if quick else 5
+    out = {}
+    nmap, query = _synthetic_map(quick)
+    if nmap is not None:
+        full = render_once(nmap, query.camera, query.T_world_cam, repeats)
+        out.update(full)
+        if not quick:
+            out.update(render_once_growth(nmap, query.camera, query.T_world_cam, repeats, full))
+    tum = os.environ.get("JAXLOC_BENCH_TUM_MAP")
+    if tum:
+        from jaxloc.data import load_scene
+        from jaxloc.neural_map import load_map
+
+        shared = Path(__file__).resolve().parents[1].parent / "shared"
+        scene = load_scene("tum", data_dir=shared / "data" / "tum-fr1-rpy")
+        tmap, q = load_map(Path(tum)), scene.queries[0]
+        full = render_once(tmap, q.camera, q.T_world_cam, repeats)
+        out.update({f"tum_{k}": v for k, v in full.items()})
+        if not quick:
+            out.update(render_once_growth(tmap, q.camera, q.T_world_cam, repeats, full,
+                                          prefix="tum_"))
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -84,6 +204,7 @@ def run(quick: bool = False) -> dict:
         "render_composite_compile_s": comp_compile_s,
         "render_composite_grad_rays_per_s": n_rays / grad_s,
         "render_blank_ray_fraction": float(np.mean(np.asarray(depth) == 0)),
+        **run_render_once(quick),
     }
 
 

@@ -1,14 +1,16 @@
 """Rendering of the neural map along rays: sampling, the field, compositing (Eq. 1-2).
 
 A pixel's ray ``o + t d`` (unit d) is sampled only inside occupied grid cells
-(:func:`sample_rays`), each sample gets its K neighbour points
+(:func:`sample_rays`; :func:`march_rays` finds the same samples by skipping the empty space
+that :func:`jaxloc.neighbours.empty_cells` bounds), each sample gets its K neighbour points
 (:func:`jaxloc.neighbours.query_neighbours`), :class:`jaxloc.field.PointField` regresses
 (sigma, colour) and :func:`composite` integrates (:func:`render_rays`). Each neighbour's colour
 is its patch read where the ray crosses the neighbour's tangent plane
 (:func:`jaxloc.field.point_colours`), and Eq. 2 averages those crossings, so colour and depth
 stay sharp where the learned density is not. :func:`render_pixels` renders a
 :class:`jaxloc.neural_map.NeuralMap` at pixels; its depth is camera z (= t * z_per_t), 0 for a
-ray that met no point.
+ray that met no point. It shades only the samples that can still contribute
+(:func:`render_rays_marched`), so its cost follows the rays, not the size of the map.
 
 Compositing, for one ray with samples at distances ``t_1 < ... < t_S`` (only the valid ones
 count), densities ``sigma_k >= 0`` and colours ``c_k``:
