@@ -558,9 +558,10 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if records:
         print(f"resuming: {len(records)} of {len(mine)} queries already localised")
     batches = distributed.chunks(todo, loc.batch_size)
+    first_stages = {}  # the warm-up's stage seconds: compile + run, reported apart
     if batches:  # warm-up: compile every stage once, so timings exclude compilation
         try:
-            loc.localise_batch([queries[i] for i in batches[0]])
+            first_stages = loc.localise_batch([queries[i] for i in batches[0]])[0][3]
         except Exception:  # noqa: BLE001 - the timed pass records the failure
             pass
     bar = tqdm(total=len(todo), desc="localising", unit="query", disable=not progress)
@@ -614,6 +615,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["devices"] = 1 if mesh is None else int(mesh.devices.size)
     results["processes"] = jax.process_count()
     results["batch_size"] = loc.batch_size
+    results["first_query_stage_seconds"] = {k: float(v) for k, v in first_stages.items()}
     results["score_threshold"] = config.score_threshold
     results["num_map_points"] = int(len(np.asarray(nmap.scores)))
     results["num_matched_points"] = int(len(loc.keep))
