@@ -49,8 +49,9 @@ class EvalConfig:
     ransac_threshold_px: float = 12.0
     """PnP-RANSAC inlier threshold in pixels (paper: 12)."""
     ransac_tight_threshold_px: float | None = 4.0
-    """A second PnP-RANSAC at this tighter threshold; the pose with more keypoints within the
-    polish core (threshold / 6 = 2 px) is kept (``jaxloc.pnp.solve_pnp(tight_threshold_px=)``).
+    """A second PnP-RANSAC at this tighter threshold when the first is ambiguous (few of its
+    inliers within the polish core, :data:`jaxloc.pnp.DEFAULT_TIGHT_BELOW_CORE_FRACTION`);
+    the pose with more keypoints within the polish core (threshold / 6 = 2 px) is kept (``jaxloc.pnp.solve_pnp(tight_threshold_px=)``).
     With repeated textures the 12 px consensus can favour a wrong pose (a twin location, or one
     fitted to near-miss matches) that has fewer exact matches; the second RANSAC recovers
     those queries for a small extra PnP time (README). None (CLI: 0) = off."""

@@ -62,6 +62,12 @@ DEFAULT_WARN_STD_DEG = 2.0
 """A pose whose predicted standard deviation (:func:`pose_covariance`) exceeds either bound is
 returned with a warning: the inliers leave it poorly constrained (e.g. a plane seen at a
 grazing angle, or all inliers in a small part of the image)."""
+DEFAULT_TIGHT_BELOW_CORE_FRACTION = 0.5
+"""The tight second RANSAC (``solve_pnp(tight_threshold_px=)``) runs only when the first is
+ambiguous: it failed, or fewer than this fraction of its wide-threshold inliers lie within the
+polish core. A pose fitted to exact matches keeps most of its inliers in the core (with
+Gaussian keypoint noise of sigma = core / 2 already 1 - e^-2 of them); the failure the tight
+RANSAC exists for, a wide consensus gathered from near-miss matches, keeps few there."""
 MIN_NOISE_PX = 0.5
 """Floor on the keypoint noise that scales the covariance: no detector localises a keypoint
 much better, and on noise-free data the fit's own residuals would predict zero uncertainty
@@ -383,6 +389,7 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
               confidence: float = 0.9999, polish: bool = True,
               polish_threshold_px: float | None = None, seed: int = 0,
               tight_threshold_px: float | None = None,
+              tight_below_core_fraction: float = DEFAULT_TIGHT_BELOW_CORE_FRACTION,
               warn_std_m: float = DEFAULT_WARN_STD_M,
               warn_std_deg: float = DEFAULT_WARN_STD_DEG) -> PnPResult:
     """Camera pose from 2D-3D matches: RANSAC PnP + LM polish (Sec. 3.3, Eq. 8-9).
@@ -413,6 +420,10 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             really exact; on clean data both agree, and
             where correct matches are noisier than the tight threshold its RANSAC finds the
             smaller core and the wide one is kept. None = one RANSAC (the paper's).
+        tight_below_core_fraction: the tight RANSAC runs only when the first failed or
+            keeps fewer than this fraction of its inliers within the polish core
+            (:data:`DEFAULT_TIGHT_BELOW_CORE_FRACTION`); > 1 = always when
+            ``tight_threshold_px`` is given.
         warn_std_m, warn_std_deg: an ok pose whose predicted standard deviation
             (:func:`pose_covariance` of its inliers) exceeds either gets a warning.
     Returns:
@@ -466,10 +477,13 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
 
     T_cam_world, why = hypothesis(threshold_px)
     if tight_threshold_px is not None and tight_threshold_px < threshold_px:
-        T_tight, _ = hypothesis(float(tight_threshold_px))
-        if T_tight is not None and (T_cam_world is None or select(T_tight, core_px).sum()
-                                    > select(T_cam_world, core_px).sum()):
-            T_cam_world = T_tight
+        n_core = 0 if T_cam_world is None else int(select(T_cam_world, core_px).sum())
+        n_wide = 0 if T_cam_world is None else int(select(T_cam_world, threshold_px).sum())
+        if T_cam_world is None or n_core < tight_below_core_fraction * n_wide:
+            T_tight, _ = hypothesis(float(tight_threshold_px))
+            if T_tight is not None and (T_cam_world is None
+                                        or select(T_tight, core_px).sum() > n_core):
+                T_cam_world = T_tight
     if T_cam_world is None:
         return _failed(m, *why)
     mask = select(T_cam_world, threshold_px)
@@ -505,6 +519,7 @@ def _warnings(n_in: int, m: int, need: int, cov: np.ndarray, warn_std_m: float,
 
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_MIN_INLIERS", "DEFAULT_MIN_INLIER_RATIO",
-           "DEFAULT_WARN_INLIER_FACTOR", "DEFAULT_WARN_STD_M", "DEFAULT_WARN_STD_DEG",
+           "DEFAULT_WARN_INLIER_FACTOR", "DEFAULT_TIGHT_BELOW_CORE_FRACTION",
+           "DEFAULT_WARN_STD_M", "DEFAULT_WARN_STD_DEG",
            "MIN_NOISE_PX", "PnPResult", "solve_pnp", "reprojection_errors",
            "projection_jacobian", "pose_covariance", "pose_std", "consistent_with_inliers"]

@@ -225,6 +225,39 @@ def test_tight_threshold_prefers_the_pose_with_exact_matches():
 
 
 
+def _count_ransacs(monkeypatch):
+    import jaxloc.pnp as pnp
+
+    calls, real = [], pnp._run_ransac
+    monkeypatch.setattr(pnp, "_run_ransac", lambda *a: calls.append(a[5]) or real(*a))
+    return calls
+
+
+@pytest.mark.parametrize("outlier_ratio", [0.0, 0.7])
+def test_one_ransac_when_unambiguous_equals_two(monkeypatch, outlier_ratio):
+    """Clean matches (1 px noise), with or without outliers: the first pose keeps most of its
+    inliers in the 2 px core, so the tight RANSAC is skipped, and the pose is the one the
+    always-two-RANSACs path returns (same inliers, same pose to float precision)."""
+    uv, xyz, T_gt, _ = _matches(2, m=800, outlier_ratio=outlier_ratio, noise_px=1.0)
+    calls = _count_ransacs(monkeypatch)
+    one = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
+    assert calls == [12.0]
+    two = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0, tight_below_core_fraction=np.inf)
+    assert calls == [12.0, 12.0, 4.0]
+    assert one.ok and two.ok
+    np.testing.assert_array_equal(one.inliers, two.inliers)
+    np.testing.assert_allclose(one.T_world_cam, two.T_world_cam, atol=1e-9)
+    t_err, r_err = (float(x) for x in pose_error(T_gt, one.T_world_cam))
+    assert t_err < _NOISY_M and r_err < _NOISY_DEG
+
+
+def test_tight_ransac_runs_when_the_wide_consensus_is_near_misses(monkeypatch):
+    """The twin case of test_tight_threshold_prefers_the_pose_with_exact_matches is ambiguous
+    (few of the wrong pose's inliers in the core), so the second RANSAC still runs there."""
+    calls = _count_ransacs(monkeypatch)
+    test_tight_threshold_prefers_the_pose_with_exact_matches()
+    assert 4.0 in calls
+
 def test_projection_jacobian_matches_finite_differences():
     """d pi(exp(delta) T_cam_world M) / d delta at 0 (translation first) against central
     differences of a perturbation built with scipy's rotation vector."""
