@@ -132,6 +132,47 @@ def test_orientation_agrees_with_opencv():
     assert np.median(diff) < 3.0 and (diff < 10).mean() > 0.8
 
 
+KEYPOINT_TOL_PX = 1e-3
+"""The wrapper's keypoints are OpenCV's own, rescaled: only float32 rounding may differ."""
+
+
+@pytest.mark.parametrize("first_octave", [-1, 0])
+def test_detect_keypoints_are_opencvs(first_octave):
+    """detect = cv2.SIFT_create().detect on the grey image (halved by pyrDown for first_octave
+    0, coordinates doubled back), strongest first, one per position, the first n kept."""
+    a, _, _ = _views(0)
+    n = 300
+    kp = SiftExtractor(SiftConfig(first_octave=first_octave)).detect(a, n)
+    gray = cv2.cvtColor(np.clip(np.rint(a * 255), 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    if first_octave == 0:
+        gray = cv2.pyrDown(gray)
+    ref = sorted(cv2.SIFT_create().detect(gray, None), key=lambda k: -k.response)
+    uv_ref, seen = [], set()
+    for k in ref:
+        key = tuple(np.round(np.float32(k.pt) * 16).astype(int))
+        if key not in seen:
+            seen.add(key)
+            uv_ref.append(k.pt)
+    uv_ref = np.array(uv_ref[:n], np.float64) * (2.0 if first_octave == 0 else 1.0)
+    assert len(kp.uv) == len(uv_ref) > 100
+    # the same set (the wrapper keeps detection order among ties of response)
+    d = np.linalg.norm(kp.uv[:, None].astype(np.float64) - uv_ref[None], axis=2).min(1)
+    assert d.max() < KEYPOINT_TOL_PX
+
+
+def test_first_octave_0_keeps_the_coarse_keypoints():
+    """Detecting on the halved image finds OpenCV's own (full-image) keypoints of the coarser
+    scales: most lie within a pixel of one of them."""
+    a, _, _ = _views(0)
+    full = SiftExtractor().detect(a, 5000).uv
+    half = SiftExtractor(SiftConfig(first_octave=0)).detect(a, 5000).uv
+    assert 0.1 * len(full) < len(half) < len(full)
+    d = np.linalg.norm(half[:, None] - full[None], axis=2).min(1)
+    assert np.median(d) < 1.0
+    with pytest.raises(JaxlocError, match="first_octave"):
+        SiftExtractor(SiftConfig(first_octave=1))
+
+
 def test_bad_inputs_are_one_line_errors():
     ext = get_extractor("sift")
     with pytest.raises(JaxlocError, match="expected \\(H, W, 3\\)"):

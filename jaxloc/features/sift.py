@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 
+from jaxloc.errors import JaxlocError
 from jaxloc.features.base import Keypoints, check_rgb, check_uv
 
 
@@ -40,6 +41,17 @@ class SiftConfig:
     """OpenCV SIFT edgeThreshold for ``detect``."""
     n_octave_layers: int = 3
     """OpenCV SIFT nOctaveLayers for ``detect``."""
+    first_octave: int = -1
+    """Octave ``detect`` starts at: -1 = OpenCV's own (the image doubled before the first
+    octave, which holds most of the detection cost), 0 = detect on the image halved
+    (``cv2.pyrDown``), which OpenCV doubles back to the input's size: the pyramid starts at
+    the input's resolution, as VLFeat's ``first_octave=0``, for about a quarter of the
+    detection work, without the finest-scale keypoints. Descriptors are the same either way
+    (``describe`` at a fixed size on the full image)."""
+    num_threads: int | None = None
+    """``cv2.setNumThreads`` for OpenCV's SIFT, set once by the extractor (None = leave
+    OpenCV's setting; its pyramid is parallel, so with fewer cores than OpenCV assumes a
+    lower count avoids oversubscription)."""
 
 
 def to_gray_uint8(rgb: np.ndarray) -> np.ndarray:
@@ -122,6 +134,11 @@ class SiftExtractor:
     def __init__(self, config: SiftConfig = SiftConfig()):
         import cv2
 
+        if config.first_octave not in (-1, 0):
+            raise JaxlocError(f"sift: first_octave must be -1 or 0, got {config.first_octave}; "
+                              "use -1 (OpenCV's) or 0 (faster)")
+        if config.num_threads is not None:
+            cv2.setNumThreads(int(config.num_threads))
         self.config = config
         self._sift = cv2.SIFT_create(0, config.n_octave_layers, config.contrast_threshold,
                                      config.edge_threshold)
@@ -132,12 +149,16 @@ class SiftExtractor:
         Keypoints OpenCV duplicates for secondary orientations are merged (one per position).
         """
         rgb = check_rgb(rgb, "sift.detect")
+        import cv2
+
         gray = to_gray_uint8(rgb)
-        kps = self._sift.detect(gray, None)
+        halved = self.config.first_octave == 0
+        kps = self._sift.detect(cv2.pyrDown(gray) if halved else gray, None)
         if not kps or max_keypoints <= 0:
             return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, self.dim), np.float32),
                              np.zeros((0,), np.float32))
-        uv = np.array([k.pt for k in kps], np.float32)
+        # pyrDown's output pixel i is centred on input pixel 2 i
+        uv = np.array([k.pt for k in kps], np.float32) * (2.0 if halved else 1.0)
         resp = np.array([k.response for k in kps], np.float32)
         order = np.argsort(-resp, kind="stable")
         uv, resp = uv[order], resp[order]
