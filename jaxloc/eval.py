@@ -23,8 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, positive_float, positive_int,
-                        scene_from_args, unit_float)
+from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, nonneg_int, positive_float,
+                        positive_int, scene_from_args, unit_float)
 from jaxloc.data import map_cache_dir
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_write_json as _write_json  # unique temp name, fsync, NaN -> null
@@ -62,6 +62,11 @@ class EvalConfig:
     99 %, :func:`jaxloc.pnp.consistent_with_inliers`); else the PnP pose, status
     ``Status.FALLBACK_INCONSISTENT``. The rendering-based refinement cannot beat
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
+    retrieval_k: int = 0
+    """> 0: match only the keypoint points of the ``k`` references most similar to the query
+    by bag of visual words (:mod:`jaxloc.retrieval`, hloc's top-k retrieval), so matching
+    touches a bounded set of points; 0 = match the whole (score-filtered) map. Needs the
+    map's retrieval index (``RUN/retrieval.npz``); without one, off with a warning."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
 
@@ -69,7 +74,8 @@ class EvalConfig:
 class Localiser:
     """Holds the map, the extractor and the compiled stages; ``localise(frame)`` does one query."""
 
-    def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None):
+    def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None,
+                 retrieval_index=None):
         import jax
 
         from jaxloc import match, pnp, refine, render
@@ -86,6 +92,12 @@ class Localiser:
         self.map_desc = np.asarray(nmap.descriptors)[self.keep].astype(np.float32)
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
         self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
+        self.retrieval = retrieval_index if config.retrieval_k > 0 else None
+        if config.retrieval_k > 0 and retrieval_index is None:
+            print("warning: --retrieval-k given but the map has no retrieval index; matching "
+                  "the whole map")
+        self._row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
+        self._row_of_point[self.keep] = np.arange(len(self.keep))
         self.refine_config = refine_config or refine.RefineConfig()
         self.render_fn = jax.tree_util.Partial(render.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
@@ -122,7 +134,8 @@ class Localiser:
             return record, None, None, times
 
         t0 = time.perf_counter()
-        idx, _, valid = self._match.match_descriptors(kps.descriptors, self.match_map)
+        idx, _, valid = self._match.match_descriptors(kps.descriptors,
+                                                      self._candidates(kps.descriptors))
         idx, valid = np.asarray(idx), np.asarray(valid)
         times["matching"] = time.perf_counter() - t0
 
@@ -195,6 +208,22 @@ class Localiser:
         record["pose_std_t_m"], record["pose_std_r_deg"] = (_finite_or_none(std_m),
                                                             _finite_or_none(std_deg))
         return record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), times
+
+
+    def _candidates(self, query_desc: np.ndarray):
+        """The prepared map to match against: all of it, or the keypoint points of the
+        query's top-k references (:mod:`jaxloc.retrieval`) among the score-filtered ones."""
+        if self.retrieval is None:
+            return self.match_map
+        from jaxloc.retrieval import candidate_points, retrieve
+
+        rows = self._row_of_point[candidate_points(
+            self.retrieval, retrieve(self.retrieval, query_desc, self.config.retrieval_k))]
+        mask = np.zeros(len(self.keep), bool)
+        mask[rows[rows >= 0]] = True
+        if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
+            return self.match_map
+        return self._match.prepare_map(self.map_desc, map_mask=mask)
 
 
 def _finite_or_none(x) -> float | None:
@@ -336,7 +365,8 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
-             max_queries: int | None = None, progress: bool = True) -> dict:
+             max_queries: int | None = None, progress: bool = True,
+             retrieval_index=None) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
     a map of other references or features is refused first (:func:`check_map_fits`)."""
     from tqdm import tqdm
@@ -350,7 +380,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if not queries:
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
     check_map_fits(nmap, scene, extractor)
-    loc = Localiser(nmap, extractor, config, refine_config)
+    loc = Localiser(nmap, extractor, config, refine_config, retrieval_index)
     _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
     records = {}
     for i, frame in enumerate(queries):
@@ -450,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=unit_float, default=EvalConfig.score_threshold,
                    help="S_t")
     p.add_argument("--max-keypoints", type=positive_int, default=EvalConfig.max_keypoints)
+    p.add_argument("--retrieval-k", type=nonneg_int, default=EvalConfig.retrieval_k,
+                   help="match only the keypoint points of the k references most similar to "
+                        "the query (bag of words, the map's retrieval.npz); 0 = the whole map")
     p.add_argument("--ransac-iterations", type=positive_int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=positive_float,
                    default=EvalConfig.ransac_threshold_px)
@@ -513,10 +546,16 @@ def _run(args: argparse.Namespace) -> int:
                      ransac_iterations=args.ransac_iterations,
                      ransac_threshold_px=args.ransac_threshold,
                      ransac_tight_threshold_px=args.ransac_tight_threshold or None,
-                     refine=not args.no_refine)
+                     refine=not args.no_refine, retrieval_k=args.retrieval_k)
     rcfg = refine_config_from_args(args)
+    index = None
+    if args.retrieval_k:
+        from jaxloc.retrieval import load_index
+
+        index = load_index(Path(args.map) if args.map else map_cache_dir(
+            args.dataset, scene.name, args.seed, args.features, args.preset))
     results = evaluate(scene, nmap, extractor, Path(args.out), cfg, refine_config=rcfg,
-                       max_queries=args.max_queries)
+                       max_queries=args.max_queries, retrieval_index=index)
     print((Path(args.out) / "summary.md").read_text())
     print(f"wrote {args.out}/results.json, poses.txt, error_cdf.png, strips.png, viewer.html")
     return 0 if results["num_failed"] < results["num_queries"] else 1

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxloc.adapt import matchability_labels, roc_auc
+from jaxloc.retrieval import index_from_map, save_index
 from jaxloc.configs import TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
@@ -476,6 +477,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     nmap = bake(state, cloud, sampling, config, extractor_name).replace(provenance=json.dumps(
         {"scene": refs.identity, "features": extractor_identity(extractor)}))
     map_path = save_map(nmap, out_dir)
+    save_index(index_from_map(nmap, cloud.source, seed=config.seed), out_dir)
     metrics = evaluate(nmap, refs.holdout, labels, config)
     n_dense = n_field_points(cloud)
     scores = np.asarray(nmap.scores)

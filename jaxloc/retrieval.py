@@ -1,0 +1,206 @@
+"""Image retrieval before matching: the few references that share the most with the query.
+
+hloc localises against the top-k database images by a global descriptor and matches only the
+3D points those images observe, so matching touches a bounded set of points however large the
+map grows. Here the global descriptor is a bag of visual words over the extractor's own
+descriptors (Sivic & Zisserman 2003; Nister & Stewenius 2006, with a flat vocabulary):
+
+* vocabulary: spherical k-means on the map's keypoint descriptors (unit rows), ``V`` words;
+  a descriptor's word is the centroid of highest cosine similarity;
+* an image's vector is tf-idf over its words, ``v_w = (n_w / n) log((R + 1) / (df_w + 1))``
+  with ``df_w`` the references holding word w, L2-normalised; similarity is the dot product;
+* a reference's keypoint points are the map points back-projected from its own keypoints
+  (each keypoint point has one source reference), so the candidates of a query are the
+  keypoint points of its ``k`` most similar references: at most ``k`` times the keypoints
+  per reference.
+
+The index is built at training time from the map and the cloud's ``source`` and stored next
+to the map (``RUN/retrieval.npz``); a map without one localises without retrieval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Float, Int
+
+from jaxloc.errors import JaxlocError
+
+INDEX_FILE = "retrieval.npz"
+DEFAULT_WORDS = 256
+"""Vocabulary size. A coarse vocabulary: the references are few and share one scene, so the
+words must be common enough to recur between views of the same place."""
+_KMEANS_SAMPLES = 50_000  # descriptors the vocabulary is fitted on (a random subset)
+_KMEANS_ITERATIONS = 15
+_CHUNK = 8192
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrievalIndex:
+    """Vocabulary, reference vectors and the keypoint points of each reference.
+
+    Attributes:
+        words: (V, D) float32 unit centroids.
+        idf: (V,) float32 inverse document frequencies.
+        ref_vectors: (R, V) float32 unit tf-idf vectors of the references.
+        point_index: (N,) int64 map indices of the keypoint points.
+        point_ref: (N,) int32 source reference of each of them (row of ``ref_vectors``).
+    """
+
+    words: Float[np.ndarray, "v d"]
+    idf: Float[np.ndarray, "v"]
+    ref_vectors: Float[np.ndarray, "r v"]
+    point_index: Int[np.ndarray, "n"]
+    point_ref: Int[np.ndarray, "n"]
+
+    @property
+    def num_refs(self) -> int:
+        return int(self.ref_vectors.shape[0])
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return (x / np.where(n > 0, n, 1.0)).astype(np.float32)
+
+
+def assign_words(desc: Float[np.ndarray, "n d"], words: Float[np.ndarray, "v d"]) -> np.ndarray:
+    """(N,) int64 word of each descriptor: the centroid of highest cosine similarity."""
+    desc = _unit(np.asarray(desc, np.float32))
+    out = np.empty(len(desc), np.int64)
+    for s in range(0, len(desc), _CHUNK):
+        out[s:s + _CHUNK] = np.argmax(desc[s:s + _CHUNK] @ words.T, axis=1)
+    return out
+
+
+def kmeans_vocabulary(desc: Float[np.ndarray, "n d"], n_words: int = DEFAULT_WORDS,
+                      seed: int = 0) -> np.ndarray:
+    """(V, D) float32 spherical k-means centroids (unit rows) of the descriptors.
+
+    Initialised at distinct random descriptors; an emptied word is re-seeded at the descriptor
+    farthest from its centroid. ``V = min(n_words, number of descriptors)``.
+    """
+    desc = _unit(np.asarray(desc, np.float32))
+    rng = np.random.default_rng(seed)
+    if len(desc) > _KMEANS_SAMPLES:
+        desc = desc[rng.choice(len(desc), _KMEANS_SAMPLES, replace=False)]
+    v = min(int(n_words), len(desc))
+    if v < 1:
+        raise JaxlocError("retrieval.kmeans_vocabulary: no descriptors; the map has no keypoint "
+                          "points to build a vocabulary from")
+    words = desc[rng.choice(len(desc), v, replace=False)]
+    for _ in range(_KMEANS_ITERATIONS):
+        a = assign_words(desc, words)
+        sums = np.zeros_like(words)
+        np.add.at(sums, a, desc)
+        empty = np.flatnonzero(np.bincount(a, minlength=v) == 0)
+        if empty.size:
+            sim = np.einsum("nd,nd->n", desc, words[a])
+            sums[empty] = desc[np.argsort(sim)[:empty.size]]
+        words = _unit(sums)
+    return words
+
+
+def _tfidf(word_lists: list[np.ndarray], n_words: int, idf: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(word_lists), n_words), np.float32)
+    for i, w in enumerate(word_lists):
+        if len(w):
+            out[i] = np.bincount(w, minlength=n_words) / len(w)
+    return _unit(out * idf[None])
+
+
+def build_index(map_desc: Float[np.ndarray, "n d"], point_index: Int[np.ndarray, "n"],
+                point_ref: Int[np.ndarray, "n"], num_refs: int, n_words: int = DEFAULT_WORDS,
+                seed: int = 0) -> RetrievalIndex:
+    """Index of the keypoint points ``point_index`` (their descriptors ``map_desc``, their
+    source references ``point_ref`` in ``[0, num_refs)``)."""
+    point_ref = np.asarray(point_ref, np.int32)
+    if len(point_ref) != len(map_desc) or len(point_index) != len(map_desc):
+        raise JaxlocError(f"retrieval.build_index: {len(map_desc)} descriptors but "
+                          f"{len(point_index)} indices and {len(point_ref)} sources; pass one "
+                          "of each per keypoint point")
+    if len(point_ref) and (point_ref.min() < 0 or point_ref.max() >= num_refs):
+        raise JaxlocError(f"retrieval.build_index: sources outside [0, {num_refs}); pass the "
+                          "cloud's source frame of each point")
+    words = kmeans_vocabulary(map_desc, n_words, seed)
+    v = len(words)
+    word = assign_words(map_desc, words)
+    lists = [word[point_ref == r] for r in range(num_refs)]
+    df = np.array([np.bincount(np.unique(w), minlength=v) for w in lists]).sum(0) if lists \
+        else np.zeros(v)
+    idf = np.log((num_refs + 1.0) / (df + 1.0)).astype(np.float32)
+    return RetrievalIndex(words, idf, _tfidf(lists, v, idf),
+                          np.asarray(point_index, np.int64), point_ref)
+
+
+def query_vector(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]) -> np.ndarray:
+    """(V,) unit tf-idf vector of a query's descriptors."""
+    return _tfidf([assign_words(query_desc, index.words)], len(index.words), index.idf)[0]
+
+
+def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int) -> np.ndarray:
+    """(min(k, R),) int64 references, most similar first (ties: lower index first)."""
+    sim = index.ref_vectors @ query_vector(index, query_desc)
+    return np.argsort(-sim, kind="stable")[:max(int(k), 0)]
+
+
+def candidate_points(index: RetrievalIndex, refs: np.ndarray) -> np.ndarray:
+    """Ascending map indices of the keypoint points of references ``refs``."""
+    return np.sort(index.point_index[np.isin(index.point_ref, refs)])
+
+
+def save_index(index: RetrievalIndex, run_dir: Path) -> Path:
+    from jaxloc.io import atomic_savez
+
+    path = Path(run_dir) / INDEX_FILE
+    atomic_savez(path, **dataclasses.asdict(index))
+    return path
+
+
+def load_index(run_dir: Path | None) -> RetrievalIndex | None:
+    """The index stored with the map in ``run_dir``; None with a one-line warning when the
+    map has none (a map from before retrieval: localise without it)."""
+    path = None if run_dir is None else Path(run_dir) / INDEX_FILE
+    if path is None or not path.is_file():
+        print(f"warning: {path or 'the map'} not found: the map has no retrieval index "
+              "(retrain it, or build one with jaxloc.retrieval.index_for_run); retrieval off")
+        return None
+    try:
+        with np.load(path) as z:
+            return RetrievalIndex(**{f.name: z[f.name] for f in dataclasses.fields(RetrievalIndex)})
+    except (OSError, KeyError, ValueError) as e:
+        raise JaxlocError(f"{path}: unreadable retrieval index ({type(e).__name__}); delete it "
+                          "and rebuild with jaxloc.retrieval.index_for_run") from e
+
+
+def index_for_run(run_dir: Path, nmap, n_words: int = DEFAULT_WORDS,
+                  seed: int = 0) -> RetrievalIndex:
+    """Build (and save) the index of a trained run from its map and ``RUN/points.npz`` (the
+    cloud's source reference of each point): for maps trained before retrieval existed."""
+    path = Path(run_dir) / "points.npz"
+    if not path.is_file():
+        raise JaxlocError(f"{path} not found: the run has no point cloud cache to read the "
+                          "points' source references from; retrain the map")
+    with np.load(path) as z:
+        source = z["source"]
+    if len(source) != nmap.num_points:
+        raise JaxlocError(f"{path} holds {len(source)} points but the map {nmap.num_points}; "
+                          "the cache is of another map: retrain it")
+    index = index_from_map(nmap, source, seed=seed, n_words=n_words)
+    save_index(index, run_dir)
+    return index
+
+
+def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
+                   seed: int = 0) -> RetrievalIndex:
+    """Index of a map's keypoint points, given each point's source reference."""
+    kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
+    source = np.asarray(source)
+    return build_index(np.asarray(nmap.descriptors)[kp], kp, source[kp],
+                       int(source.max()) + 1 if len(source) else 0, n_words, seed)
+
+
+__all__ = ["INDEX_FILE", "DEFAULT_WORDS", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
+           "build_index", "query_vector", "retrieve", "candidate_points", "save_index",
+           "load_index", "index_for_run", "index_from_map"]

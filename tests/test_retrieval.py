@@ -1,0 +1,76 @@
+"""Retrieval: k-means vocabulary, tf-idf ranking, candidate points, persistence, the hook."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxloc.errors import JaxlocError
+from jaxloc.retrieval import (assign_words, build_index, candidate_points, kmeans_vocabulary,
+                              load_index, query_vector, retrieve, save_index)
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _scene(seed=0, n_refs=12, n_places=40, per_ref=150, noise=0.05):
+    """References that each see their own region (6 of 40 'places', a place = a cluster of
+    descriptors), neighbouring references overlapping by half their places, so that a common
+    place is in many references (low idf)."""
+    rng = np.random.default_rng(seed)
+    places = _unit(rng.normal(size=(n_places, 64)))
+    ref_places = [np.r_[(3 * r + np.arange(6)) % (n_places - 1), n_places - 1]  # last: common
+                  for r in range(n_refs)]
+    desc, src = [], []
+    for r, pl in enumerate(ref_places):
+        c = rng.choice(pl, per_ref)
+        desc.append(_unit(places[c] + noise * rng.normal(size=(per_ref, 64))))
+        src.append(np.full(per_ref, r))
+    return places, ref_places, np.concatenate(desc).astype(np.float32), np.concatenate(src)
+
+
+def test_kmeans_recovers_separated_clusters():
+    places, _, desc, _ = _scene()
+    words = kmeans_vocabulary(desc, 40, seed=0)
+    assert words.shape == (40, 64)
+    np.testing.assert_allclose(np.linalg.norm(words, axis=1), 1.0, atol=1e-5)
+    # every descriptor's word is (close to) its own place's centre
+    sim = np.max(words @ places.T, axis=0)
+    assert np.median(sim) > 0.99
+    a = assign_words(desc, words)
+    np.testing.assert_array_equal(a, np.argmax(_unit(desc) @ words.T, axis=1))  # brute force
+
+
+def test_retrieval_ranks_the_overlapping_reference_first():
+    """A query that sees reference 7's places (a new draw, noisier, with 30 % clutter from
+    random places) ranks reference 7 first and its half-overlapping neighbours next."""
+    places, ref_places, desc, src = _scene()
+    index = build_index(desc, np.arange(len(desc)) + 1000, src, 12, n_words=40, seed=1)
+    rng = np.random.default_rng(5)
+    q = places[rng.choice(ref_places[7], 140)]
+    q = np.r_[q, places[rng.integers(0, 40, 60)]]
+    q = _unit(q + 0.1 * rng.normal(size=q.shape)).astype(np.float32)
+    top = retrieve(index, q, 3)
+    assert top[0] == 7 and set(top[1:]) == {6, 8}
+    # the ranking is the cosine of tf-idf vectors, recomputed here from the definition
+    w = assign_words(q, index.words)
+    tf = np.bincount(w, minlength=40) / len(w)
+    v = tf * index.idf
+    np.testing.assert_allclose(query_vector(index, q), v / np.linalg.norm(v), atol=1e-6)
+    # candidates: exactly the points whose source is a retrieved reference, as map indices
+    cand = candidate_points(index, top)
+    np.testing.assert_array_equal(cand, np.flatnonzero(np.isin(src, top)) + 1000)
+
+
+def test_index_round_trip_and_missing_index(tmp_path, capsys):
+    _, _, desc, src = _scene(n_refs=4)
+    index = build_index(desc, np.arange(len(desc)), src, 4, n_words=16)
+    save_index(index, tmp_path)
+    back = load_index(tmp_path)
+    for a, b in zip(vars(index).values(), vars(back).values()):
+        np.testing.assert_array_equal(a, b)
+    assert load_index(tmp_path / "nothing") is None
+    assert "retrieval off" in capsys.readouterr().out
+    with pytest.raises(JaxlocError, match="sources"):
+        build_index(desc, np.arange(len(desc)), src + 10, 4)
