@@ -17,7 +17,7 @@ import sys
 import time
 import traceback
 
-BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline")
+BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline", "e2e")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
@@ -34,6 +34,9 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "scene_lm_vs_adam_speedup": (">=", 10.0, "#5"),
     "scene_lm_vs_photometric_speedup": (">=", 100.0, "#5"),
     "scene_lm_t_reduction": (">=", 3.0, "#5"),
+    "end_to_end_s_per_query_vga": ("<=", 0.3, "#18"),
+    "end_to_end_s_per_query_synthetic": ("<=", 0.25, "#18"),
+    "sift_ours_s_vga": ("<=", 0.04, "#18"),
 }
 
 

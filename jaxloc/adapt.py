@@ -112,3 +112,63 @@ def matchability_labels(xyz_world: np.ndarray, descriptors: np.ndarray, source: 
     has = tests > 0
     return cand[has], (hits[has] / tests[has]).astype(np.float32)
 
+
+
+def _top_similar(query: np.ndarray, pool: np.ndarray, top: int, chunk: int = 512):
+    """(values, indices) of the ``top`` largest ``query @ pool.T`` per row, descending."""
+    import jax
+
+    top = min(top, len(pool))
+    f = jax.jit(lambda q, p: jax.lax.top_k(q @ p.T, top))
+    pool_j = jnp.asarray(pool, jnp.float32)
+    vals, idx = np.empty((len(query), top), np.float32), np.empty((len(query), top), np.int64)
+    for s in range(0, len(query), chunk):
+        q = np.zeros((chunk, query.shape[1]), np.float32)  # one shape: one compile
+        n = min(chunk, len(query) - s)
+        q[:n] = query[s:s + n]
+        v, i = jax.device_get(f(jnp.asarray(q), pool_j))
+        vals[s:s + n], idx[s:s + n] = v[:n], i[:n]
+    return vals, idx
+
+
+def distinctiveness_labels(xyz_world: np.ndarray, descriptors: np.ndarray, source: np.ndarray,
+                           pool: np.ndarray, candidates: np.ndarray, colocated_m: float,
+                           foreign_m: float, ratio: float = 0.8,
+                           top: int = 16) -> np.ndarray:
+    """Repeatable and distinctive in the map: (L,) float32 in {0, 1} for ``candidates``.
+
+    A map keypoint point i is labelled 1 when another reference re-detected it (a point of the
+    ``pool`` from another source within ``colocated_m`` of it: the point has a track) and the
+    best of those re-detections passes Lowe's ratio test against the rest of the map:
+    ``d(i, best co-located) <= ratio * d(i, best foreign)``, descriptor distance
+    ``d = sqrt(2 - 2 cos)``, foreign = pool points farther than ``foreign_m`` (points in
+    between, neighbouring keypoints of the same structure, are neither). A query keypoint on
+    i is then as likely to match i's track as the re-detection was, and a point with no track
+    or with a near-twin elsewhere in the map is what a wrong match comes from.
+
+    The best foreign similarity is looked up among the ``top`` most similar pool points; when
+    all of them are co-located or in between, the ``top``-th similarity bounds it from above,
+    which can only make the test stricter.
+    """
+    from scipy.spatial import cKDTree
+
+    pool = np.asarray(pool, np.int64)
+    cand = np.asarray(candidates, np.int64)
+    xyz = np.asarray(xyz_world, np.float64)
+    desc = np.asarray(descriptors, np.float32)
+    desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    vals, pos = _top_similar(desc[cand], desc[pool], top)
+    dist = np.linalg.norm(xyz[pool[pos]] - xyz[cand][:, None], axis=2)
+    foreign = dist > foreign_m
+    first = np.where(foreign.any(1), np.argmax(foreign, 1), vals.shape[1] - 1)
+    s_foreign = vals[np.arange(len(cand)), first]
+    tree = cKDTree(xyz[pool])
+    s_co = np.full(len(cand), -np.inf)
+    for n, (i, near) in enumerate(zip(cand, tree.query_ball_point(xyz[cand], colocated_m))):
+        near = pool[np.asarray(near, np.int64)]
+        near = near[source[near] != source[i]]
+        if near.size:
+            s_co[n] = float(np.max(desc[near] @ desc[i]))
+    d_co = np.sqrt(np.maximum(2.0 - 2.0 * s_co, 0.0))
+    d_for = np.sqrt(np.maximum(2.0 - 2.0 * s_foreign.astype(np.float64), 0.0))
+    return (np.isfinite(s_co) & (d_co <= ratio * d_for)).astype(np.float32)

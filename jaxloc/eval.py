@@ -134,10 +134,11 @@ class Localiser:
             return record, None, None, times
 
         t0 = time.perf_counter()
-        idx, _, valid = self._match.match_descriptors(kps.descriptors,
-                                                      self._candidates(kps.descriptors))
+        candidates = self._candidates(kps.descriptors)
+        idx, _, valid = self._match.match_descriptors(kps.descriptors, candidates)
         idx, valid = np.asarray(idx), np.asarray(valid)
         times["matching"] = time.perf_counter() - t0
+        record["num_candidates"] = int(candidates.num_points)
 
         uv_m, xyz_m = kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]]
         t0 = time.perf_counter()

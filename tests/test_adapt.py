@@ -86,3 +86,56 @@ def test_matchability_labels_on_plane():
     _, lab_bad = matchability_labels(cloud.xyz_world, shuffled, cloud.source, *args,
                                      n_views=2, label_px=2.0)
     assert lab_bad.mean() < 0.5 * lab.mean()
+
+
+def _brute_distinctiveness(xyz, desc, source, pool, cand, r_co, r_far, ratio):
+    desc = desc / np.linalg.norm(desc, axis=1, keepdims=True)
+    out = []
+    for i in cand:
+        d3 = np.linalg.norm(xyz[pool] - xyz[i], axis=1)
+        s = desc[pool] @ desc[i]
+        co = (d3 <= r_co) & (source[pool] != source[i])
+        far = d3 > r_far
+        if not co.any():
+            out.append(0.0)
+            continue
+        d_co = np.sqrt(max(2 - 2 * s[co].max(), 0.0))
+        d_far = np.sqrt(max(2 - 2 * s[far].max(), 0.0)) if far.any() else np.inf
+        out.append(float(d_co <= ratio * d_far))
+    return np.array(out, np.float32)
+
+
+def test_distinctiveness_labels_match_brute_force():
+    """A tiny map: 3D sites, each re-detected in some of 4 references with a noisy copy of its
+    descriptor; some sites are twins (the same descriptor at two places), some seen once. The
+    labels equal a brute-force evaluation of the definition, and the twins and the untracked
+    points are negatives."""
+    from jaxloc.adapt import distinctiveness_labels
+
+    rng = np.random.default_rng(3)
+    n_sites, D = 60, 32
+    site_xyz = rng.uniform(-2, 2, (n_sites, 3))
+    site_desc = rng.normal(size=(n_sites, D))
+    site_desc[50:55] = site_desc[40:45] + 0.05 * rng.normal(size=(5, D))  # twins of 40-44
+    xyz, desc, source, site = [], [], [], []
+    for s in range(n_sites):
+        views = [0] if s >= 55 else rng.choice(4, rng.integers(2, 5), replace=False)
+        for v in views:
+            xyz.append(site_xyz[s] + 0.003 * rng.normal(size=3))
+            desc.append(site_desc[s] + 0.2 * rng.normal(size=D))
+            source.append(v)
+            site.append(s)
+    xyz, desc = np.array(xyz), np.array(desc, np.float32)
+    source, site = np.array(source), np.array(site)
+    pool = np.arange(len(xyz))
+    cand = pool[::2]
+    got = distinctiveness_labels(xyz, desc, source, pool, cand, 0.02, 0.1, top=len(pool))
+    want = _brute_distinctiveness(xyz, desc, source, pool, cand, 0.02, 0.1, 0.8)
+    np.testing.assert_array_equal(got, want)
+    assert 0.2 < want.mean() < 1.0
+    twins = np.isin(site[cand], np.r_[40:45, 50:55])
+    assert want[twins].mean() < 0.5 * want[~twins & (site[cand] < 55)].mean()
+    assert np.all(want[site[cand] >= 55] == 0)  # seen once: no track
+    # with a short top list the foreign bound is an upper bound: labels can only be stricter
+    short = distinctiveness_labels(xyz, desc, source, pool, cand, 0.02, 0.1, top=2)
+    assert np.all(short <= got)

@@ -1,0 +1,151 @@
+"""End to end per 640x480 query on the real TUM recording and on the default synthetic scene,
+after compilation, per stage; SIFT next to OpenCV's own; map points matched at the default S_t.
+
+* ``end_to_end_s_per_query_vga`` (TUM fr1/rpy in ``../shared/data/tum-fr1-rpy``, its map from a
+  short training, ``steps=200``, cached under the map cache as preset ``cpu-steps200``) and
+  ``end_to_end_s_per_query_synthetic`` (the default scene and its cached map), each with
+  ``..._<stage>_s`` for the stages of :data:`jaxloc.eval.STAGES` (their sum is the total) and
+  the first query's time apart (``..._first_query_s``: compilation);
+* the same with retrieval (``EvalConfig(retrieval_k=RETRIEVAL_K)``), suffix ``_retrieval``;
+* ``match_points_at_default_st``: map points the matching sees per query at the default
+  ``EvalConfig`` (S_t, retrieval) on the synthetic scene; ``match_points_all`` without either;
+* ``sift_opencv_s_vga``: ``cv2.SIFT_create().detectAndCompute`` on a TUM frame, and
+  ``sift_ours_s_vga`` / ``sift_ours_octave0_s_vga``: :class:`SiftExtractor` ``detect`` (1024
+  keypoints, oriented RootSIFT) with OpenCV's first octave and with ``first_octave=0``,
+  calls alternating so a changing load falls on all alike.
+
+Quick mode: 3 timed queries per scene (full: 10).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+TUM_DIR = SHARED / "data" / "tum-fr1-rpy"
+TUM_STEPS = 200
+RETRIEVAL_K = 5
+
+
+def _median_times(fns: dict, repeats: int) -> dict:
+    out = {k: [] for k in fns}
+    for f in fns.values():
+        f()  # warm
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            out[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in out.items()}
+
+
+def sift_side_by_side(rgb: np.ndarray, repeats: int) -> dict:
+    import cv2
+
+    from jaxloc.features.sift import SiftConfig, SiftExtractor, to_gray_uint8
+
+    opencv = cv2.SIFT_create()
+    ours, ours0 = SiftExtractor(), SiftExtractor(SiftConfig(first_octave=0))
+    gray = to_gray_uint8(rgb)
+    t = _median_times({"opencv": lambda: opencv.detectAndCompute(gray, None),
+                       "ours": lambda: ours.detect(rgb, 1024),
+                       "ours0": lambda: ours0.detect(rgb, 1024)}, repeats)
+    return {"sift_opencv_s_vga": t["opencv"], "sift_ours_s_vga": t["ours"],
+            "sift_ours_octave0_s_vga": t["ours0"], "sift_opencv_threads": cv2.getNumThreads(),
+            "sift_ours_keypoints": int(len(ours.detect(rgb, 1024).uv)),
+            "sift_ours_octave0_keypoints": int(len(ours0.detect(rgb, 1024).uv))}
+
+
+def time_queries(loc, queries) -> dict:
+    """First query apart (compilation), then mean stage seconds, matched points, recall."""
+    from jaxloc.eval import STAGES, _errors
+
+    t0 = time.perf_counter()
+    loc.localise(queries[0])
+    first = time.perf_counter() - t0
+    stages = {k: [] for k in STAGES}
+    cand, ok, ok_pnp = [], [], []
+    for f in queries[1:]:
+        rec, T_pnp, T, times = loc.localise(f)
+        for k in STAGES:
+            stages[k].append(times.get(k, 0.0))
+        cand.append(rec.get("num_candidates", 0))
+        for T_est, acc in ((T, ok), (T_pnp, ok_pnp)):
+            e = _errors(f.T_world_cam, T_est)
+            acc.append(e[0] is not None and e[0] < 0.05 and e[1] < 5.0)
+    out = {f"{k}_s": float(np.mean(v)) for k, v in stages.items()}
+    out["s_per_query"] = float(sum(out[f"{k}_s"] for k in STAGES))
+    out.update(first_query_s=first, match_points=float(np.mean(cand)),
+               recall_5cm_5deg=float(np.mean(ok)), pnp_recall_5cm_5deg=float(np.mean(ok_pnp)),
+               num_timed_queries=len(queries) - 1)
+    return out
+
+
+def _scene_rows(tag: str, nmap, ex, index, queries) -> dict:
+    from jaxloc.eval import EvalConfig, Localiser
+
+    out = {}
+    for suffix, cfg in (("", EvalConfig()), ("_retrieval", EvalConfig(retrieval_k=RETRIEVAL_K))):
+        if cfg.retrieval_k and index is None:
+            continue
+        r = time_queries(Localiser(nmap, ex, cfg, retrieval_index=index), queries)
+        total = r.pop("s_per_query")
+        out[f"end_to_end_s_per_query_{tag}{suffix}"] = total
+        out.update({f"end_to_end_{tag}{suffix}_{k}": v for k, v in r.items()})
+    return out
+
+
+def tum_map(ex):
+    """The TUM recording and its map from a short training, cached like the others."""
+    from jaxloc.configs import get_preset
+    from jaxloc.data import load_scene, map_cache_dir
+    from jaxloc.neural_map import load_map
+    from jaxloc.train import train_map
+
+    scene = load_scene("tum", data_dir=TUM_DIR)
+    run = map_cache_dir("tum", scene.name, 0, "sift", f"cpu-steps{TUM_STEPS}")
+    if (run / "train.json").is_file():
+        return scene, load_map(run), run
+    cfg = dataclasses.replace(get_preset("cpu"), steps=TUM_STEPS)
+    return scene, train_map(scene, cfg, run, ex, progress=False, rebuild_stale=True), run
+
+
+def _index(run, nmap):
+    from jaxloc.retrieval import INDEX_FILE, index_for_run, load_index
+
+    return load_index(run) if (run / INDEX_FILE).is_file() else index_for_run(run, nmap)
+
+
+def run(quick: bool) -> dict:
+    from jaxloc.data import load_scene
+    from jaxloc.eval import cached_map
+    from jaxloc.features import get_extractor
+
+    n = 4 if quick else 11
+    ex = get_extractor("sift")
+    out = {}
+    if TUM_DIR.is_dir():
+        scene, nmap, run_dir = tum_map(ex)
+        queries = list(scene.queries)[:n]
+        out.update(sift_side_by_side(queries[0].rgb(), 5 if quick else 15))
+        out.update(_scene_rows("vga", nmap, ex, _index(run_dir, nmap), queries))
+    scene = load_scene("synthetic")
+    nmap, run_dir = cached_map("synthetic", scene, ex)
+    rows = _scene_rows("synthetic", nmap, ex, _index(run_dir, nmap), list(scene.queries)[:n])
+    out.update(rows)
+    out["match_points_at_default_st"] = rows["end_to_end_synthetic_match_points"]
+    out["match_points_all"] = float(np.asarray(nmap.is_keypoint).sum())
+    return out
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run("--quick" in sys.argv), indent=1))
+    os._exit(0)
