@@ -100,6 +100,11 @@ class TrainConfig:
     """Other reference views each labelled point is tested in."""
     label_px: float = 4.0
     """A match is correct when the matched keypoint lies within this many pixels."""
+    score_label: str = "matchability"
+    """What the score learns: ``"matchability"``, the cross-view nearest-keypoint test
+    (:func:`jaxloc.adapt.matchability_labels`) on random cloud points; ``"distinctive"``,
+    on the keypoint points (the ones matched): re-detected in another reference and passing
+    the ratio test against the rest of the map (:func:`jaxloc.adapt.distinctiveness_labels`)."""
     holdout_every: int = 20
     """Every n-th reference frame is held out: not used for rays nor for points."""
     holdout_pixels: int = 20_000
@@ -140,6 +145,9 @@ def paper_preset() -> TrainConfig:
 
 
 PRESETS = {"cpu": cpu_preset, "paper": paper_preset}
+
+
+SCORE_LABELS = ("matchability", "distinctive")
 
 
 def get_preset(name: str) -> TrainConfig:

@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxloc.adapt import matchability_labels, roc_auc
+from jaxloc.adapt import distinctiveness_labels, matchability_labels, roc_auc
 from jaxloc.retrieval import index_from_map, save_index
-from jaxloc.configs import TrainConfig, get_preset
+from jaxloc.configs import SCORE_LABELS, TrainConfig, get_preset
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
 from jaxloc.neural_map import NeuralMap, save_map
@@ -54,6 +54,8 @@ TRAIN_JSON = "train.json"
 _LABEL_HOLDOUT_MOD = 5       # labelled points with index % 5 == 0 are held out for the score AUC
 _LOG_EVERY = 50              # steps between train.json history records
 _CLOUD_FIELDS = ("holdout_every", "seed", "label_points", "label_views", "label_px")
+_LABEL_COLOCATED_VOXELS = 1.0  # "distinctive" labels: a re-detection lies within 1 voxel ...
+_LABEL_FOREIGN_VOXELS = 5.0    # ... and points beyond 5 voxels are the rest of the map
 """The TrainConfig fields (with ``points``) that ``points.npz`` depends on."""
 _NOT_IN_CHECKPOINT = ("name", "steps", "checkpoint_every", "checkpoint_seconds", "holdout_pixels",
                       "max_bad_steps")
@@ -135,14 +137,22 @@ def cloud_provenance(identity: dict, extractor, config: TrainConfig) -> dict:
     """What ``points.npz`` depends on: the references, the extractor and the cloud settings."""
     return {"scene": identity, "features": extractor_identity(extractor),
             "config": {"points": dataclasses.asdict(config.points),
-                       **{k: getattr(config, k) for k in _CLOUD_FIELDS}}}
+                       **{k: getattr(config, k) for k in _CLOUD_FIELDS},
+                       **_score_label_record(config)}}
+
+
+def _score_label_record(config: TrainConfig) -> dict:
+    """The score label kind where it is not the default, so caches written before the
+    setting existed still match."""
+    return {} if config.score_label == "matchability" else {"score_label": config.score_label}
 
 
 def checkpoint_provenance(identity: dict, extractor, config: TrainConfig) -> dict:
     """What ``checkpoint.msgpack`` depends on: the cloud's inputs and the training settings."""
     return {"scene": identity, "features": extractor_identity(extractor),
-            "config": {k: v for k, v in dataclasses.asdict(config).items()
-                       if k not in _NOT_IN_CHECKPOINT}}
+            "config": {**{k: v for k, v in dataclasses.asdict(config).items()
+                          if k not in _NOT_IN_CHECKPOINT and k != "score_label"},
+                       **_score_label_record(config)}}
 
 
 def _json_bytes(obj) -> np.ndarray:
@@ -206,9 +216,20 @@ def build_cloud(refs: References, config: TrainConfig, out_dir: Path, extractor,
         cloud = build_point_cloud(refs.rgbs, refs.depths, refs.cameras, refs.T_world_cams,
                                   extractor, config.points, keypoints=kps)
         rng = np.random.default_rng(config.seed)
-        n_lab = min(config.label_points, cloud.num_points)
-        cand = np.sort(rng.choice(cloud.num_points, n_lab, replace=False))
-        if kps is None:  # no keypoints to match against: every point is "unmatchable"
+        if config.score_label not in SCORE_LABELS:
+            raise JaxlocError(f"configs: unknown score_label {config.score_label!r}; choose "
+                              f"one of {SCORE_LABELS}")
+        kp_idx = np.flatnonzero(cloud.is_keypoint)
+        distinctive = config.score_label == "distinctive" and len(kp_idx) > 0
+        pool = kp_idx if distinctive else np.arange(cloud.num_points)
+        n_lab = min(config.label_points, len(pool))
+        cand = np.sort(rng.choice(pool, n_lab, replace=False))
+        if distinctive:
+            labels = ScoreLabels(cand, distinctiveness_labels(
+                cloud.xyz_world, cloud.descriptors, cloud.source, kp_idx, cand,
+                _LABEL_COLOCATED_VOXELS * cloud.voxel_size,
+                _LABEL_FOREIGN_VOXELS * cloud.voxel_size))
+        elif kps is None:  # no keypoints to match against: every point is "unmatchable"
             labels = ScoreLabels(cand, np.zeros(len(cand), np.float32))
         else:
             labels = ScoreLabels(*matchability_labels(

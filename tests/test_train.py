@@ -241,3 +241,35 @@ def test_cli_on_generated_replica_layout(tmp_path, capsys):
     report = json.loads((tmp_path / "run" / TRAIN_JSON).read_text())
     assert report["steps"] == 3 and np.isfinite(report["psnr_holdout"])
     assert "psnr_holdout" in capsys.readouterr().out
+
+
+def test_distinctive_score_labels_on_keypoint_points(tmp_path):
+    """score_label="distinctive": the labelled points are keypoint points and their labels are
+    distinctiveness_labels of the cloud (the same call); the default's cache is not reused."""
+    import dataclasses
+
+    from jaxloc.adapt import distinctiveness_labels
+
+    cfg = dataclasses.replace(TINY, score_label="distinctive")
+    refs = load_references(plane_scene(9), cfg)
+    cloud, labels = build_cloud(refs, cfg, tmp_path, PatchExtractor())
+    kp = np.flatnonzero(cloud.is_keypoint)
+    assert np.isin(labels.idx, kp).all() and len(labels.idx) == min(cfg.label_points, len(kp))
+    want = distinctiveness_labels(cloud.xyz_world, cloud.descriptors, cloud.source, kp,
+                                  labels.idx, cloud.voxel_size, 5 * cloud.voxel_size)
+    np.testing.assert_array_equal(labels.value, want)
+    with pytest.raises(JaxlocError):  # another label kind: the cache is stale, one-line error
+        build_cloud(refs, TINY, tmp_path, PatchExtractor())
+    with pytest.raises(JaxlocError, match="score_label"):
+        build_cloud(refs, dataclasses.replace(TINY, score_label="x"), tmp_path / "b",
+                    PatchExtractor())
+
+
+def test_training_writes_the_retrieval_index(resumed_run):
+    from jaxloc.retrieval import load_index
+
+    out, *_, nmap = resumed_run
+    index = load_index(out)
+    kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
+    np.testing.assert_array_equal(np.sort(index.point_index), kp)
+    assert index.num_refs == 6 and index.ref_vectors.shape[1] == len(index.words)
