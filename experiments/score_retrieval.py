@@ -37,8 +37,10 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.3, 0.5, 0.7])
-    p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 3, 5, 10, 20])
+    p.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.3, 0.7])
+    p.add_argument("--ks", type=int, nargs="+", default=[2, 5, 10, 20])
+    p.add_argument("--combined-ks", type=int, nargs="*", default=[],
+                   help="k crossed with every S_t > 0")
     p.add_argument("--max-queries", type=int, default=30)
     args = p.parse_args(argv)
     from jaxloc.eval import EvalConfig, Localiser, _errors
@@ -50,7 +52,7 @@ def main(argv=None):
     t_index = time.perf_counter() - t0
     queries = list(scene.queries)[:args.max_queries]
     configs = [(st, 0) for st in args.thresholds] + [(0.0, k) for k in args.ks]
-    configs += [(st, k) for st in args.thresholds[1:] for k in (5,)]
+    configs += [(st, k) for st in args.thresholds[1:] for k in args.combined_ks]
     rows = ["| S_t | retrieved references k | map points matched / query | fewer than all | "
             "matching s / query | matches / query | PnP recall 5cm/5deg |",
             "|---|---|---|---|---|---|---|"]

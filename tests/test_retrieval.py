@@ -74,3 +74,31 @@ def test_index_round_trip_and_missing_index(tmp_path, capsys):
     assert "retrieval off" in capsys.readouterr().out
     with pytest.raises(JaxlocError, match="sources"):
         build_index(desc, np.arange(len(desc)), src + 10, 4)
+
+
+def test_localiser_matches_only_the_retrieved_references_points(capsys):
+    """The eval hook: with retrieval_k=2 the prepared map holds exactly the score-passing
+    keypoint points of the query's two references; a map without an index matches it all."""
+    from types import SimpleNamespace
+
+    from jaxloc.eval import EvalConfig, Localiser
+
+    _, _, desc, src = _scene()
+    n = len(desc)
+    rng = np.random.default_rng(2)
+    scores = rng.uniform(size=n + 50).astype(np.float32)
+    is_kp = np.r_[np.zeros(50, bool), np.ones(n, bool)]  # 50 field points first
+    nmap = SimpleNamespace(scores=scores, is_keypoint=is_kp,
+                           descriptors=np.r_[np.zeros((50, desc.shape[1]), np.float32), desc],
+                           xyz_world=rng.normal(size=(n + 50, 3)).astype(np.float32))
+    index = build_index(desc, np.arange(n) + 50, src, 12, n_words=40)
+    query = desc[src == 4][::2]
+    loc = Localiser(nmap, None, EvalConfig(score_threshold=0.3, retrieval_k=2), None, index)
+    mm = loc._candidates(query)
+    top = retrieve(index, query, 2)
+    want = np.flatnonzero(np.isin(np.r_[np.full(50, -1), src], top) & (scores >= 0.3))
+    got = loc.keep[np.asarray(mm.index)[:int(mm.num_points)]]
+    np.testing.assert_array_equal(got, want)
+    off = Localiser(nmap, None, EvalConfig(retrieval_k=2), None, None)
+    assert "no retrieval index" in capsys.readouterr().out
+    assert off._candidates(query) is off.match_map
