@@ -96,6 +96,8 @@ class Localiser:
         if config.retrieval_k > 0 and retrieval_index is None:
             print("warning: --retrieval-k given but the map has no retrieval index; matching "
                   "the whole map")
+        self._retrieved_rows = 0 if self.retrieval is None else config.retrieval_k * int(
+            np.bincount(self.retrieval.point_ref).max(initial=0))  # one shape: one compile
         self._row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
         self._row_of_point[self.keep] = np.arange(len(self.keep))
         self.refine_config = refine_config or refine.RefineConfig()
@@ -224,7 +226,8 @@ class Localiser:
         mask[rows[rows >= 0]] = True
         if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
             return self.match_map
-        return self._match.prepare_map(self.map_desc, map_mask=mask)
+        return self._match.prepare_map(self.map_desc, map_mask=mask,
+                                       min_rows=self._retrieved_rows)
 
 
 def _finite_or_none(x) -> float | None:

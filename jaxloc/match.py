@@ -111,7 +111,7 @@ def _normalise(x: np.ndarray) -> np.ndarray:
 
 
 def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
-                map_mask: np.ndarray | None = None) -> MatchMap:
+                map_mask: np.ndarray | None = None, min_rows: int = 0) -> MatchMap:
     """Score-filter (host-side select), normalise, pad and upload the map descriptors.
 
     Args:
@@ -119,6 +119,9 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
         chunk: rows per loop step of :func:`match_descriptors`.
         map_mask: optional (P,) bool, True = candidate (e.g. ``scores >= S_t``); points with
             False are removed before matching, so they cost no compute.
+        min_rows: pad to at least this many rows, so that maps of varying size up to it
+            (e.g. the retrieved points of each query) share one shape and one compile;
+            padding costs memory, not time.
     """
     map_desc = np.asarray(map_desc)
     if map_desc.ndim != 2:
@@ -135,7 +138,7 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
                               f"{map_desc.shape[0]} map points; pass one bool per point")
         index = np.flatnonzero(map_mask)
     p, d = len(index), map_desc.shape[1]
-    n_pad = _chunk_bucket(-(-p // chunk)) * chunk
+    n_pad = _chunk_bucket(-(-max(p, int(min_rows)) // chunk)) * chunk
     desc = np.zeros((n_pad, d), np.float32)
     desc[:p] = _normalise(map_desc[index] if map_mask is not None else map_desc)
     desc[:p][~np.isfinite(desc[:p]).all(1)] = 0.0

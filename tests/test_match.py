@@ -138,3 +138,24 @@ def test_no_recompile_within_buckets():
     for p, q in [(900, 400), (769, 257), (1000, 512)]:
         match_descriptors(m[:q], m[:p], chunk=256)
     assert match._match_kernel._cache_size() == n
+
+
+def test_min_rows_pads_to_one_shape_with_the_same_matches():
+    """Maps of 100 to 700 rows padded to min_rows=700 share one compile and match as the
+    unpadded ones (brute force)."""
+    from jaxloc import match
+
+    rng = np.random.default_rng(4)
+    m = rng.standard_normal((800, 16)).astype(np.float32)
+    q = rng.standard_normal((300, 16)).astype(np.float32)
+    match_descriptors(q, prepare_map(m[:50], chunk=128, min_rows=700))
+    n = match._match_kernel._cache_size()
+    for p in (100, 333, 700):
+        mm = prepare_map(m, chunk=128, map_mask=np.arange(800) < p, min_rows=700)
+        assert mm.num_chunks_padded == match._chunk_bucket(-(-700 // 128))
+        idx, sim, valid = match_descriptors(q, mm)
+        mn = m[:p] / np.linalg.norm(m[:p], axis=1, keepdims=True)
+        qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+        np.testing.assert_array_equal(idx, np.argmax(qn @ mn.T, axis=1))
+        assert valid.all()
+    assert match._match_kernel._cache_size() == n
