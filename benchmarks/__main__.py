@@ -18,7 +18,7 @@ import time
 import traceback
 
 BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
-           "scale", "throughput")
+           "scale", "throughput", "e2e")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
@@ -36,6 +36,9 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "scene_lm_vs_adam_speedup": (">=", 10.0, "#5"),
     "scene_lm_vs_photometric_speedup": (">=", 100.0, "#5"),
     "scene_lm_t_reduction": (">=", 3.0, "#5"),
+    "end_to_end_s_per_query_vga": ("<=", 0.3, "#18"),
+    "end_to_end_s_per_query_synthetic": ("<=", 0.25, "#18"),
+    "sift_ours_s_vga": ("<=", 0.04, "#18"),
 }
 
 

@@ -23,8 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, positive_float, positive_int,
-                        scene_from_args, unit_float)
+from jaxloc.cli import (add_scene_args, main_guard, nonneg_float, nonneg_int, positive_float,
+                        positive_int, scene_from_args, unit_float)
 from jaxloc.data import map_cache_dir
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_write_json as _write_json  # unique temp name, fsync, NaN -> null
@@ -49,8 +49,9 @@ class EvalConfig:
     ransac_threshold_px: float = 12.0
     """PnP-RANSAC inlier threshold in pixels (paper: 12)."""
     ransac_tight_threshold_px: float | None = 4.0
-    """A second PnP-RANSAC at this tighter threshold; the pose with more keypoints within the
-    polish core (threshold / 6 = 2 px) is kept (``jaxloc.pnp.solve_pnp(tight_threshold_px=)``).
+    """A second PnP-RANSAC at this tighter threshold when the first is ambiguous (few of its
+    inliers within the polish core, :data:`jaxloc.pnp.DEFAULT_TIGHT_BELOW_CORE_FRACTION`);
+    the pose with more keypoints within the polish core (threshold / 6 = 2 px) is kept (``jaxloc.pnp.solve_pnp(tight_threshold_px=)``).
     With repeated textures the 12 px consensus can favour a wrong pose (a twin location, or one
     fitted to near-miss matches) that has fewer exact matches; the second RANSAC recovers
     those queries for a small extra PnP time (README). None (CLI: 0) = off."""
@@ -61,6 +62,11 @@ class EvalConfig:
     99 %, :func:`jaxloc.pnp.consistent_with_inliers`); else the PnP pose, status
     ``Status.FALLBACK_INCONSISTENT``. The rendering-based refinement cannot beat
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
+    retrieval_k: int = 0
+    """> 0: match only the keypoint points of the ``k`` references most similar to the query
+    by bag of visual words (:mod:`jaxloc.retrieval`, hloc's top-k retrieval), so matching
+    touches a bounded set of points; 0 = match the whole (score-filtered) map. Needs the
+    map's retrieval index (``RUN/retrieval.npz``); without one, off with a warning."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
 
@@ -104,7 +110,7 @@ class Localiser:
     batch_size = 1
 
     def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None, mesh=None,
-                 batch_size: int = 1):
+                 batch_size: int = 1, retrieval_index=None):
         import jax
 
         from jaxloc import distributed, match, pnp, refine, render
@@ -121,6 +127,14 @@ class Localiser:
         self.map_desc = np.asarray(nmap.descriptors)[self.keep].astype(np.float32)
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
         self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
+        self.retrieval = retrieval_index if config.retrieval_k > 0 else None
+        if config.retrieval_k > 0 and retrieval_index is None:
+            print("warning: --retrieval-k given but the map has no retrieval index; matching "
+                  "the whole map")
+        self._retrieved_rows = 0 if self.retrieval is None else config.retrieval_k * int(
+            np.bincount(self.retrieval.point_ref).max(initial=0))  # one shape: one compile
+        self._row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
+        self._row_of_point[self.keep] = np.arange(len(self.keep))
         self.refine_config = refine_config or refine.RefineConfig()
         self.render_fn = jax.tree_util.Partial(render.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
@@ -211,19 +225,28 @@ class Localiser:
     def _match_all(self, queries: list[_Query]) -> None:
         """2D-3D matches of each query (one sharded kernel call with a mesh)."""
         t0 = time.perf_counter()
-        if self.mesh is None or len(queries) == 1 and self.batch_size == 1:
+        if self.retrieval is not None:  # each query against its own retrieved candidates
+            found, n_cand = [], []
+            for q in queries:
+                candidates = self._candidates(q.kps.descriptors)
+                found.append(self._match.match_descriptors(q.kps.descriptors, candidates))
+                n_cand.append(int(candidates.num_points))
+        elif self.mesh is None or len(queries) == 1 and self.batch_size == 1:
             found = [self._match.match_descriptors(q.kps.descriptors, self.match_map)
                      for q in queries]
+            n_cand = [int(self.match_map.num_points)] * len(queries)
         else:
             rows = -(-self.config.max_keypoints // self._match.QUERY_BUCKET) * self._match.QUERY_BUCKET
             found = self._match.match_batch([q.kps.descriptors for q in queries], self.match_map,
                                             rows, self.batch_size, self._match_sharded)
+            n_cand = [int(self.match_map.num_points)] * len(queries)
         seconds = (time.perf_counter() - t0) / len(queries)
-        for q, (idx, _, valid) in zip(queries, found):
+        for q, (idx, _, valid), n in zip(queries, found, n_cand):
             idx, valid = np.asarray(idx), np.asarray(valid)
             q.times["matching"] = seconds
             q.uv_m, q.xyz_m = q.kps.uv[valid].astype(np.float64), self.map_xyz[idx[valid]]
             q.record["num_matches"] = int(valid.sum())
+            q.record["num_candidates"] = n
 
     def _solve_pnp(self, q: _Query) -> None:
         """PnP-RANSAC; a failure is done, and so is the query when refinement is off."""
@@ -343,6 +366,23 @@ class Localiser:
         if returned is not None and np.all(np.isfinite(returned)):
             record["covariance"] = np.asarray(returned, np.float64).tolist()
         q.result = (record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), q.times)
+
+
+    def _candidates(self, query_desc: np.ndarray):
+        """The prepared map to match against: all of it, or the keypoint points of the
+        query's top-k references (:mod:`jaxloc.retrieval`) among the score-filtered ones."""
+        if self.retrieval is None:
+            return self.match_map
+        from jaxloc.retrieval import candidate_points, retrieve
+
+        rows = self._row_of_point[candidate_points(
+            self.retrieval, retrieve(self.retrieval, query_desc, self.config.retrieval_k))]
+        mask = np.zeros(len(self.keep), bool)
+        mask[rows[rows >= 0]] = True
+        if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
+            return self.match_map
+        return self._match.prepare_map(self.map_desc, map_mask=mask,
+                                       min_rows=self._retrieved_rows)
 
 
 def _finite_or_none(x) -> float | None:
@@ -528,7 +568,7 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
              max_queries: int | None = None, progress: bool = True, mesh=None,
-             batch_size: int = 1) -> dict:
+             batch_size: int = 1, retrieval_index=None) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
     a map of other references or features is refused first (:func:`check_map_fits`).
 
@@ -550,7 +590,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if not queries:
         raise JaxlocError(f"{scene.root}: the scene has no query frames")
     check_map_fits(nmap, scene, extractor)
-    loc = Localiser(nmap, extractor, config, refine_config, mesh=mesh, batch_size=batch_size)
+    loc = Localiser(nmap, extractor, config, refine_config, mesh=mesh, batch_size=batch_size,
+                    retrieval_index=retrieval_index)
     _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
     mine = distributed.process_share(len(queries))
     records = _read_records(qdir, queries, mine)
@@ -687,6 +728,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=unit_float, default=EvalConfig.score_threshold,
                    help="S_t")
     p.add_argument("--max-keypoints", type=positive_int, default=EvalConfig.max_keypoints)
+    p.add_argument("--retrieval-k", type=nonneg_int, default=EvalConfig.retrieval_k,
+                   help="match only the keypoint points of the k references most similar to "
+                        "the query (bag of words, the map's retrieval.npz); 0 = the whole map")
     p.add_argument("--ransac-iterations", type=positive_int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=positive_float,
                    default=EvalConfig.ransac_threshold_px)
@@ -770,14 +814,20 @@ def _run(args: argparse.Namespace) -> int:
                      ransac_iterations=args.ransac_iterations,
                      ransac_threshold_px=args.ransac_threshold,
                      ransac_tight_threshold_px=args.ransac_tight_threshold or None,
-                     refine=not args.no_refine)
+                     refine=not args.no_refine, retrieval_k=args.retrieval_k)
     rcfg = refine_config_from_args(args)
+    index = None
+    if args.retrieval_k:
+        from jaxloc.retrieval import load_index
+
+        index = load_index(Path(args.map) if args.map else map_cache_dir(
+            args.dataset, scene.name, args.seed, args.features, args.preset))
     mesh = distributed.local_mesh(args.devices)
     batch = args.batch_size or mesh.devices.size
     results = evaluate(scene, nmap, extractor, process_out_dir(Path(args.out)), cfg,
                        refine_config=rcfg, max_queries=args.max_queries,
                        mesh=None if mesh.devices.size == 1 and batch == 1 else mesh,
-                       batch_size=batch)
+                       batch_size=batch, retrieval_index=index)
     if jax.process_index() != 0:
         print(f"process {jax.process_index()}: records in {process_out_dir(Path(args.out))}; "
               "process 0 writes the outputs")
