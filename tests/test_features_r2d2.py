@@ -25,6 +25,7 @@ R2D2_DIR = SHARED / "r2d2"
 DENSE_TOL = 1e-4        # dense maps vs the original network (measured ~1e-6)
 DESC_TOL = 1e-3         # keypoint descriptors vs the original (measured ~1e-6)
 KEYPOINT_AGREEMENT = 0.99
+FOLD_TOL = 1e-5         # BN-folded network vs conv + explicit BN, float32 (rounding only)
 
 needs_shared = pytest.mark.skipif(not (R2D2_DIR / "weights").is_dir(),
                                   reason=f"R2D2 weights/references not found in {R2D2_DIR}")
@@ -190,6 +191,64 @@ def test_dense_outputs_match_reference_128(model, extractors):
                       ("reliability", ref["reliability"][0, 0]),
                       ("repeatability", ref["repeatability"][0, 0])):
         np.testing.assert_allclose(np.asarray(out[key]), want, atol=DENSE_TOL, err_msg=key)
+
+
+def _random_state_dict(mchan: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A Quad_L2Net_ConfCFS state dict with random weights and BN statistics far from (0, 1)."""
+    rng = np.random.default_rng(seed)
+    sd, cin = {}, 3
+    for conv, mult, k, _, bn, _ in r2d2._LAYERS:
+        cout = 128 if mult is None else mult * mchan
+        sd[f"ops.{conv}.weight"] = (rng.normal(size=(cout, cin, k, k)) / np.sqrt(k * k * cin)).astype(np.float32)
+        sd[f"ops.{conv}.bias"] = rng.normal(scale=0.1, size=cout).astype(np.float32)
+        if bn is not None:
+            sd[f"ops.{bn}.running_mean"] = rng.normal(scale=0.5, size=cout).astype(np.float32)
+            sd[f"ops.{bn}.running_var"] = rng.uniform(0.05, 4.0, size=cout).astype(np.float32)
+        cin = cout
+    for head, n in (("clf", 2), ("sal", 1)):
+        sd[f"{head}.weight"] = (rng.normal(size=(n, 128, 1, 1)) / 30).astype(np.float32)
+        sd[f"{head}.bias"] = rng.normal(scale=0.1, size=n).astype(np.float32)
+    return sd
+
+
+def _unfolded_forward(sd: dict[str, np.ndarray], x: np.ndarray) -> dict[str, np.ndarray]:
+    """The original's op order: conv, then BatchNorm (running statistics), ReLU; then the heads."""
+    from jax import lax
+
+    y = jnp.asarray(x)[None]
+    for conv, _, k, d, bn, relu in r2d2._LAYERS:
+        pad = ((k - 1) * d) // 2
+        y = lax.conv_general_dilated(y, jnp.asarray(sd[f"ops.{conv}.weight"]), (1, 1),
+                                     [(pad, pad)] * 2, rhs_dilation=(d, d),
+                                     dimension_numbers=("NHWC", "OIHW", "NHWC"),
+                                     precision=lax.Precision.HIGHEST) + sd[f"ops.{conv}.bias"]
+        if bn is not None:
+            y = (y - sd[f"ops.{bn}.running_mean"]) / jnp.sqrt(sd[f"ops.{bn}.running_var"] + 1e-5)
+        if relu:
+            y = jnp.maximum(y, 0)
+    y = np.asarray(y[0], np.float64)
+    logits = (y ** 2) @ sd["clf.weight"][:, :, 0, 0].T + sd["clf.bias"]
+    s = np.logaddexp(0, (y ** 2) @ sd["sal.weight"][0, :, 0, 0] + sd["sal.bias"][0])
+    return {"descriptors": y / np.linalg.norm(y, axis=-1, keepdims=True),
+            "reliability": 1 / (1 + np.exp(logits[..., 0] - logits[..., 1])),
+            "repeatability": s / (1 + s)}
+
+
+def test_batchnorm_folding_matches_conv_then_batchnorm():
+    """The network runs with each BN folded into its conv; on random weights and BN statistics
+    far from the identity it reproduces conv + explicit BN to float32 rounding, and the fold
+    itself is exact in closed form on one conv."""
+    sd = _random_state_dict(mchan=2)
+    variables, mchan = r2d2.variables_from_state_dict(sd)
+    assert mchan == 2 and set(variables) == {"params"}
+    x = np.random.default_rng(1).normal(size=(40, 56, 3)).astype(np.float32)
+    out = r2d2._forward(variables, jnp.asarray(x), mchan, 0.7, 0.7)
+    want = _unfolded_forward(sd, x)
+    for key in want:
+        np.testing.assert_allclose(np.asarray(out[key]), want[key], atol=FOLD_TOL, err_msg=key)
+    w, b = r2d2.fold_batchnorm(np.full((1, 1, 1, 1), 2.0), np.array([1.0]), np.array([3.0]),
+                               np.array([4.0 - 1e-5]))
+    np.testing.assert_allclose([w.item(), b.item()], [1.0, -1.0], rtol=1e-6)
 
 
 def test_resize_matches_torch_bilinear_closed_form():

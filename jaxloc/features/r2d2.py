@@ -9,8 +9,15 @@ The network (naver/r2d2 ``nets/patchnet.py``) is a fully convolutional stack tha
     repeatability = softplus(sal(x^2)) / (1 + softplus(sal(x^2)))  (1x1 conv, 1 logit)
 
 with m = 4 (or 6 for the "big" model) and the layers of ``/work/shared/r2d2/README.md``; BN is
-BatchNorm with running statistics and no affine part (eps 1e-5). The input is RGB in [0, 1]
-normalised with the ImageNet mean / std.
+BatchNorm with running statistics and no affine part (eps 1e-5), folded into the conv before it
+when the weights are imported (:func:`fold_batchnorm`), so the network runs convolutions, biases
+and ReLUs only. The input is RGB in [0, 1] normalised with the ImageNet mean / std.
+
+Its cost is the convolutions: about 1.04 M multiply-adds per pixel for m = 6, 0.48 M for m = 4
+(sum over layers of k^2 c_in c_out), all at full resolution. XLA's CPU convolution (NHWC / HWIO)
+runs them near its matmul rate; the rewrites that do not change that count (polyphase instead of
+dilation, NCHW, OpenCV's DNN) were no faster, and Winograd transforms built from XLA ops spend
+more in memory traffic than they save in multiplies.
 
 Keypoints follow the original ``extract.py`` (:func:`extract_keypoints`): starting at scale s = 1,
 the image is repeatedly shrunk by ``scale_f`` (each step resizes the *previous* level bilinearly, as
@@ -62,21 +69,23 @@ _LAYERS = (
 
 
 class Quad_L2Net_ConfCFS(nn.Module):  # noqa: N801 -- the original's name
-    """R2D2's network. Input (B, H, W, 3) normalised RGB -> dict of (B, H, W, .) maps."""
+    """R2D2's network with each BatchNorm folded into the conv before it (:func:`fold_batchnorm`).
+
+    Input (B, H, W, 3) normalised RGB -> dict of (B, H, W, .) maps. Layout NHWC / HWIO, the one
+    XLA's CPU convolution is fastest with; the dilations stay dilations (XLA's CPU convolution
+    takes them in its stride, so a polyphase rewrite only adds copies).
+    """
 
     mchan: int = 4
     dim: int = 128
 
     @nn.compact
     def __call__(self, x: jax.Array) -> dict[str, jax.Array]:
-        for i, (_, mult, k, d, bn, relu) in enumerate(_LAYERS):
+        for i, (_, mult, k, d, _, relu) in enumerate(_LAYERS):
             pad = ((k - 1) * d) // 2
             x = nn.Conv(self.dim if mult is None else mult * self.mchan, (k, k),
                         kernel_dilation=(d, d), padding=((pad, pad), (pad, pad)),
                         precision=jax.lax.Precision.HIGHEST, name=f"conv{i}")(x)
-            if bn is not None:
-                x = nn.BatchNorm(use_running_average=True, use_bias=False, use_scale=False,
-                                 epsilon=1e-5, name=f"bn{i}")(x)
             if relu:
                 x = nn.relu(x)
         x2 = x * x
@@ -125,25 +134,41 @@ def load_state_dict(path: str | Path) -> tuple[dict[str, np.ndarray], str | None
     return sd, net
 
 
+BN_EPS = 1e-5
+"""The original's BatchNorm epsilon (torch's default)."""
+
+
+def fold_batchnorm(kernel_oihw: np.ndarray, bias: np.ndarray, mean: np.ndarray,
+                   var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """conv then BN (running statistics, no affine) as one conv: with s = 1 / sqrt(var + eps),
+    BN(W * x + b) = (s W) * x + s (b - mean). Computed in float64, returned as float32."""
+    scale = 1.0 / np.sqrt(np.asarray(var, np.float64) + BN_EPS)
+    w = np.asarray(kernel_oihw, np.float64) * scale[:, None, None, None]
+    b = (np.asarray(bias, np.float64) - np.asarray(mean, np.float64)) * scale
+    return w.astype(np.float32), b.astype(np.float32)
+
+
 def variables_from_state_dict(sd: dict[str, np.ndarray], where: str = "weights"):
-    """torch state dict -> (flax variables, mchan). Kernels OIHW -> HWIO."""
+    """torch state dict -> (flax variables of :class:`Quad_L2Net_ConfCFS`, mchan): BatchNorms
+    folded into their convs, kernels OIHW -> HWIO."""
     try:
         c0 = int(sd["ops.0.weight"].shape[0])
         if c0 % 8:
             raise KeyError
         mchan = c0 // 8
-        params, stats = {}, {}
+        params = {}
         for i, (conv, mult, k, _, bn, _) in enumerate(_LAYERS):
             w = np.asarray(sd[f"ops.{conv}.weight"], np.float32)
             out = 128 if mult is None else mult * mchan
             if w.ndim != 4 or w.shape[0] != out or w.shape[2:] != (k, k):
                 raise JaxlocError(f"{where}: ops.{conv}.weight has shape {w.shape}, expected "
                                   f"({out}, *, {k}, {k}); not a Quad_L2Net_ConfCFS checkpoint")
-            params[f"conv{i}"] = {"kernel": jnp.asarray(w.transpose(2, 3, 1, 0)),
-                                  "bias": jnp.asarray(np.asarray(sd[f"ops.{conv}.bias"], np.float32))}
+            b = np.asarray(sd[f"ops.{conv}.bias"], np.float32)
             if bn is not None:
-                stats[f"bn{i}"] = {"mean": jnp.asarray(np.asarray(sd[f"ops.{bn}.running_mean"], np.float32)),
-                                   "var": jnp.asarray(np.asarray(sd[f"ops.{bn}.running_var"], np.float32))}
+                w, b = fold_batchnorm(w, b, sd[f"ops.{bn}.running_mean"],
+                                      sd[f"ops.{bn}.running_var"])
+            params[f"conv{i}"] = {"kernel": jnp.asarray(w.transpose(2, 3, 1, 0)),
+                                  "bias": jnp.asarray(b)}
         for head, n in (("clf", 2), ("sal", 1)):
             w = np.asarray(sd[f"{head}.weight"], np.float32)
             if w.shape != (n, 128, 1, 1):
@@ -151,10 +176,10 @@ def variables_from_state_dict(sd: dict[str, np.ndarray], where: str = "weights")
                                   f"({n}, 128, 1, 1); not a Quad_L2Net_ConfCFS checkpoint")
             params[head] = {"kernel": jnp.asarray(w.transpose(2, 3, 1, 0)),
                             "bias": jnp.asarray(np.asarray(sd[f"{head}.bias"], np.float32))}
-    except KeyError as e:
+    except (KeyError, ValueError) as e:
         raise JaxlocError(f"{where}: state dict lacks {e} (or has odd shapes); not a "
                           "Quad_L2Net_ConfCFS (R2D2) checkpoint") from None
-    return {"params": params, "batch_stats": stats}, mchan
+    return {"params": params}, mchan
 
 
 # --------------------------------------------------------------------------- preprocessing
