@@ -17,7 +17,8 @@ import sys
 import time
 import traceback
 
-BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline")
+BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
+           "r2d2")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
@@ -34,6 +35,7 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "scene_lm_vs_adam_speedup": (">=", 10.0, "#5"),
     "scene_lm_vs_photometric_speedup": (">=", 100.0, "#5"),
     "scene_lm_t_reduction": (">=", 3.0, "#5"),
+    "r2d2_s_per_image": ("<=", 1.5, "#18"),
 }
 
 

@@ -187,10 +187,12 @@ def test_dense_outputs_match_reference_128(model, extractors):
                                x, atol=1e-6)
     ext = extractors(model)
     out = r2d2._forward(ext.variables, jnp.asarray(x), ext.mchan, 0.7, 0.7)
+    unfolded = r2d2.unfolded_forward(r2d2.load_state_dict(_weights(model, "npz"))[0], jnp.asarray(x))
     for key, want in (("descriptors", ref["descriptors"][0].transpose(1, 2, 0)),
                       ("reliability", ref["reliability"][0, 0]),
                       ("repeatability", ref["repeatability"][0, 0])):
         np.testing.assert_allclose(np.asarray(out[key]), want, atol=DENSE_TOL, err_msg=key)
+        np.testing.assert_allclose(np.asarray(unfolded[key]), want, atol=DENSE_TOL, err_msg=key)
 
 
 def _random_state_dict(mchan: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -211,29 +213,6 @@ def _random_state_dict(mchan: int, seed: int = 0) -> dict[str, np.ndarray]:
     return sd
 
 
-def _unfolded_forward(sd: dict[str, np.ndarray], x: np.ndarray) -> dict[str, np.ndarray]:
-    """The original's op order: conv, then BatchNorm (running statistics), ReLU; then the heads."""
-    from jax import lax
-
-    y = jnp.asarray(x)[None]
-    for conv, _, k, d, bn, relu in r2d2._LAYERS:
-        pad = ((k - 1) * d) // 2
-        y = lax.conv_general_dilated(y, jnp.asarray(sd[f"ops.{conv}.weight"]), (1, 1),
-                                     [(pad, pad)] * 2, rhs_dilation=(d, d),
-                                     dimension_numbers=("NHWC", "OIHW", "NHWC"),
-                                     precision=lax.Precision.HIGHEST) + sd[f"ops.{conv}.bias"]
-        if bn is not None:
-            y = (y - sd[f"ops.{bn}.running_mean"]) / jnp.sqrt(sd[f"ops.{bn}.running_var"] + 1e-5)
-        if relu:
-            y = jnp.maximum(y, 0)
-    y = np.asarray(y[0], np.float64)
-    logits = (y ** 2) @ sd["clf.weight"][:, :, 0, 0].T + sd["clf.bias"]
-    s = np.logaddexp(0, (y ** 2) @ sd["sal.weight"][0, :, 0, 0] + sd["sal.bias"][0])
-    return {"descriptors": y / np.linalg.norm(y, axis=-1, keepdims=True),
-            "reliability": 1 / (1 + np.exp(logits[..., 0] - logits[..., 1])),
-            "repeatability": s / (1 + s)}
-
-
 def test_batchnorm_folding_matches_conv_then_batchnorm():
     """The network runs with each BN folded into its conv; on random weights and BN statistics
     far from the identity it reproduces conv + explicit BN to float32 rounding, and the fold
@@ -243,9 +222,10 @@ def test_batchnorm_folding_matches_conv_then_batchnorm():
     assert mchan == 2 and set(variables) == {"params"}
     x = np.random.default_rng(1).normal(size=(40, 56, 3)).astype(np.float32)
     out = r2d2._forward(variables, jnp.asarray(x), mchan, 0.7, 0.7)
-    want = _unfolded_forward(sd, x)
+    want = r2d2.unfolded_forward(sd, jnp.asarray(x))
     for key in want:
-        np.testing.assert_allclose(np.asarray(out[key]), want[key], atol=FOLD_TOL, err_msg=key)
+        np.testing.assert_allclose(np.asarray(out[key]), np.asarray(want[key]), atol=FOLD_TOL,
+                                   err_msg=key)
     w, b = r2d2.fold_batchnorm(np.full((1, 1, 1, 1), 2.0), np.array([1.0]), np.array([3.0]),
                                np.array([4.0 - 1e-5]))
     np.testing.assert_allclose([w.item(), b.item()], [1.0, -1.0], rtol=1e-6)

@@ -182,6 +182,35 @@ def variables_from_state_dict(sd: dict[str, np.ndarray], where: str = "weights")
     return {"params": params}, mchan
 
 
+def unfolded_forward(sd: dict[str, np.ndarray], img_norm: jax.Array) -> dict[str, jax.Array]:
+    """The original's op order, BN unfolded: (H, W, 3) normalised image -> the dense maps of
+    :class:`Quad_L2Net_ConfCFS`. The slow reference that tests and benchmarks set the folded
+    network against; ``sd`` as from :func:`load_state_dict`."""
+    y = img_norm[None]
+    for conv, _, k, d, bn, relu in _LAYERS:
+        pad = ((k - 1) * d) // 2
+        y = jax.lax.conv_general_dilated(
+            y, jnp.asarray(sd[f"ops.{conv}.weight"], jnp.float32), (1, 1), [(pad, pad)] * 2,
+            rhs_dilation=(d, d), dimension_numbers=("NHWC", "OIHW", "NHWC"),
+            precision=jax.lax.Precision.HIGHEST) + jnp.asarray(sd[f"ops.{conv}.bias"], jnp.float32)
+        if bn is not None:
+            y = ((y - jnp.asarray(sd[f"ops.{bn}.running_mean"], jnp.float32))
+                 / jnp.sqrt(jnp.asarray(sd[f"ops.{bn}.running_var"], jnp.float32) + BN_EPS))
+        if relu:
+            y = jax.nn.relu(y)
+    x = y[0]
+    x2 = x * x
+    head = {h: (jnp.asarray(sd[f"{h}.weight"][:, :, 0, 0], jnp.float32),
+                jnp.asarray(sd[f"{h}.bias"], jnp.float32)) for h in ("clf", "sal")}
+    logits = jnp.einsum("hwc,kc->hwk", x2, head["clf"][0],
+                        precision=jax.lax.Precision.HIGHEST) + head["clf"][1]
+    s = jax.nn.softplus(jnp.einsum("hwc,c->hw", x2, head["sal"][0][0],
+                                   precision=jax.lax.Precision.HIGHEST) + head["sal"][1][0])
+    return {"descriptors": x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12),
+            "reliability": jax.nn.softmax(logits, axis=-1)[..., 1],
+            "repeatability": s / (1.0 + s)}
+
+
 # --------------------------------------------------------------------------- preprocessing
 
 def normalise_rgb(rgb: np.ndarray) -> np.ndarray:
