@@ -18,7 +18,7 @@ import time
 import traceback
 
 BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
-           "scale", "throughput", "e2e")
+           "scale", "throughput", "e2e", "r2d2")
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
@@ -39,6 +39,7 @@ TARGETS = {  # key: (comparison, bound, source issue)
     "end_to_end_s_per_query_vga": ("<=", 0.3, "#18"),
     "end_to_end_s_per_query_synthetic": ("<=", 0.25, "#18"),
     "sift_ours_s_vga": ("<=", 0.04, "#18"),
+    "r2d2_s_per_image": ("<=", 1.5, "#18"),
 }
 
 
