@@ -60,13 +60,20 @@ class FieldConfig:
     """Frequencies of the relative-position encoding."""
     dir_freqs: int = 4
     """Frequencies of the view-direction encoding (the code uses 4)."""
-    colour_residual: bool = True
-    """Colour head predicts a residual (logit space) on the inverse-distance-weighted point
-    colours instead of the colour itself; converges much faster on a CPU."""
+    kind: str = "patch"
+    """Which colour model the field has (:data:`FIELD_KINDS`): ``"patch"``, the colour head
+    predicts a residual (logit space) on the blended colours the points copy from their source
+    image (their patches, or their constant colours without patches); ``"pointnerf"``, the
+    paper's field: each point's learned colour joins its neural feature as an input of the
+    per-neighbour MLP and the colour head decodes the colour itself, so it is learned from
+    every view that sees the point (no patches, no residual)."""
     near: float = 0.05
     """Near plane (m) along rays."""
     far: float = 12.0
     """Far plane (m) along rays; capped at the scene's deepest reference depth + radius."""
+
+
+FIELD_KINDS = ("patch", "pointnerf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +121,15 @@ class TrainConfig:
     seed: int = 0
     """Seed of ray sampling and initialisation."""
 
+    def __post_init__(self):
+        kind = self.field.kind
+        if kind not in FIELD_KINDS:
+            raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
+                              f"{list(FIELD_KINDS)}")
+        if kind == "pointnerf" and self.points.patch_half > 0:
+            raise JaxlocError("configs: the pointnerf field reads no patches; build its cloud "
+                              "with points.patch_half = 0 (with_field does)")
+
 
 def cpu_preset() -> TrainConfig:
     """The default, sized for a 2-core CPU: the whole run on the default synthetic scene takes
@@ -140,6 +156,35 @@ def paper_preset() -> TrainConfig:
 
 
 PRESETS = {"cpu": cpu_preset, "paper": paper_preset}
+
+
+def with_field(config: TrainConfig, kind: str) -> TrainConfig:
+    """``config`` with the field ``kind`` (``--field``) and that kind's own settings.
+
+    ``"patch"`` leaves the preset as it is (its values are chosen for the patch field).
+    ``"pointnerf"`` drops the patches (the same points, without source texels) and, in the cpu
+    preset, widens the per-point inputs and the MLPs: its colour has to be decoded from the
+    features rather than read, so it needs more capacity than a residual on copied texels.
+    """
+    if kind not in FIELD_KINDS:
+        raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
+                          f"{list(FIELD_KINDS)}")
+    if kind == config.field.kind:
+        return config
+    if kind == "patch":
+        base = get_preset(config.name) if config.name in PRESETS else TrainConfig()
+        return dataclasses.replace(
+            config, points=dataclasses.replace(config.points, patch_half=base.points.patch_half),
+            field=dataclasses.replace(config.field, kind="patch"))
+    field = dataclasses.replace(config.field, kind="pointnerf")
+    if config.name == "cpu":
+        field = dataclasses.replace(field, **_POINTNERF_CPU_FIELD)
+    return dataclasses.replace(config, points=dataclasses.replace(config.points, patch_half=0),
+                               field=field)
+
+
+_POINTNERF_CPU_FIELD: dict = {}
+"""FieldConfig values of the pointnerf field in the cpu preset (see :func:`with_field`)."""
 
 
 def get_preset(name: str) -> TrainConfig:

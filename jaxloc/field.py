@@ -17,9 +17,12 @@ At a sample x with K neighbour points (p_k, f_k, gamma_k, c_k) inside the search
                  texel read there that p_k's source image saw on p_k's surface (1 outside the
                  patch): a ray that passes beside an edge misses every footprint and stays
                  empty, so objects are not fattened by the radius
-* colour         c = sigmoid(logit(sum_k w'_k c_k) + MLP_colour([h, PE(d)]))  (residual mode,
-                 w'_k = w_k, or the caller's per-neighbour ``colour_weight`` when given), or
-                 c = sigmoid(MLP_colour([h, PE(d)]))  (plain PointNeRF)
+* colour         ``kind == "patch"``: c = sigmoid(logit(sum_k w'_k c_k) + MLP_colour([h, PE(d)]))
+                 (a residual on the copied colours, w'_k = w_k, or the caller's per-neighbour
+                 ``colour_weight`` when given);
+                 ``kind == "pointnerf"``: c = sigmoid(MLP_colour([h, PE(d)])) with c_k (the
+                 point's learned colour, as PointNeRF's point colour feature) appended to f_k in
+                 MLP_point's input, so every colour is decoded by the MLPs
 
 A sample with no valid neighbour has sigma = 0 (and colour 0), so a ray that meets no point
 renders depth 0 in :func:`jaxloc.render.composite`.
@@ -45,6 +48,7 @@ _COVERAGE_SLOPE = 6.0   # 1 / voxels: coverage 0.7 at 0.87 voxel (the widest in-
 _DENSITY_BIAS = 4.0    # initial softplus(4 - 1) ~ 3 -> sigma ~ 3 / voxel: opaque after ~2 samples
 _PATCH_FALLOFF = 2.0   # colour weight exp(-2 e^2), e = pixels by which a read falls outside a patch
 _MIN_OWN = 0.02        # colour weight floor of a texel read entirely off the point's surface
+_RESIDUAL_INIT_STD = 1e-3  # the colour residual starts close to 0: the copied colours
 _MIN_COS = 0.1         # rays more grazing than this to a point's plane read the patch at x itself
 
 
@@ -91,6 +95,8 @@ class PointField(nn.Module):
         act = nn.leaky_relu
         rel = (x[..., None, :] - p) / self.radius
         parts = [f, positional_encoding(rel, cfg.pos_freqs)]
+        if cfg.kind == "pointnerf":
+            parts.append(c_point - 0.5)
         if normal is not None:
             # signed distance of x to p's tangent plane; distance from p to where the ray meets
             # that plane (x + d shift, :func:`plane_shift`), both / radius
@@ -119,8 +125,9 @@ class PointField(nn.Module):
         d = jnp.broadcast_to(view_dir[:, None, :], x.shape)
         g = jnp.concatenate([agg, positional_encoding(d, cfg.dir_freqs)], -1)
         g = act(nn.Dense(cfg.width // 2)(g))
-        if cfg.colour_residual:
-            delta = nn.Dense(3, kernel_init=nn.initializers.zeros)(g)
+        if cfg.kind == "patch":
+            # small, not zero: a zero kernel would leave the layer before it without gradient
+            delta = nn.Dense(3, kernel_init=nn.initializers.normal(_RESIDUAL_INIT_STD))(g)
             wc = wn if colour_weight is None else jnp.where(valid, colour_weight, 0.0)
             wc = wc / jnp.maximum(jnp.sum(wc, -1, keepdims=True), 1e-12)
             base = jnp.clip(jnp.sum(wc[..., None] * c_point, -2), 1e-3, 1 - 1e-3)

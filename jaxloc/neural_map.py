@@ -53,8 +53,9 @@ class NeuralMap:
         scores: (P,) float32 learned matchability score S in [0, 1].
         is_keypoint: (P,) bool, True for back-projected reference keypoints.
         features: (P_f, F) float32 scene-specific neural features of the field points.
-        rgb: (P_f, 3) float32 point colours in [0, 1] (the colour model of a map without
-            patches, ``patch_half == 0``; the viewer's point colours).
+        rgb: (P_f, 3) float32 point colours in [0, 1]: learned, the pointnerf field's colour
+            input (``field_config.kind``); the patch field's colour model without patches
+            (``patch_half == 0``); else the source pixels' colours (the viewer's point colours).
         patch: (P_f, n, n, 3) uint8 source-image patches (n = 2 patch_half + 1).
         patch_A: (P_f, 2, 3) float32 patch coordinates per metre (see
             :func:`jaxloc.field.point_colours`).
@@ -63,7 +64,7 @@ class NeuralMap:
         confidence: (P_f,) float32 learned confidence gamma in [0, 1].
         grid: neighbour grid over the P_f field points.
         field_params: flax parameters of :class:`jaxloc.field.PointField`.
-        field_config: sizes of the field (static).
+        field_config: kind and sizes of the field (static).
         voxel_size, near, far, n_candidates: sampling settings (static).
         extractor: name of the feature extractor of ``descriptors`` (static).
         patch_half: h of the patches; 0 = no patches, each point has the constant colour
@@ -204,6 +205,10 @@ def load_map(run_dir: Path) -> NeuralMap:
                 raise _StaleMap("map of the first-order colour model (version 3 with colour "
                                 "gradients), which this jaxloc no longer renders")
             every = {k: z[k] for k in z.files}
+            meta = json.loads(every["meta"].tobytes().decode())
+            if meta["field_config"].get("colour_residual") is False:
+                raise _StaleMap("map of the non-residual colour mode that preceded the pointnerf "
+                                "field, which this jaxloc no longer renders")
         if _CHECKSUM in every:
             if not np.array_equal(every[_CHECKSUM], _checksum(every)):
                 raise _CorruptMap()
@@ -228,7 +233,8 @@ def load_map(run_dir: Path) -> NeuralMap:
         print(f"warning: {path}: map of version {meta['version']} (an older jaxloc) has no "
               "checksum and no record of its scene, so neither corruption nor a map of another "
               "scene can be detected; retrain to add them", file=sys.stderr)
-    cfg = FieldConfig(**meta["field_config"])
+    # before field kinds a map recorded colour_residual (always True by now: a patch field)
+    cfg = FieldConfig(**{k: v for k, v in meta["field_config"].items() if k != "colour_residual"})
     xyz = a["xyz_world"].astype(np.float32)
     n_f = a["features"].shape[0]
     grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxloc.adapt import matchability_labels, roc_auc
-from jaxloc.configs import TrainConfig, get_preset
+from jaxloc.configs import FIELD_KINDS, TrainConfig, get_preset, with_field
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
 from jaxloc.neural_map import NeuralMap, save_map
@@ -383,7 +383,8 @@ def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: Train
         xyz_world=jnp.asarray(cloud.xyz_world),
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
-        features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
+        features=jnp.asarray(feats[:n_dense]),
+        rgb=jax.nn.sigmoid(pts["colour"]) if "colour" in pts else jnp.asarray(cloud.rgb[:n_dense]),
         patch=jnp.asarray(cloud.patch[:n_dense]), patch_A=jnp.asarray(cloud.patch_A[:n_dense]),
         normal=jnp.asarray(cloud.normal[:n_dense]),
         patch_mask=jnp.asarray(cloud.patch_mask[:n_dense]), patch_half=int(cloud.patch.shape[1] // 2),
@@ -480,7 +481,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     n_dense = n_field_points(cloud)
     scores = np.asarray(nmap.scores)
     report = {
-        "preset": config.name, "steps": int(state.step), "num_points": int(cloud.num_points),
+        "preset": config.name, "field": config.field.kind, "steps": int(state.step), "num_points": int(cloud.num_points),
         "num_field_points": int(n_dense), "num_keypoint_points": int(cloud.num_points - n_dense),
         "voxel_size": cloud.voxel_size, "psnr_holdout": metrics["psnr_holdout"],
         "depth_abs_err_holdout_median": metrics["depth_abs_err_holdout_median"],
@@ -516,6 +517,10 @@ def _parser() -> argparse.ArgumentParser:
     add_scene_args(p)
     p.add_argument("--out", required=True, help="run folder (map, checkpoints, train.json)")
     p.add_argument("--preset", default="cpu", help="training preset: cpu (default) or paper")
+    p.add_argument("--field", choices=FIELD_KINDS, default=None,
+                   help="radiance field: patch (residual on copied source texels) or pointnerf "
+                        "(colour decoded from learned point features; no patches); default: "
+                        "the preset's")
     p.add_argument("--features", default="sift", help="feature extractor: sift (default) or r2d2")
     p.add_argument("--weights", default=None, help="extractor weights (r2d2)")
     add_config_args(p, TrainConfig, _CLI_FIELDS, types={"steps": nonneg_int},
@@ -530,13 +535,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     from jaxloc.io import out_dir_lock, prepare_out_dir
 
     args = _parser().parse_args(argv)
-    config = config_from_args(get_preset(args.preset), args, _CLI_FIELDS)
+    config = get_preset(args.preset)
+    if args.field is not None:
+        config = with_field(config, args.field)
+    config = config_from_args(config, args, _CLI_FIELDS)
     with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.train"):
         extractor = get_extractor(args.features, args.weights)
         scene = scene_from_args(args)
         train_map(scene, config, Path(args.out), extractor)
     report = json.loads((Path(args.out) / TRAIN_JSON).read_text())
-    print(f"map: {args.out}/map.npz  points {report['num_points']}  steps {report['steps']}  "
+    print(f"map: {args.out}/map.npz  field {report['field']}  points {report['num_points']}  "
+          f"steps {report['steps']}  "
           f"psnr_holdout {report['psnr_holdout']:.2f} dB  {report['seconds']:.0f} s")
     return 0
 

@@ -7,7 +7,8 @@ pixels with valid depth + ``score_weight`` * BCE(score, matchability label), ove
 ``rays_per_step`` random rays drawn uniformly over all training pixels and ``score_batch``
 random labelled points. Trained jointly: the radiance field (:mod:`jaxloc.field`), the
 adaptation module (:mod:`jaxloc.adapt`, whose features feed the field, "fine-tuned with the
-field" as in Sec. 3.2) and the per-point colour, colour gradient and confidence.
+field" as in Sec. 3.2) and the per-point confidence, and the per-point colour where the
+field's colour model reads it (:func:`learns_point_colour`).
 """
 
 from __future__ import annotations
@@ -41,6 +42,13 @@ def scene_box(xyz_world: np.ndarray) -> tuple[np.ndarray, float]:
     """(centre (3,), half edge) of the cube that normalises positions to [-1, 1]."""
     lo, hi = xyz_world.min(0), xyz_world.max(0)
     return ((lo + hi) / 2).astype(np.float32), float(max((hi - lo).max() / 2, 1e-3))
+
+
+def learns_point_colour(config: TrainConfig) -> bool:
+    """Whether the points' colours are trained: the pointnerf field decodes them, and the patch
+    field's residual sits on them when there are no patches; with patches it reads the texels
+    instead, so the colours would get no gradient and are not parameters."""
+    return config.field.kind == "pointnerf" or config.points.patch_half == 0
 
 
 def networks(config: TrainConfig, voxel_size: float) -> tuple[Any, Adaptation]:
@@ -130,8 +138,8 @@ class TrainState:
     """Parameters and optimiser state (arrays); the host-side counters, the training log and
     the cloud size that a checkpoint must match are static.
 
-    ``params``: ``{"field": flax params, "adapt": flax params, "points": {"colour": (P_f, 3)
-    logits, "confidence": (P_f,) logits}}``.
+    ``params``: ``{"field": flax params, "adapt": flax params, "points": {"confidence": (P_f,)
+    logits, "colour": (P_f, 3) logits (only when :func:`learns_point_colour`)}}``.
     """
 
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
@@ -193,18 +201,20 @@ def make_optimiser(cfg: TrainConfig) -> optax.GradientTransformation:
 
 
 def init_state(cloud: PointCloud, config: TrainConfig, key: jax.Array) -> TrainState:
-    """Fresh parameters for ``cloud`` (field and adaptation MLPs from ``key``; point colours and
-    gradients from the cloud, confidences mostly opaque) and a fresh optimiser state."""
+    """Fresh parameters for ``cloud`` (field and adaptation MLPs from ``key``; point colours, where
+    trained, from the cloud; confidences mostly opaque) and a fresh optimiser state."""
     k_field, k_adapt = jax.random.split(key)
     n_dense = n_field_points(cloud)
     voxel = cloud.voxel_size
     field, adapt = networks(config, voxel)
     D = cloud.descriptors.shape[1]
     rgb0 = np.clip(cloud.rgb[:n_dense], 1e-3, 1 - 1e-3)
+    points = {"confidence": jnp.full((n_dense,), _INIT_CONFIDENCE_LOGIT, jnp.float32)}
+    if learns_point_colour(config):
+        points["colour"] = jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32)
     params = {"field": init_field_params(field, k_field),
               "adapt": adapt.init(k_adapt, jnp.zeros((1, D)), jnp.zeros((1, 3))),
-              "points": {"colour": jnp.asarray(np.log(rgb0) - np.log1p(-rgb0), jnp.float32),
-                         "confidence": jnp.full((n_dense,), _INIT_CONFIDENCE_LOGIT, jnp.float32)}}
+              "points": points}
     return TrainState(params=params, opt_state=make_optimiser(config).init(params),
                       num_points=cloud.num_points)
 
@@ -235,7 +245,10 @@ def loss_fn(params, data: RayData, grid: HashGrid, key, *, field, adapt, cfg: Tr
     def attrs(idx):
         feat, _ = adapt.apply(params["adapt"], data.descriptors[idx].astype(jnp.float32),
                               data.xyz_unit[idx])
-        return (feat, jax.nn.sigmoid(pts["confidence"][idx]), jax.nn.sigmoid(pts["colour"][idx]),
+        # without trained colours the patch texels are read and the colour is unused
+        colour = (jax.nn.sigmoid(pts["colour"][idx]) if "colour" in pts
+                  else jnp.zeros(idx.shape + (3,), jnp.float32))
+        return (feat, jax.nn.sigmoid(pts["confidence"][idx]), colour,
                 data.patch[idx], data.patch_A[idx], data.normal[idx], data.patch_mask[idx])
 
     rgb, depth_t, acc = render_rays(field, params["field"], grid, attrs, origins, dirs, near, far,

@@ -28,9 +28,9 @@ def _field_inputs(R=5, S=6, K=4, F=8, seed=0):
     return [x, d, p, f, w, c, valid], gamma
 
 
-@pytest.mark.parametrize("residual", [True, False])
-def test_field_shapes_finite_and_empty(residual):
-    cfg = FieldConfig(feature_dim=8, width=16, colour_residual=residual)
+@pytest.mark.parametrize("kind", ["patch", "pointnerf"])
+def test_field_shapes_finite_and_empty(kind):
+    cfg = FieldConfig(feature_dim=8, width=16, kind=kind)
     field = PointField(cfg, radius=0.04, sigma_scale=50.0)
     args, _ = _field_inputs()
     params = field.init(jax.random.PRNGKey(0), *args)
@@ -42,8 +42,12 @@ def test_field_shapes_finite_and_empty(residual):
     np.testing.assert_array_equal(np.asarray(rgb[0]), 0.0)
 
 
+# the residual head starts small but not zero (a zero kernel would starve the layer before it)
+_RESIDUAL_START_ATOL = 5e-3
+
+
 def test_residual_colour_starts_at_inverse_distance_weighted_colour():
-    cfg = FieldConfig(feature_dim=8, width=16, colour_residual=True)
+    cfg = FieldConfig(feature_dim=8, width=16, kind="patch")
     field = PointField(cfg, radius=0.04, sigma_scale=50.0)
     (x, d, p, f, w_idw, c, valid), gamma = _field_inputs()
     params = field.init(jax.random.PRNGKey(0), x, d, p, f, w_idw, c, valid)
@@ -52,7 +56,7 @@ def test_residual_colour_starts_at_inverse_distance_weighted_colour():
     w = np.where(valid, gamma / np.maximum(dist, 1e-4), 0)
     ok = w.sum(-1) > 0
     want = (w[..., None] * np.asarray(c)).sum(-2) / np.where(ok, w.sum(-1), 1)[..., None]
-    np.testing.assert_allclose(np.asarray(rgb)[ok], want[ok], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rgb)[ok], want[ok], atol=_RESIDUAL_START_ATOL)
 
 
 def test_positional_encoding():
@@ -110,3 +114,133 @@ def test_plane_shift_meets_the_tangent_plane():
     np.testing.assert_allclose(on_plane[ok], 0.0, atol=1e-5)
     clipped, _ = plane_shift(jnp.asarray(rel), jnp.asarray(n), jnp.asarray(d), 0.01)
     np.testing.assert_allclose(np.asarray(clipped), np.clip(s, -0.01, 0.01), atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- both field kinds
+# trained by the loop on a tiny plane scene
+
+def _tiny(kind: str):
+    from jaxloc.configs import PointCloudConfig, TrainConfig, with_field
+
+    cfg = TrainConfig(
+        name="tiny", points=PointCloudConfig(voxel_size=0.06, pixel_stride=1,
+                                             keypoints_per_frame=40),
+        field=FieldConfig(width=16, adapt_width=16, feature_dim=8, n_samples=6, near=0.5,
+                          far=4.0, candidate_step_voxels=0.5),
+        steps=80, rays_per_step=256, holdout_every=3, holdout_pixels=400, checkpoint_every=80,
+        label_points=1500, score_batch=128)
+    return with_field(cfg, kind)
+
+
+def _tiny_setup(kind, out):
+    from jaxloc.train import build_cloud, load_references, sampling_for
+    from jaxloc.train_state import init_state, ray_data
+
+    from _map_fixtures import PatchExtractor, plane_scene
+
+    cfg = _tiny(kind)
+    refs = load_references(plane_scene(9), cfg)
+    cloud, labels = build_cloud(refs, cfg, out, PatchExtractor())
+    sampling = sampling_for(cloud, refs, cfg)
+    data = ray_data(cloud, refs.rgbs, refs.depths, refs.cameras, refs.T_world_cams, labels.idx,
+                    labels.value)
+    return cfg, refs, cloud, labels, sampling, data, init_state(cloud, cfg, jax.random.PRNGKey(0))
+
+
+@pytest.mark.parametrize("kind", ["patch", "pointnerf"])
+def test_every_trainable_parameter_gets_gradient(kind, tmp_path):
+    """One loss gradient at initialisation reaches every leaf of the trainable tree: a parameter
+    that the loss cannot see is optimised and stored for nothing."""
+    from jaxloc.train_state import make_loss
+
+    cfg, _, _, _, sampling, data, state = _tiny_setup(kind, tmp_path)
+    grads = jax.grad(lambda p: make_loss(cfg, sampling)(p, data, sampling.grid,
+                                                        jax.random.PRNGKey(1))[0])(state.params)
+    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+    dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
+    assert not dead, f"{kind}: no gradient reaches {dead}"
+    assert ("colour" in state.params["points"]) == (kind == "pointnerf")
+
+
+@pytest.fixture(scope="module")
+def pointnerf_run(tmp_path_factory):
+    from jaxloc.train import train_map
+
+    from _map_fixtures import PatchExtractor, plane_scene
+
+    out = tmp_path_factory.mktemp("pointnerf")
+    nmap = train_map(plane_scene(9), _tiny("pointnerf"), out, PatchExtractor(), progress=False)
+    return out, nmap
+
+
+# held-out photometric and depth loss of the trained pointnerf state as a fraction of the
+# initial one's on the same rays (a no-op optimiser leaves both at 1)
+_POINTNERF_MAX_RATIO = {"mse": 0.5, "depth_l1": 0.7}
+
+
+def test_pointnerf_trains_on_held_out_rays(pointnerf_run, tmp_path):
+    import dataclasses
+
+    from jaxloc.train import CHECKPOINT_FILE, load_checkpoint
+    from jaxloc.train_state import make_loss, ray_data
+
+    out, _ = pointnerf_run
+    cfg, refs, cloud, labels, sampling, _, initial = _tiny_setup("pointnerf", out)
+    trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
+    assert trained.step == cfg.steps
+    ho = refs.holdout
+    held = ray_data(cloud, [np.rint(f.rgb() * 255).astype(np.uint8) for f in ho],
+                    [f.depth() for f in ho], [f.camera for f in ho],
+                    [np.asarray(f.T_world_cam) for f in ho], labels.idx, labels.value)
+    loss = jax.jit(make_loss(dataclasses.replace(cfg, rays_per_step=2048), sampling))
+
+    def heldout(params):
+        runs = [loss(params, held, sampling.grid, jax.random.PRNGKey(100 + i))[1]
+                for i in range(4)]
+        return {k: float(np.mean([aux[k] for aux in runs])) for k in _POINTNERF_MAX_RATIO}
+
+    before, after = heldout(initial.params), heldout(trained.params)
+    for k, ratio in _POINTNERF_MAX_RATIO.items():
+        assert after[k] < ratio * before[k], (k, before[k], after[k])
+    # the colours moved: they are learned from the views, not kept as copied
+    moved = np.abs(np.asarray(trained.params["points"]["colour"])
+                   - np.asarray(initial.params["points"]["colour"]))
+    assert moved.max() > 0.05
+
+
+def test_pointnerf_map_round_trip_keeps_the_field(pointnerf_run):
+    import json
+
+    from jaxloc.neural_map import load_map
+    from jaxloc.render import render_pixels
+    from jaxloc.train import TRAIN_JSON
+
+    from _map_fixtures import plane_frame
+
+    out, nmap = pointnerf_run
+    report = json.loads((out / TRAIN_JSON).read_text())
+    assert report["field"] == "pointnerf" and report["config"]["field"]["kind"] == "pointnerf"
+    back = load_map(out)
+    assert back.field_config == nmap.field_config and back.field_config.kind == "pointnerf"
+    assert back.patch_half == 0 and back.patch.shape[1:3] == (1, 1)
+    f = plane_frame(50, 0.04, 0.05)
+    uv = jnp.asarray(np.stack(np.meshgrid(np.arange(8.0, 40.0, 4), np.arange(8.0, 28.0, 4)),
+                              -1).reshape(-1, 2), jnp.float32)
+    T = jnp.asarray(f.T_world_cam, jnp.float32)
+    rgb_a, dep_a = render_pixels(nmap, f.camera, T, uv)
+    rgb_b, dep_b = render_pixels(back, f.camera, T, uv)
+    # the map stores features, colours and confidences as float16
+    np.testing.assert_allclose(np.asarray(rgb_b), np.asarray(rgb_a), atol=1e-2)
+    np.testing.assert_allclose(np.asarray(dep_b), np.asarray(dep_a), atol=2e-3)
+
+
+def test_pointnerf_config_refuses_patches():
+    import dataclasses
+
+    from jaxloc.configs import TrainConfig
+    from jaxloc.errors import JaxlocError
+
+    with pytest.raises(JaxlocError, match="patch_half"):
+        TrainConfig(field=FieldConfig(kind="pointnerf"))
+    with pytest.raises(JaxlocError, match="field kind"):
+        dataclasses.replace(TrainConfig(), field=FieldConfig(kind="nerf"))

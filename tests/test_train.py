@@ -103,9 +103,9 @@ def test_training_lowers_heldout_loss_and_moves_every_group(resumed_run):
             a, b = a[part], b[part]
         assert rel_change(a, b) > least, group
     # with source patches (TINY's patch_half > 0) the colour comes from the patch texels, so
-    # the point's constant colour gets no gradient and stays as initialised
-    assert TINY.points.patch_half > 0
-    np.testing.assert_array_equal(p1["points"]["colour"], p0["points"]["colour"])
+    # the points' constant colours are not parameters (tests/test_field.py: every parameter
+    # gets gradient)
+    assert TINY.points.patch_half > 0 and "colour" not in p1["points"]
 
 
 def test_cli_rejects_out_of_range_steps(capsys):
