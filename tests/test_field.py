@@ -244,3 +244,40 @@ def test_pointnerf_config_refuses_patches():
         TrainConfig(field=FieldConfig(kind="pointnerf"))
     with pytest.raises(JaxlocError, match="field kind"):
         dataclasses.replace(TrainConfig(), field=FieldConfig(kind="nerf"))
+
+
+def test_cli_field_flag():
+    from jaxloc.train import _parser
+
+    assert _parser().parse_args(["--out", "run"]).field is None     # the preset's field
+    assert _parser().parse_args(["--out", "run", "--field", "pointnerf"]).field == "pointnerf"
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--out", "run", "--field", "nerf"])
+
+
+@pytest.mark.parametrize("residual", [True, False])
+def test_map_of_before_field_kinds_loads_as_patch_field(residual, tmp_path):
+    """A map written before field kinds records ``colour_residual`` instead of ``kind``: True
+    (every trained map) loads as the patch field, False (a mode no longer rendered) is
+    refused in one line."""
+    import json
+
+    from jaxloc.errors import JaxlocError
+    from jaxloc.neural_map import _checksum, load_map, save_map
+
+    from _map_fixtures import plane_map
+
+    path = save_map(plane_map(voxel=0.05, half=0.2), tmp_path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    del meta["field_config"]["kind"]
+    meta["field_config"]["colour_residual"] = residual
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    arrays["checksum"] = _checksum(arrays)
+    np.savez(path, **arrays)
+    if residual:
+        assert load_map(tmp_path).field_config.kind == "patch"
+    else:
+        with pytest.raises(JaxlocError, match="non-residual"):
+            load_map(tmp_path)
