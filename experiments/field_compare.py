@@ -53,6 +53,7 @@ def train_both(scene, extractor, steps: int, out: Path) -> dict:
     its own settings)."""
     from jaxloc import train
     from jaxloc.configs import get_preset, with_field
+    from jaxloc.neural_map import load_map
 
     runs = {}
     configs = {k: dataclasses.replace(with_field(get_preset("cpu"), k), steps=steps)
@@ -68,9 +69,27 @@ def train_both(scene, extractor, steps: int, out: Path) -> dict:
                                train.cloud_provenance(refs.identity, extractor,
                                                       configs["pointnerf"]))
     for kind in KINDS:
-        nmap = train.train_map(scene, configs[kind], out / kind, extractor)
-        runs[kind] = (nmap, json.loads((out / kind / train.TRAIN_JSON).read_text()))
+        report = out / kind / train.TRAIN_JSON
+        done = report.is_file() and json.loads(report.read_text())["config"] == json.loads(
+            json.dumps(dataclasses.asdict(configs[kind])))
+        nmap = (load_map(out / kind) if done  # a finished run of this folder: reuse it
+                else train.train_map(scene, configs[kind], out / kind, extractor))
+        runs[kind] = (nmap, json.loads(report.read_text()))
     return runs
+
+
+def localise(scene, nmap, extractor, out: Path, max_queries: int) -> dict:
+    """``python -m jaxloc.eval``'s results on the first ``max_queries`` queries (read back when
+    this folder already has them)."""
+    from jaxloc.eval import EvalConfig, evaluate
+
+    path = out / "results.json"
+    if path.is_file():
+        res = json.loads(path.read_text())
+        if res["num_queries"] == min(max_queries, len(scene.queries)):
+            return res
+    return evaluate(scene, nmap, extractor, out, EvalConfig(), max_queries=max_queries,
+                    progress=False)
 
 
 def kept_share(results: dict) -> float:
@@ -80,15 +99,13 @@ def kept_share(results: dict) -> float:
 
 
 def scene_rows(label: str, scene, extractor, args, out: Path) -> list[str]:
-    from jaxloc.eval import EvalConfig, evaluate
     from jaxloc.train import holdout_metrics
 
     rows = []
     for kind, (nmap, rep) in train_both(scene, extractor, args.steps, out).items():
         frames = list(scene.queries)[:_PSNR_QUERIES]
         q_psnr, q_depth = holdout_metrics(nmap, frames, _PSNR_PIXELS)
-        res = evaluate(scene, nmap, extractor, out / kind / "eval", EvalConfig(),
-                       max_queries=args.max_queries, progress=False)
+        res = localise(scene, nmap, extractor, out / kind / "eval", args.max_queries)
         rows.append(
             f"| {label} | {kind} | {rep['psnr_holdout']:.2f} | "
             f"{rep['depth_abs_err_holdout_median'] * 100:.2f} | {q_psnr:.2f} | "

@@ -159,12 +159,10 @@ PRESETS = {"cpu": cpu_preset, "paper": paper_preset}
 
 
 def with_field(config: TrainConfig, kind: str) -> TrainConfig:
-    """``config`` with the field ``kind`` (``--field``) and that kind's own settings.
+    """``config`` with the field ``kind`` (``--field``).
 
-    ``"patch"`` leaves the preset as it is (its values are chosen for the patch field).
-    ``"pointnerf"`` drops the patches (the same points, without source texels) and, in the cpu
-    preset, widens the per-point inputs and the MLPs: its colour has to be decoded from the
-    features rather than read, so it needs more capacity than a residual on copied texels.
+    ``"pointnerf"`` drops the patches (the same points, without source texels) and keeps the
+    preset's sizes and rates; ``"patch"`` restores the preset's patches.
     """
     if kind not in FIELD_KINDS:
         raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
@@ -176,15 +174,8 @@ def with_field(config: TrainConfig, kind: str) -> TrainConfig:
         return dataclasses.replace(
             config, points=dataclasses.replace(config.points, patch_half=base.points.patch_half),
             field=dataclasses.replace(config.field, kind="patch"))
-    field = dataclasses.replace(config.field, kind="pointnerf")
-    if config.name == "cpu":
-        field = dataclasses.replace(field, **_POINTNERF_CPU_FIELD)
     return dataclasses.replace(config, points=dataclasses.replace(config.points, patch_half=0),
-                               field=field)
-
-
-_POINTNERF_CPU_FIELD: dict = {}
-"""FieldConfig values of the pointnerf field in the cpu preset (see :func:`with_field`)."""
+                               field=dataclasses.replace(config.field, kind="pointnerf"))
 
 
 def get_preset(name: str) -> TrainConfig:
