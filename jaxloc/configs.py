@@ -162,7 +162,7 @@ def with_field(config: TrainConfig, kind: str) -> TrainConfig:
     """``config`` with the field ``kind`` (``--field``).
 
     ``"pointnerf"`` drops the patches (the same points, without source texels) and keeps the
-    preset's sizes and rates; ``"patch"`` restores the preset's patches.
+    preset's sizes and rates; ``"patch"`` gives the points their default patches.
     """
     if kind not in FIELD_KINDS:
         raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
@@ -170,9 +170,9 @@ def with_field(config: TrainConfig, kind: str) -> TrainConfig:
     if kind == config.field.kind:
         return config
     if kind == "patch":
-        base = get_preset(config.name) if config.name in PRESETS else TrainConfig()
         return dataclasses.replace(
-            config, points=dataclasses.replace(config.points, patch_half=base.points.patch_half),
+            config, points=dataclasses.replace(config.points,
+                                               patch_half=PointCloudConfig.patch_half),
             field=dataclasses.replace(config.field, kind="patch"))
     return dataclasses.replace(config, points=dataclasses.replace(config.points, patch_half=0),
                                field=dataclasses.replace(config.field, kind="pointnerf"))

@@ -122,3 +122,23 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
         grid=build_grid(xyz, radius, cfg.k), field_params=params, field_config=cfg,
         voxel_size=voxel, near=cfg.near, far=cfg.far,
         n_candidates=n_candidates_for(cfg, voxel, cfg.near, cfg.far), extractor="patch")
+
+
+def heldout_losses(config, sampling, cloud, labels, frames, params, n_draws: int = 4) -> dict:
+    """Mean ``loss`` and its terms (``mse``, ``depth_l1``, ``bce``) of ``params`` over
+    ``n_draws`` fixed draws of 2048 rays from ``frames`` (the held-out references): the same
+    rays for every ``params``, so two states compare directly."""
+    import dataclasses
+
+    import jax
+
+    from jaxloc.train_state import make_loss, ray_data
+
+    held = ray_data(cloud, [np.rint(f.rgb() * 255).astype(np.uint8) for f in frames],
+                    [f.depth() for f in frames], [f.camera for f in frames],
+                    [np.asarray(f.T_world_cam) for f in frames], labels.idx, labels.value)
+    loss = jax.jit(make_loss(dataclasses.replace(config, rays_per_step=2048), sampling))
+    runs = [loss(params, held, sampling.grid, jax.random.PRNGKey(100 + i))
+            for i in range(n_draws)]
+    return {k: float(np.mean([aux[k] for _, aux in runs])) for k in ("mse", "depth_l1", "bce")
+            } | {"loss": float(np.mean([v for v, _ in runs]))}

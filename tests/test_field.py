@@ -179,27 +179,16 @@ _POINTNERF_MAX_RATIO = {"mse": 0.5, "depth_l1": 0.7}
 
 
 def test_pointnerf_trains_on_held_out_rays(pointnerf_run, tmp_path):
-    import dataclasses
-
     from jaxloc.train import CHECKPOINT_FILE, load_checkpoint
-    from jaxloc.train_state import make_loss, ray_data
+
+    from _map_fixtures import heldout_losses
 
     out, _ = pointnerf_run
     cfg, refs, cloud, labels, sampling, _, initial = _tiny_setup("pointnerf", out)
     trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
     assert trained.step == cfg.steps
-    ho = refs.holdout
-    held = ray_data(cloud, [np.rint(f.rgb() * 255).astype(np.uint8) for f in ho],
-                    [f.depth() for f in ho], [f.camera for f in ho],
-                    [np.asarray(f.T_world_cam) for f in ho], labels.idx, labels.value)
-    loss = jax.jit(make_loss(dataclasses.replace(cfg, rays_per_step=2048), sampling))
-
-    def heldout(params):
-        runs = [loss(params, held, sampling.grid, jax.random.PRNGKey(100 + i))[1]
-                for i in range(4)]
-        return {k: float(np.mean([aux[k] for aux in runs])) for k in _POINTNERF_MAX_RATIO}
-
-    before, after = heldout(initial.params), heldout(trained.params)
+    before, after = (heldout_losses(cfg, sampling, cloud, labels, refs.holdout, p)
+                     for p in (initial.params, trained.params))
     for k, ratio in _POINTNERF_MAX_RATIO.items():
         assert after[k] < ratio * before[k], (k, before[k], after[k])
     # the colours moved: they are learned from the views, not kept as copied

@@ -14,9 +14,9 @@ from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import load_map
 from jaxloc.train import (CHECKPOINT_FILE, TRAIN_JSON, build_cloud, load_checkpoint,
                           load_references, sampling_for, split_references, train_map)
-from jaxloc.train_state import init_state, make_loss, ray_data
+from jaxloc.train_state import init_state, ray_data
 
-from _map_fixtures import PatchExtractor, plane_scene
+from _map_fixtures import PatchExtractor, heldout_losses, plane_scene
 
 TINY = TrainConfig(
     name="tiny",
@@ -75,18 +75,8 @@ def test_training_lowers_heldout_loss_and_moves_every_group(resumed_run):
     initial = init_state(cloud, TINY, jax.random.PRNGKey(TINY.seed))
     trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
     assert trained.step == TINY.steps
-    ho = refs.holdout
-    held = ray_data(cloud, [np.rint(f.rgb() * 255).astype(np.uint8) for f in ho],
-                    [f.depth() for f in ho], [f.camera for f in ho],
-                    [np.asarray(f.T_world_cam) for f in ho], labels.idx, labels.value)
-    loss = jax.jit(make_loss(dataclasses.replace(TINY, rays_per_step=2048), sampling))
-
-    def heldout(params):
-        runs = [loss(params, held, sampling.grid, jax.random.PRNGKey(100 + i)) for i in range(4)]
-        return {k: float(np.mean([aux[k] for _, aux in runs])) for k in ("mse", "depth_l1", "bce")
-                } | {"loss": float(np.mean([v for v, _ in runs]))}
-
-    before, after = heldout(initial.params), heldout(trained.params)
+    before, after = (heldout_losses(TINY, sampling, cloud, labels, refs.holdout, p)
+                     for p in (initial.params, trained.params))
     for k, ratio in _MAX_LOSS_RATIO.items():
         assert after[k] < ratio * before[k], (k, before[k], after[k])
 
