@@ -67,13 +67,20 @@ class FieldConfig:
     """Frequencies of the relative-position encoding."""
     dir_freqs: int = 4
     """Frequencies of the view-direction encoding (the code uses 4)."""
-    colour_residual: bool = True
-    """Colour head predicts a residual (logit space) on the inverse-distance-weighted point
-    colours instead of the colour itself; converges much faster on a CPU."""
+    kind: str = "patch"
+    """Which colour model the field has (:data:`FIELD_KINDS`): ``"patch"``, the colour head
+    predicts a residual (logit space) on the blended colours the points copy from their source
+    image (their patches, or their constant colours without patches); ``"pointnerf"``, the
+    paper's field: each point's learned colour joins its neural feature as an input of the
+    per-neighbour MLP and the colour head decodes the colour itself, so it is learned from
+    every view that sees the point (no patches, no residual)."""
     near: float = 0.05
     """Near plane (m) along rays."""
     far: float = 12.0
     """Far plane (m) along rays; capped at the scene's deepest reference depth + radius."""
+
+
+FIELD_KINDS = ("patch", "pointnerf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +140,15 @@ class TrainConfig:
     seed: int = 0
     """Seed of ray sampling and initialisation."""
 
+    def __post_init__(self):
+        kind = self.field.kind
+        if kind not in FIELD_KINDS:
+            raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
+                              f"{list(FIELD_KINDS)}")
+        if kind == "pointnerf" and self.points.patch_half > 0:
+            raise JaxlocError("configs: the pointnerf field reads no patches; build its cloud "
+                              "with points.patch_half = 0 (with_field does)")
+
 
 def cpu_preset() -> TrainConfig:
     """The default, sized for a 2-core CPU: the whole run on the default synthetic scene takes
@@ -162,6 +178,26 @@ PRESETS = {"cpu": cpu_preset, "paper": paper_preset}
 
 
 SCORE_LABELS = ("matchability", "distinctive")
+
+
+def with_field(config: TrainConfig, kind: str) -> TrainConfig:
+    """``config`` with the field ``kind`` (``--field``).
+
+    ``"pointnerf"`` drops the patches (the same points, without source texels) and keeps the
+    preset's sizes and rates; ``"patch"`` gives the points their default patches.
+    """
+    if kind not in FIELD_KINDS:
+        raise JaxlocError(f"configs: unknown field kind {kind!r}; choose one of "
+                          f"{list(FIELD_KINDS)}")
+    if kind == config.field.kind:
+        return config
+    if kind == "patch":
+        return dataclasses.replace(
+            config, points=dataclasses.replace(config.points,
+                                               patch_half=PointCloudConfig.patch_half),
+            field=dataclasses.replace(config.field, kind="patch"))
+    return dataclasses.replace(config, points=dataclasses.replace(config.points, patch_half=0),
+                               field=dataclasses.replace(config.field, kind="pointnerf"))
 
 
 def get_preset(name: str) -> TrainConfig:

@@ -38,7 +38,7 @@ import numpy as np
 
 from jaxloc.adapt import distinctiveness_labels, matchability_labels, roc_auc
 from jaxloc.retrieval import index_from_map, save_index
-from jaxloc.configs import SCORE_LABELS, TrainConfig, get_preset
+from jaxloc.configs import FIELD_KINDS, SCORE_LABELS, TrainConfig, get_preset, with_field
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez, atomic_write_bytes, atomic_write_text, prepare_out_dir
 from jaxloc.neural_map import NeuralMap, save_map
@@ -422,7 +422,8 @@ def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: Train
         xyz_world=jnp.asarray(cloud.xyz_world),
         descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
-        features=jnp.asarray(feats[:n_dense]), rgb=jax.nn.sigmoid(pts["colour"]),
+        features=jnp.asarray(feats[:n_dense]),
+        rgb=jax.nn.sigmoid(pts["colour"]) if "colour" in pts else jnp.asarray(cloud.rgb[:n_dense]),
         patch=jnp.asarray(canonical_patches(params, cloud.patch[:n_dense],
                                             cloud.source[:n_dense])),
         patch_A=jnp.asarray(cloud.patch_A[:n_dense]), normal=jnp.asarray(cloud.normal[:n_dense]),
@@ -521,7 +522,7 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     n_dense = n_field_points(cloud)
     scores = np.asarray(nmap.scores)
     report = {
-        "preset": config.name, "steps": int(state.step), "num_points": int(cloud.num_points),
+        "preset": config.name, "field": config.field.kind, "steps": int(state.step), "num_points": int(cloud.num_points),
         "num_field_points": int(n_dense), "num_keypoint_points": int(cloud.num_points - n_dense),
         "voxel_size": cloud.voxel_size, "psnr_holdout": metrics["psnr_holdout"],
         "depth_abs_err_holdout_median": metrics["depth_abs_err_holdout_median"],
@@ -557,6 +558,10 @@ def _parser() -> argparse.ArgumentParser:
     add_scene_args(p)
     p.add_argument("--out", required=True, help="run folder (map, checkpoints, train.json)")
     p.add_argument("--preset", default="cpu", help="training preset: cpu (default) or paper")
+    p.add_argument("--field", choices=FIELD_KINDS, default=None,
+                   help="radiance field: patch (residual on copied source texels) or pointnerf "
+                        "(colour decoded from learned point features; no patches); default: "
+                        "the preset's")
     p.add_argument("--features", default="sift", help="feature extractor: sift (default) or r2d2")
     p.add_argument("--weights", default=None, help="extractor weights (r2d2)")
     add_config_args(p, TrainConfig, _CLI_FIELDS, types={"steps": nonneg_int},
@@ -576,7 +581,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from jaxloc import distributed
 
     args = _parser().parse_args(argv)
-    config = config_from_args(get_preset(args.preset), args, _CLI_FIELDS)
+    config = get_preset(args.preset)
+    if args.field is not None:
+        config = with_field(config, args.field)
+    config = config_from_args(config, args, _CLI_FIELDS)
     if args.coordinator or (args.num_processes or 1) > 1:
         raise JaxlocError("python -m jaxloc.train runs in one process (its --devices are that "
                           "process's); run several processes for python -m jaxloc.eval only")
@@ -586,7 +594,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         scene = scene_from_args(args)
         train_map(scene, config, Path(args.out), extractor, mesh=mesh)
     report = json.loads((Path(args.out) / TRAIN_JSON).read_text())
-    print(f"map: {args.out}/map.npz  points {report['num_points']}  steps {report['steps']}  "
+    print(f"map: {args.out}/map.npz  field {report['field']}  points {report['num_points']}  "
+          f"steps {report['steps']}  "
           f"psnr_holdout {report['psnr_holdout']:.2f} dB  {report['seconds']:.0f} s")
     return 0
 
