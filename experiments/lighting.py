@@ -84,7 +84,8 @@ def main(argv=None):
                   args.max_queries)
     lit = load_scene("synthetic", data_dir=lit_dir)
     sets = {"clean": scene, f"relit x{args.exposure:g}, {args.temperature:g} K": lit}
-    configs = {"pose (6)": RefineConfig(), "pose + affine (6+6)": RefineConfig(photometric=True)}
+    configs = {"pose (6)": RefineConfig(photometric=False),
+               "pose + affine (6+6)": RefineConfig(photometric=True)}
     records = localise_interleaved(sets, configs, nmap, ex, out / "records.jsonl",
                                    args.max_queries)
     rows = ["| queries | refinement | queries done | recall 5cm/5deg | PnP recall | "

@@ -41,7 +41,8 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, only: Sequence[s
     """Add ``--<name>`` (underscores as dashes) for each field of dataclass ``cls`` in ``only``.
 
     ``int`` fields parse as positive integers and ``float`` fields as positive finite numbers
-    unless ``types`` names another argparse type for the field (e.g. ``nonneg_int``).
+    unless ``types`` names another argparse type for the field (e.g. ``nonneg_int``); a
+    ``bool`` field becomes the pair ``--name`` / ``--no-name``.
     """
     fields = {f.name for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
@@ -50,13 +51,18 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, only: Sequence[s
     for name in only:
         if name not in fields:
             raise ValueError(f"add_config_args: {cls.__name__} has no field {name!r}")
+        flag = "--" + name.replace("_", "-")
+        help_ = docs.get(name, "").replace("%", "%%")
+        if hints[name] is bool and name not in (types or {}):  # --name / --no-name
+            group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction,
+                               default=None, help=help_)
+            continue
         parse = (types or {}).get(name) or _FLAG_TYPES.get(hints[name])
         if parse is None:
             raise TypeError(f"add_config_args: no flag type for {cls.__name__}.{name} "
                             f"({hints[name]}); pass one in types=")
-        group.add_argument("--" + name.replace("_", "-"), dest=name, type=parse, default=None,
-                           metavar=name.split("_")[-1].upper(),
-                           help=docs.get(name, "").replace("%", "%%"))
+        group.add_argument(flag, dest=name, type=parse, default=None,
+                           metavar=name.split("_")[-1].upper(), help=help_)
 
 
 def config_from_args(config, args: argparse.Namespace, only: Sequence[str]):

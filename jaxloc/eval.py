@@ -108,6 +108,7 @@ class Localiser:
 
     mesh = None
     batch_size = 1
+    retrieval = None
 
     def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None, mesh=None,
                  batch_size: int = 1, retrieval_index=None):

@@ -62,7 +62,7 @@ _NOT_IN_CHECKPOINT = ("name", "steps", "checkpoint_every", "checkpoint_seconds",
                       "max_bad_steps")
 """The TrainConfig fields a checkpoint does not depend on (a run may be extended by steps)."""
 _CLI_FIELDS = ("steps", "rays_per_step", "lr_mlp", "lr_points", "holdout_every",
-               "checkpoint_every", "checkpoint_seconds")
+               "checkpoint_every", "checkpoint_seconds", "appearance")
 
 
 # ----------------------------------------------------------------------------- 1. references

@@ -192,22 +192,23 @@ def test_coarse_pose_is_taken_only_if_it_lowers_the_sharp_cost(plane_case):
     sharp cost: from a start 1 cm off, the true correction is taken (with the residuals
     there), and a pose 2 cm farther off is replaced by zero (with the start's residuals)."""
     render_fn, query, T_gt = plane_case
+    config = dataclasses.replace(CONFIG, photometric=False)   # the pose's 6 parameters only
     T_init = _perturb(T_gt, 0.01, 0.3, seed=3)
-    uv, rgb, depth = render_reference(render_fn, query, CAMERA, T_init, CONFIG)
-    base = problem_from(jnp.asarray(query), CAMERA, uv, rgb, depth, CONFIG)
+    uv, rgb, depth = render_reference(render_fn, query, CAMERA, T_init, config)
+    base = problem_from(jnp.asarray(query), CAMERA, uv, rgb, depth, config)
     zero = jnp.zeros(6, jnp.float32)
     r0, valid0 = residual_and_mask(zero, base)
     e2_0 = jnp.sum(r0 * r0, -1)
-    n = CONFIG.num_pixels // 4
+    n = config.num_pixels // 4
     # exp(delta) = T_cam_world_gt @ T_world_cam_init: the correction that reaches the truth
     good = jnp.asarray(se3_log(jnp.asarray(np.linalg.inv(T_gt) @ T_init, jnp.float32)))
     bad = good + jnp.asarray([0.02, -0.02, 0.0, 0.0, 0.0, 0.0], jnp.float32)
-    delta, e2, valid = coarse_or_start(good, base, e2_0, valid0, n, CONFIG)
+    delta, e2, valid = coarse_or_start(good, base, e2_0, valid0, n, config)
     r_good, _ = residual_and_mask(good, base)
     np.testing.assert_array_equal(np.asarray(delta), np.asarray(good))
     np.testing.assert_allclose(np.asarray(e2), np.asarray(jnp.sum(r_good * r_good, -1)[:n]),
                                rtol=1e-5)  # float32, fused differently
-    delta, e2, valid = coarse_or_start(bad, base, e2_0, valid0, n, CONFIG)
+    delta, e2, valid = coarse_or_start(bad, base, e2_0, valid0, n, config)
     np.testing.assert_array_equal(np.asarray(delta), np.zeros(6))
     np.testing.assert_array_equal(np.asarray(e2), np.asarray(e2_0[:n]))
     assert e2.shape == valid.shape == (n,)

@@ -93,12 +93,13 @@ def test_localiser_matches_only_the_retrieved_references_points(capsys):
                            xyz_world=rng.normal(size=(n + 50, 3)).astype(np.float32))
     index = build_index(desc, np.arange(n) + 50, src, 12, n_words=40)
     query = desc[src == 4][::2]
-    loc = Localiser(nmap, None, EvalConfig(score_threshold=0.3, retrieval_k=2), None, index)
+    loc = Localiser(nmap, None, EvalConfig(score_threshold=0.3, retrieval_k=2), None,
+                    retrieval_index=index)
     mm = loc._candidates(query)
     top = retrieve(index, query, 2)
     want = np.flatnonzero(np.isin(np.r_[np.full(50, -1), src], top) & (scores >= 0.3))
     got = loc.keep[np.asarray(mm.index)[:int(mm.num_points)]]
     np.testing.assert_array_equal(got, want)
-    off = Localiser(nmap, None, EvalConfig(retrieval_k=2), None, None)
+    off = Localiser(nmap, None, EvalConfig(retrieval_k=2), None, retrieval_index=None)
     assert "no retrieval index" in capsys.readouterr().out
     assert off._candidates(query) is off.match_map

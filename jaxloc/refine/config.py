@@ -82,7 +82,7 @@ class RefineConfig:
     pyramid_sigmas: tuple[float, ...] = (4.0,)
     """Gaussian blur sigmas (pixels) of the query pyramid levels solved coarse to fine before
     the sharp image, e.g. (8.0, 4.0); () = sharp image only. The rendered colours stay sharp."""
-    photometric: bool = False
+    photometric: bool = True
     """Estimate the query's affine colour (gain and bias per channel: exposure and white
     balance, :mod:`jaxloc.appearance`) with the pose, a 6 + 6 parameter least-squares problem
     (as direct-alignment odometry does), started from the gain and bias that match the means
@@ -137,8 +137,8 @@ PRESETS: dict[str, RefineConfig] = {
     "fast": RefineConfig(num_pixels=2048, max_steps=8, robust_iterations=2),
     # twice the pixels and a second rendering at the refined pose: for the final figures
     "accurate": RefineConfig(num_pixels=8192, max_steps=15, rerenders=2),
-    # the query's exposure and white balance solved with its pose (6 + 6): other lighting
-    "photometric": RefineConfig(photometric=True),
+    # the pose alone (6 parameters): the query's colours taken as the map's
+    "pose-only": RefineConfig(photometric=False),
     # the paper's optimiser: Adam on the warping loss (one level, its L2-norm loss)
     "paper": RefineConfig(solver="adam"),
 }
