@@ -19,6 +19,9 @@ import traceback
 
 BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
            "scale", "throughput", "e2e", "r2d2")
+FULL_ONLY = ("scale",)
+"""Left out of ``--quick`` unless named in ``--only``: each of their sizes builds, saves and
+reloads a tiled map in its own subprocess, minutes even at quick sizes."""
 
 TARGETS = {  # key: (comparison, bound, source issue)
     "synthetic_generate_estimate_s": ("<=", 90.0, "#2"),
@@ -74,7 +77,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     results: dict = {"machine": machine(), "quick": args.quick}
     failed = False
-    for name in args.only or BENCHES:
+    names = args.only or [b for b in BENCHES if not (args.quick and b in FULL_ONLY)]
+    for name in names:
         t0 = time.perf_counter()
         try:
             mod = importlib.import_module(f"benchmarks.bench_{name}")
