@@ -14,9 +14,11 @@ import pytest
 from jaxloc import appearance, textured_planes
 from jaxloc.geometry import Camera, pose_error, se3_exp
 from jaxloc.refine import RefineConfig, refine_pose
-from jaxloc.refine.image import gaussian_blur, sample_pixels
+from jaxloc.refine.image import sample_pixels
 from jaxloc.refine.solve import problem_from, solve, start_of
-from jaxloc.warp import make_problem, residual, residual_and_jacobian
+from jaxloc.warp import residual, residual_and_jacobian
+
+from _refine_fixtures import random_problem
 
 _ANALYTIC_JAC_ATOL = 1e-12  # x64 closed-form chain vs forward-mode autodiff (same maths)
 _FD_ATOL = 1e-7             # x64 central differences of the photometric rows (smooth in theta)
@@ -31,13 +33,7 @@ THETA_TRUE = np.array([np.log(1.3), np.log(1.1), np.log(0.8), 0.03, -0.02, 0.05]
 
 
 def _rng_problem(seed=5, n=300):
-    rng = np.random.default_rng(seed)
-    camera = Camera.create(80.0, 80.0, 47.5, 35.5, 96, 72)
-    image = gaussian_blur(jnp.asarray(rng.random((72, 96, 3))), 2.0)
-    uv = jnp.asarray(np.stack([rng.uniform(-5, 100, n), rng.uniform(10, 62, n)], -1))
-    weight = jnp.asarray((rng.random(n) > 0.1) * rng.uniform(0.5, 2.0, n))
-    return make_problem(image, camera, uv, jnp.asarray(rng.random((n, 3))),
-                        jnp.asarray(rng.uniform(1.0, 3.0, n)), weight)
+    return random_problem(n, seed, v_range=(10, 62))
 
 
 # ----------------------------------------------------------------------------- the model
