@@ -142,3 +142,13 @@ def heldout_losses(config, sampling, cloud, labels, frames, params, n_draws: int
             for i in range(n_draws)]
     return {k: float(np.mean([aux[k] for _, aux in runs])) for k in ("mse", "depth_l1", "bce")
             } | {"loss": float(np.mean([v for v, _ in runs]))}
+
+
+def assert_heldout_loss_ratios(config, sampling, cloud, labels, frames, initial_params,
+                               trained_params, max_ratio: dict) -> None:
+    """Each held-out loss term of ``trained_params`` is below ``max_ratio[term]`` times that of
+    ``initial_params`` on the same rays (:func:`heldout_losses`); a no-op optimiser gives 1."""
+    before, after = (heldout_losses(config, sampling, cloud, labels, frames, p)
+                     for p in (initial_params, trained_params))
+    for k, ratio in max_ratio.items():
+        assert after[k] < ratio * before[k], (k, before[k], after[k])

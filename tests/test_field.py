@@ -181,16 +181,14 @@ _POINTNERF_MAX_RATIO = {"mse": 0.5, "depth_l1": 0.7}
 def test_pointnerf_trains_on_held_out_rays(pointnerf_run, tmp_path):
     from jaxloc.train import CHECKPOINT_FILE, load_checkpoint
 
-    from _map_fixtures import heldout_losses
+    from _map_fixtures import assert_heldout_loss_ratios
 
     out, _ = pointnerf_run
     cfg, refs, cloud, labels, sampling, _, initial = _tiny_setup("pointnerf", out)
     trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
     assert trained.step == cfg.steps
-    before, after = (heldout_losses(cfg, sampling, cloud, labels, refs.holdout, p)
-                     for p in (initial.params, trained.params))
-    for k, ratio in _POINTNERF_MAX_RATIO.items():
-        assert after[k] < ratio * before[k], (k, before[k], after[k])
+    assert_heldout_loss_ratios(cfg, sampling, cloud, labels, refs.holdout, initial.params,
+                               trained.params, _POINTNERF_MAX_RATIO)
     # the colours moved: they are learned from the views, not kept as copied
     moved = np.abs(np.asarray(trained.params["points"]["colour"])
                    - np.asarray(initial.params["points"]["colour"]))

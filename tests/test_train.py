@@ -16,7 +16,7 @@ from jaxloc.train import (CHECKPOINT_FILE, TRAIN_JSON, build_cloud, load_checkpo
                           load_references, sampling_for, split_references, train_map)
 from jaxloc.train_state import init_state, ray_data
 
-from _map_fixtures import PatchExtractor, heldout_losses, plane_scene
+from _map_fixtures import PatchExtractor, assert_heldout_loss_ratios, plane_scene
 
 TINY = TrainConfig(
     name="tiny",
@@ -75,10 +75,8 @@ def test_training_lowers_heldout_loss_and_moves_every_group(resumed_run):
     initial = init_state(cloud, TINY, jax.random.PRNGKey(TINY.seed))
     trained = load_checkpoint(out / CHECKPOINT_FILE, initial)
     assert trained.step == TINY.steps
-    before, after = (heldout_losses(TINY, sampling, cloud, labels, refs.holdout, p)
-                     for p in (initial.params, trained.params))
-    for k, ratio in _MAX_LOSS_RATIO.items():
-        assert after[k] < ratio * before[k], (k, before[k], after[k])
+    assert_heldout_loss_ratios(TINY, sampling, cloud, labels, refs.holdout, initial.params,
+                               trained.params, _MAX_LOSS_RATIO)
 
     def rel_change(a, b):
         d = sum(float(jnp.sum((x - y) ** 2)) for x, y in zip(jax.tree_util.tree_leaves(a),
