@@ -86,17 +86,25 @@ def _assert_outcome(d: Path, refined: bool) -> None:
     assert json.loads((d / "results.json").read_text())["num_queries"] == 5
 
 
+@pytest.fixture(scope="module")
+def plain_eval(tmp_path_factory):
+    """The refinement-off runs (unbatched, 1-device and 2-device mesh), shared by the tests that
+    compare against them: each subprocess compiles the pipeline afresh."""
+    out = tmp_path_factory.mktemp("plain_eval")
+    _check(_run("eval", out))
+    return out
+
+
 @pytest.mark.slow
-def test_sharded_matching_and_pnp_equal_single_device(tmp_path):
+def test_sharded_matching_and_pnp_equal_single_device(plain_eval):
     """Matching (one sharded kernel call for the batch) and PnP (thread pool), refinement off:
     the records on 1 and 2 devices equal the unbatched run's."""
-    _check(_run("eval", tmp_path))
-    single = _records(tmp_path / "single")
-    _assert_outcome(tmp_path / "single", refined=False)
+    single = _records(plain_eval / "single")
+    _assert_outcome(plain_eval / "single", refined=False)
     for name in ("d1", "d2"):
-        _assert_same_records(single, _records(tmp_path / name))
-        assert json.loads((tmp_path / name / "results.json").read_text())["batch_size"] == 4
-    assert json.loads((tmp_path / "d2" / "results.json").read_text())["devices"] == 2
+        _assert_same_records(single, _records(plain_eval / name))
+        assert json.loads((plain_eval / name / "results.json").read_text())["batch_size"] == 4
+    assert json.loads((plain_eval / "d2" / "results.json").read_text())["devices"] == 2
 
 
 @pytest.mark.slow
@@ -128,7 +136,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_merge_one_results_json(tmp_path):
+def test_two_processes_merge_one_results_json(tmp_path, plain_eval):
     """Two processes on localhost (jax.distributed, gloo): each localises every other query,
     process 0 writes the merged records; they equal the one-process run."""
     os.environ["JAXLOC_TEST_PORT"] = str(_free_port())
@@ -144,8 +152,7 @@ def test_two_processes_merge_one_results_json(tmp_path):
            for p in sorted((mp / "processes" / "1" / "queries").glob("[0-9]*.json"))]
     assert own == ["f091", "f093"]  # process 1's share: queries 1 and 3
     assert not (mp / "processes" / "1" / "results.json").exists()
-    _check(_run("eval", tmp_path / "ref"))
-    _assert_same_records(_records(tmp_path / "ref" / "single"), _records(mp))
+    _assert_same_records(_records(plain_eval / "single"), _records(mp))
 
 
 # ---------------------------------------------------------------- helpers (this process)
