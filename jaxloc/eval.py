@@ -109,6 +109,9 @@ class Localiser:
     mesh = None
     batch_size = 1
     retrieval = None
+    pose_floor = None
+    """The map's own error (:class:`jaxloc.pose_floor.PoseFloor`), added to the covariance of
+    each returned pose; None: the covariances as measured."""
 
     def __init__(self, nmap, extractor, config: EvalConfig, refine_config=None, mesh=None,
                  batch_size: int = 1, retrieval_index=None):
@@ -276,7 +279,13 @@ class Localiser:
         q.record["pnp_std_t_m"], q.record["pnp_std_r_deg"] = (_finite_or_none(res.std_t_m),
                                                               _finite_or_none(res.std_r_deg))
         q.record["status"] = Status.PNP_ONLY.value
+        if res.covariance is not None and np.all(np.isfinite(res.covariance)):
+            q.record["covariance_pnp"] = np.asarray(res.covariance, np.float64).tolist()
         if not cfg.refine:
+            if self.pose_floor is not None and "covariance_pnp" in q.record:
+                q.record["covariance"] = self.pose_floor.add_to(res.covariance, False).tolist()
+            else:
+                q.record["covariance"] = q.record.get("covariance_pnp")
             q.times.update(render=0.0, refine=0.0)
             q.result = (q.record, T_pnp, T_pnp, q.times)
 
@@ -364,6 +373,8 @@ class Localiser:
                                                             _finite_or_none(std_deg))
         # the covariance of the pose returned: the refinement's, or PnP's where it fell back
         returned = cov if status is Status.REFINED else res.covariance
+        if returned is not None and self.pose_floor is not None:
+            returned = self.pose_floor.add_to(returned, status is Status.REFINED)
         if returned is not None and np.all(np.isfinite(returned)):
             record["covariance"] = np.asarray(returned, np.float64).tolist()
         q.result = (record, T_pnp, (T_cand if status is Status.REFINED else T_pnp), q.times)
@@ -411,14 +422,13 @@ def covariance_calibration(T_gt, T_est, covariance) -> tuple[float, float] | Non
     first, :mod:`jaxloc.refine.covariance`): with ``T_cam_world_gt = exp(eps) T_cam_world_est``,
     ``d2 = eps^T Sigma^-1 eps``; the truth lies in the 95 % ellipsoid when ``d2`` is at most
     :data:`COVERAGE_CHI2_6DOF_95`. None without a covariance or ground truth."""
-    from jaxloc.geometry import se3_log
     from jaxloc.pnp import pose_std
+    from jaxloc.pose_floor import tangent_error
 
     if T_gt is None or T_est is None or covariance is None:
         return None
     cov = np.asarray(covariance, np.float64)
-    eps = np.asarray(se3_log(np.linalg.inv(np.asarray(T_gt, np.float64))
-                             @ np.asarray(T_est, np.float64)), np.float64)
+    eps = tangent_error(T_gt, T_est)
     try:
         d2 = float(eps @ np.linalg.solve(cov, eps))
     except np.linalg.LinAlgError:
@@ -569,7 +579,7 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
              max_queries: int | None = None, progress: bool = True, mesh=None,
-             batch_size: int = 1, retrieval_index=None) -> dict:
+             batch_size: int = 1, retrieval_index=None, holdout_frames=None) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
     a map of other references or features is refused first (:func:`check_map_fits`).
 
@@ -578,7 +588,11 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     processes (:func:`jaxloc.distributed.initialize`) each localises its share of the queries
     (:func:`jaxloc.distributed.process_share`) into its own ``out_dir``; process 0 gathers
     every record and writes the outputs, the others return the same results and write
-    only their records."""
+    only their records.
+
+    ``holdout_frames``: the map's held-out references; given, each returned pose's covariance
+    gets the map's own error added, calibrated on them (:mod:`jaxloc.pose_floor`, kept in
+    ``out_dir/pose_floor.json``)."""
     import jax
     from tqdm import tqdm
 
@@ -593,7 +607,11 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     check_map_fits(nmap, scene, extractor)
     loc = Localiser(nmap, extractor, config, refine_config, mesh=mesh, batch_size=batch_size,
                     retrieval_index=retrieval_index)
-    _check_resumable(qdir, _run_identity(scene, nmap, extractor, config, loc.refine_config))
+    identity = _run_identity(scene, nmap, extractor, config, loc.refine_config)
+    if holdout_frames:
+        loc.pose_floor = _pose_floor(loc, holdout_frames, out_dir)
+        identity["pose_floor"] = loc.pose_floor.to_json()
+    _check_resumable(qdir, identity)
     mine = distributed.process_share(len(queries))
     records = _read_records(qdir, queries, mine)
     todo = [i for i in mine if i not in records]
@@ -653,6 +671,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     results["s_per_query_stages"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in timed]))
                                      for k in STAGES} if timed else {}
     results.update(covariance_figures(ordered))
+    results["pose_floor"] = None if loc.pose_floor is None else loc.pose_floor.to_json()
     results["queries_per_s"] = len(todo) / loop_s if todo and jax.process_count() == 1 else None
     results["devices"] = 1 if mesh is None else int(mesh.devices.size)
     results["processes"] = jax.process_count()
@@ -695,6 +714,27 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
                           "t_err_m": r.get("t_err_m")} for f, r in zip(queries, ordered)],
                         title=f"{scene.name} ({len(ordered)} queries)")
     return results
+
+
+def _pose_floor(loc: Localiser, frames, out_dir: Path):
+    """The floor of ``out_dir/pose_floor.json``, else calibrated by localising ``frames``
+    (the map's held-out references) with ``loc`` and written there."""
+    from jaxloc import distributed, pose_floor
+
+    path = out_dir / pose_floor.FLOOR_JSON
+    if path.is_file():
+        return pose_floor.PoseFloor.from_json(json.loads(path.read_text()))
+    records = []
+    for batch in distributed.chunks(frames, loc.batch_size):
+        for rec, T_pnp, T_ref, _ in loc.localise_batch(batch):
+            rec["T_world_cam_pnp"], rec["T_world_cam"] = T_pnp, T_ref
+            records.append(rec)
+    floor = pose_floor.floor_from_records(records, frames)
+    _write_json(path, floor.to_json())
+    print(f"map's own error from {floor.num_pnp} held-out references: camera-centre std floor "
+          f"{np.sqrt(3 * floor.pnp[0]) * 1e3:.2f} mm (PnP), "
+          f"{np.sqrt(3 * floor.refined[0]) * 1e3:.2f} mm (refined, {floor.num_refined} kept)")
+    return floor
 
 
 def _read_records(qdir: Path, queries, indices) -> dict[int, dict]:
@@ -825,10 +865,14 @@ def _run(args: argparse.Namespace) -> int:
             args.dataset, scene.name, args.seed, args.features, args.preset))
     mesh = distributed.local_mesh(args.devices)
     batch = args.batch_size or mesh.devices.size
+    from jaxloc.pose_floor import holdout_frames
+
+    holdout = holdout_frames(Path(args.map) if args.map else map_cache_dir(
+        args.dataset, scene.name, args.seed, args.features, args.preset), scene)
     results = evaluate(scene, nmap, extractor, process_out_dir(Path(args.out)), cfg,
                        refine_config=rcfg, max_queries=args.max_queries,
                        mesh=None if mesh.devices.size == 1 and batch == 1 else mesh,
-                       batch_size=batch, retrieval_index=index)
+                       batch_size=batch, retrieval_index=index, holdout_frames=holdout)
     if jax.process_index() != 0:
         print(f"process {jax.process_index()}: records in {process_out_dir(Path(args.out))}; "
               "process 0 writes the outputs")

@@ -1,0 +1,129 @@
+"""The map's own error as a floor under a pose's covariance, measured on its held-out references.
+
+A pose's covariance (PnP's from the keypoint noise, :func:`jaxloc.pnp.pose_covariance`; the
+refinement's from the warping residuals, :mod:`jaxloc.refine.covariance`) is the noise of one
+query's measurements against the map, with the map taken as exact. It is not: its points and
+colours carry the errors of the references' depth, poses, exposure and depth-to-colour
+registration, and such an error moves every query localised against that part of the map
+alike. A query's own residuals cannot show it (the pose absorbs a shared error); the map's
+held-out references can: their poses are known and they fed neither the field nor the points
+(:func:`jaxloc.train.split_references`), so localised like queries, their errors exceed what
+their covariances predict by the map's share.
+
+Model, per held-out frame j with tangent error ``eps_j`` (left perturbation of
+``T_cam_world``, translation first: ``T_cam_world_gt = exp(eps) T_cam_world_est``) and
+predicted covariance ``Sigma_j``: ``eps_j = e_j + m_j`` with ``e_j ~ N(0, Sigma_j)`` and the
+map's error ``m_j ~ N(0, diag(s_t^2 I_3, s_r^2 I_3))`` independent of it (isotropic: nothing
+in a map singles out a direction). Then ``E |eps_t|^2 = tr Sigma_t + 3 s_t^2``, and the
+method-of-moments estimate over the k frames is
+
+    s_t^2 = max(0, sum_j (|eps_t,j|^2 - tr Sigma_t,j) / (3 k)),
+
+the same for the rotation block. A query's reported covariance is ``Sigma + diag(s_t^2 I_3,
+s_r^2 I_3)``: the two errors add in quadrature. Adding the same isotropic floor to every query
+keeps the order of their predicted camera-centre stds.
+
+PnP poses and refined poses get floors of their own (a refined pose inherits the map's
+colour errors, a PnP pose its point positions): the refined floor from the held-out frames
+whose refinement was kept, the PnP floor from all of them; with none kept, refined poses get
+the PnP floor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from jaxtyping import Float
+
+FLOOR_JSON = "pose_floor.json"
+"""File (in an eval's ``--out``) holding the floor calibrated for that run's map."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseFloor:
+    """Per-axis variances ``(s_t^2 in m^2, s_r^2 in rad^2)`` added to the covariance of a PnP
+    pose and of a refined one, and how many held-out frames measured each."""
+
+    pnp: tuple[float, float]
+    refined: tuple[float, float]
+    num_pnp: int
+    num_refined: int
+
+    def add_to(self, covariance: Float[np.ndarray, "6 6"], refined: bool) -> np.ndarray:
+        """``covariance`` (6, 6, translation first) plus this floor, in quadrature."""
+        var_t, var_r = self.refined if refined else self.pnp
+        return np.asarray(covariance, np.float64) + np.diag([var_t] * 3 + [var_r] * 3)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "PoseFloor":
+        return cls(pnp=tuple(d["pnp"]), refined=tuple(d["refined"]),
+                   num_pnp=int(d["num_pnp"]), num_refined=int(d["num_refined"]))
+
+
+def tangent_error(T_world_cam_gt: Float[np.ndarray, "4 4"],
+                  T_world_cam_est: Float[np.ndarray, "4 4"]) -> np.ndarray:
+    """(6,) ``eps`` with ``T_cam_world_gt = exp(eps) T_cam_world_est`` (translation first)."""
+    from jaxloc.geometry import se3_log
+
+    return np.asarray(se3_log(np.linalg.inv(np.asarray(T_world_cam_gt, np.float64))
+                              @ np.asarray(T_world_cam_est, np.float64)), np.float64)
+
+
+def excess_variance(eps: Float[np.ndarray, "k 6"],
+                    covariances: Float[np.ndarray, "k 6 6"]) -> tuple[float, float]:
+    """``(s_t^2, s_r^2)``: the per-axis variance of the errors ``eps`` beyond what their
+    ``covariances`` predict (method of moments, module docstring); (0, 0) for no frames."""
+    eps, cov = np.asarray(eps, np.float64), np.asarray(covariances, np.float64)
+    if len(eps) == 0:
+        return 0.0, 0.0
+    out = []
+    for block in (slice(0, 3), slice(3, 6)):
+        seen = np.sum(eps[:, block] ** 2)
+        predicted = np.sum(np.trace(cov[:, block, block], axis1=1, axis2=2))
+        out.append(max(0.0, float(seen - predicted) / (3 * len(eps))))
+    return out[0], out[1]
+
+
+def floor_from_records(records: Sequence[dict], frames) -> PoseFloor:
+    """The floor from the held-out ``frames`` (ground-truth poses) and their localisation
+    records (:meth:`jaxloc.eval.Localiser.localise` made without a floor: ``T_world_cam_pnp``
+    / ``covariance_pnp`` and, where the refinement was kept, ``T_world_cam`` /
+    ``covariance``)."""
+    from jaxloc.status import Status
+
+    pnp, refined = ([], []), ([], [])
+    for rec, frame in zip(records, frames):
+        if rec.get("T_world_cam_pnp") is not None and rec.get("covariance_pnp") is not None:
+            pnp[0].append(tangent_error(frame.T_world_cam, rec["T_world_cam_pnp"]))
+            pnp[1].append(rec["covariance_pnp"])
+        if rec.get("status") == Status.REFINED.value and rec.get("covariance") is not None:
+            refined[0].append(tangent_error(frame.T_world_cam, rec["T_world_cam"]))
+            refined[1].append(rec["covariance"])
+
+    def floor(eps, cov):
+        return excess_variance(np.reshape(eps, (-1, 6)), np.reshape(cov, (-1, 6, 6)))
+
+    floor_pnp = floor(*pnp)
+    return PoseFloor(pnp=floor_pnp, refined=floor(*refined) if refined[0] else floor_pnp,
+                     num_pnp=len(pnp[0]), num_refined=len(refined[0]))
+
+
+def holdout_frames(run_dir: Path, scene) -> list:
+    """The scene's references that the map in ``run_dir`` held out (``train.json``'s
+    ``holdout_frames``); empty for a map that records none."""
+    path = Path(run_dir) / "train.json"
+    if not path.is_file():
+        return []
+    names = set(json.loads(path.read_text()).get("holdout_frames") or ())
+    return [f for f in scene.references if f.name in names]
+
+
+__all__ = ["PoseFloor", "FLOOR_JSON", "tangent_error", "excess_variance", "floor_from_records",
+           "holdout_frames"]

@@ -1,0 +1,134 @@
+"""Tests of the map's error floor under a pose's covariance (jaxloc.pose_floor)."""
+
+import dataclasses
+import types
+
+import numpy as np
+
+from jaxloc.eval import COVERAGE_CHI2_6DOF_95
+from jaxloc.geometry import se3_exp
+from jaxloc.pnp import pose_std
+from jaxloc.pose_floor import PoseFloor, excess_variance, floor_from_records, tangent_error
+from jaxloc.status import Status
+
+_MC_COVERAGE_TOL = 0.02  # 3 binomial stds of a 95 % share over the 4000 test draws, rounded up
+
+
+def _unit(rng, k):
+    v = rng.normal(size=(k, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_excess_variance_closed_form():
+    """Errors of norm a with a predicted variance trace b^2: the floor is (a^2 - b^2) / 3 per
+    axis, for either block; none where the prediction already exceeds the error."""
+    rng = np.random.default_rng(0)
+    k, a_t, b_t, a_r, b_r = 7, 0.012, 0.005, 0.02, 0.03
+    eps = np.concatenate([a_t * _unit(rng, k), a_r * _unit(rng, k)], 1)
+    cov = np.broadcast_to(np.diag([b_t**2 / 3] * 3 + [b_r**2 / 3] * 3), (k, 6, 6))
+    var_t, var_r = excess_variance(eps, cov)
+    np.testing.assert_allclose(var_t, (a_t**2 - b_t**2) / 3, rtol=1e-12)
+    assert var_r == 0.0
+    assert excess_variance(np.zeros((0, 6)), np.zeros((0, 6, 6))) == (0.0, 0.0)
+
+
+def test_floor_adds_in_quadrature():
+    """The floored covariance's camera-centre std is sqrt(std^2 + 3 s_t^2)."""
+    cov = np.diag([1e-6, 4e-6, 9e-6, 1e-4, 1e-4, 1e-4])
+    floor = PoseFloor(pnp=(2e-5, 3e-5), refined=(1e-6, 1e-6), num_pnp=3, num_refined=0)
+    std_t = pose_std(floor.add_to(cov, refined=False))[0]
+    np.testing.assert_allclose(std_t, np.sqrt(14e-6 + 3 * 2e-5), rtol=1e-12)
+    np.testing.assert_allclose(floor.add_to(cov, refined=True)[3, 3], 1e-4 + 1e-6, rtol=1e-12)
+    assert PoseFloor.from_json(floor.to_json()) == floor
+
+
+def _random_covariances(rng, k):
+    """Anisotropic 6x6 covariances whose scale spans a decade (queries differ in how well
+    their matches constrain them)."""
+    A = rng.normal(size=(k, 6, 6)) * np.array([1e-3] * 3 + [2e-3] * 3)[:, None]
+    return (A @ A.transpose(0, 2, 1)) * rng.uniform(0.1, 1.0, (k, 1, 1))
+
+
+def _draws(rng, covs, s_t, s_r):
+    e = np.stack([rng.multivariate_normal(np.zeros(6), c) for c in covs])
+    m = rng.normal(size=(len(covs), 6)) * np.array([s_t] * 3 + [s_r] * 3)
+    return e + m
+
+
+def test_floor_restores_the_95_coverage_of_a_known_map_error():
+    """Monte Carlo: each query's error is its measurement noise (its covariance) plus a map
+    error of known per-axis std. The floor estimated on held-out draws recovers that std, and
+    the floored 95 % ellipsoids hold the truth for 95 % of new draws; unfloored, far fewer."""
+    rng = np.random.default_rng(1)
+    s_t, s_r = 4e-3, 3e-3
+    held_covs = _random_covariances(rng, 400)
+    var_t, var_r = excess_variance(_draws(rng, held_covs, s_t, s_r), held_covs)
+    np.testing.assert_allclose(np.sqrt([var_t, var_r]), [s_t, s_r], rtol=0.1)
+    floor = PoseFloor(pnp=(var_t, var_r), refined=(var_t, var_r), num_pnp=400, num_refined=400)
+
+    covs = _random_covariances(rng, 4000)
+    eps = _draws(rng, covs, s_t, s_r)
+
+    def coverage(cov_of):
+        d2 = [e @ np.linalg.solve(cov_of(c), e) for e, c in zip(eps, covs)]
+        return np.mean(np.array(d2) <= COVERAGE_CHI2_6DOF_95)
+
+    assert abs(coverage(lambda c: floor.add_to(c, refined=False)) - 0.95) < _MC_COVERAGE_TOL
+    assert coverage(lambda c: c) < 0.6
+
+
+def test_floor_from_records_per_source():
+    """Held-out records: the PnP floor from every PnP pose, the refined one from the kept
+    refinements only, the PnP floor for refined poses when none was kept."""
+    rng = np.random.default_rng(2)
+    T_world_cam_gt = np.asarray(se3_exp(np.array([0.3, -0.1, 2.0, 0.2, 0.5, -0.3])), np.float64)
+    frames = [types.SimpleNamespace(T_world_cam=T_world_cam_gt)] * 4
+
+    def est(eps):  # T_cam_world_gt = exp(eps) T_cam_world_est
+        return T_world_cam_gt @ np.asarray(se3_exp(eps), np.float64)
+
+    eps_pnp = np.concatenate([0.01 * _unit(rng, 4), 0.004 * _unit(rng, 4)], 1)
+    eps_ref = np.concatenate([0.002 * _unit(rng, 4), 0.001 * _unit(rng, 4)], 1)
+    for e in eps_pnp:
+        np.testing.assert_allclose(tangent_error(T_world_cam_gt, est(e)), e, atol=1e-9)
+    zero = np.zeros((6, 6)).tolist()
+    statuses = [Status.REFINED, Status.REFINED, Status.FALLBACK_INCONSISTENT, Status.PNP_ONLY]
+    records = [{"status": s.value, "T_world_cam_pnp": est(ep), "covariance_pnp": zero,
+                "T_world_cam": est(er) if s is Status.REFINED else est(ep), "covariance": zero}
+               for s, ep, er in zip(statuses, eps_pnp, eps_ref)]
+    floor = floor_from_records(records, frames)
+    np.testing.assert_allclose(floor.pnp, [0.01**2 / 3, 0.004**2 / 3], rtol=1e-6)
+    np.testing.assert_allclose(floor.refined, [0.002**2 / 3, 0.001**2 / 3], rtol=1e-6)
+    assert (floor.num_pnp, floor.num_refined) == (4, 2)
+    for r in records:
+        r["status"] = Status.FALLBACK_INCONSISTENT.value
+    assert floor_from_records(records, frames).refined == floor.pnp
+
+
+
+def test_localiser_reports_the_floored_covariance_of_the_returned_pose():
+    """A Localiser with a floor: the returned pose's covariance (PnP's with refinement off,
+    the refinement's where it is kept, PnP's where it falls back) is the measured one plus
+    the floor of its source; ``covariance_pnp`` stays as measured."""
+    from test_degenerate import _T_world_cam, _exact_localiser, _frame, _refine_result
+
+    from jaxloc.eval import Localiser
+    from jaxloc.refine import STATUS_REFINED
+
+    floor = PoseFloor(pnp=(1e-4, 2e-4), refined=(1e-6, 2e-6), num_pnp=3, num_refined=1)
+    cov_refined = np.eye(6) * 1e-7
+    T_far = _T_world_cam()
+    T_far[:3, 3] += [0.05, 0.0, 0.0]  # inconsistent with the inliers: falls back to PnP
+    for refine, out, want_refined in (
+            (False, None, False),
+            (True, _refine_result(_T_world_cam(), STATUS_REFINED, cov_refined), True),
+            (True, _refine_result(T_far, STATUS_REFINED, cov_refined), False)):
+        loc = _exact_localiser(out, refine=refine)
+        loc.pose_floor = floor
+        if want_refined:  # the float32 stub pose is a hair off the exact matches' own
+            loc.config = dataclasses.replace(loc.config, check_consistency=False)
+        rec, *_ = Localiser.localise(loc, _frame())
+        assert (rec["status"] == Status.REFINED) == want_refined
+        measured = cov_refined if want_refined else np.array(rec["covariance_pnp"])
+        np.testing.assert_allclose(rec["covariance"], floor.add_to(measured, want_refined),
+                                   rtol=1e-6, atol=1e-12)
