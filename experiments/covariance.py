@@ -34,7 +34,7 @@ def _localise(dataset, data_dir, map_dir, out, max_queries):
     from jaxloc.data import load_scene
     from jaxloc.eval import EvalConfig, cached_map, evaluate
     from jaxloc.features import get_extractor
-    from jaxloc.pose_floor import PoseFloor, holdout_frames
+    from jaxloc.pose_floor import PoseFloor
 
     scene = load_scene(dataset, data_dir=data_dir)
     ex = get_extractor("sift")
@@ -42,11 +42,10 @@ def _localise(dataset, data_dir, map_dir, out, max_queries):
         nmap, map_dir = cached_map(dataset, scene, ex)
     else:
         nmap = neural_map.load_map(Path(map_dir))
-    held = holdout_frames(map_dir, scene)
     results = evaluate(scene, nmap, ex, out, EvalConfig(), max_queries=max_queries,
-                       progress=False, holdout_frames=held)
+                       progress=False, map_dir=map_dir)
     records = [json.loads(p.read_text()) for p in sorted((out / "queries").glob("[0-9]*.json"))]
-    return records, PoseFloor.from_json(results["pose_floor"]), map_dir, len(held)
+    return records, PoseFloor.from_json(results["pose_floor"]), map_dir
 
 
 def _scores(records, floor, T_world_cam_gt: dict):
@@ -119,15 +118,16 @@ def main(argv=None):
                                               ("synthetic", "synthetic", None, args.synthetic_map)):
         scene = load_scene(dataset, data_dir=data_dir)
         gt = {f.name: np.asarray(f.T_world_cam, np.float64) for f in scene.queries}
-        records, floor, used, n_held = _localise(dataset, data_dir, map_dir, out / dataset,
+        records, floor, used = _localise(dataset, data_dir, map_dir, out / dataset,
                                                  args.max_queries)
         kept = sum(r.get("status") == Status.REFINED.value for r in records)
         for name, cells in _scores(records, floor, gt).items():
             source = floor.refined if "returned" in name and kept else floor.pnp
             lines.append(f"| {label} | {name} | {len(records)} ({kept}) | "
                          f"{np.sqrt(3 * source[0]) * 1e3:.2f} | " + " | ".join(cells) + " |")
-        notes.append(f"- {label}: map `{used}`; floor from {n_held} held-out references "
-                     f"({floor.num_pnp} localised by PnP, {floor.num_refined} refinements kept).")
+        notes.append(f"- {label}: map `{used}`; floor from {floor.num_pnp} references of known "
+                     f"pose localised by PnP (held-out ones and training ones left out), "
+                     f"{floor.num_refined} held-out refinements kept.")
         print("\n".join(lines), flush=True)
     notes.append("- 'returned' is the pose eval reports (the refined one where kept, else PnP's); "
                  "its floor column shows the refined floor where any refinement was kept (the PnP "

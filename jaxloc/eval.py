@@ -166,6 +166,21 @@ class Localiser:
         """
         return self.localise_batch([frame])[0]
 
+    def localise_without(self, frame, rows: np.ndarray) -> tuple:
+        """:meth:`localise` by PnP alone (no refinement, no retrieval) against the map without
+        the matchable points ``rows`` (rows of ``map_desc``): a reference localised as if its
+        own points were not in the map (leave one out, :mod:`jaxloc.pose_floor`)."""
+        mask = np.ones(len(self.keep), bool)
+        mask[rows] = False
+        kept = (self.match_map, self.config, self.retrieval)
+        self.match_map = self._match.prepare_map(self.map_desc, map_mask=mask,
+                                                 min_rows=len(self.keep))
+        self.config, self.retrieval = dataclasses.replace(self.config, refine=False), None
+        try:
+            return self.localise_batch([frame])[0]
+        finally:
+            self.match_map, self.config, self.retrieval = kept
+
     def localise_batch(self, frames) -> list[tuple]:
         """:meth:`localise` of each frame (at most ``batch_size``); a query that fails or
         raises gets its status (``Status.ERROR`` with the exception for the latter) and the
@@ -579,7 +594,7 @@ def _check_resumable(qdir: Path, identity: dict) -> None:
 
 def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_config=None,
              max_queries: int | None = None, progress: bool = True, mesh=None,
-             batch_size: int = 1, retrieval_index=None, holdout_frames=None) -> dict:
+             batch_size: int = 1, retrieval_index=None, map_dir=None) -> dict:
     """Localise the scene's queries (resuming from ``out_dir/queries``) and write all outputs;
     a map of other references or features is refused first (:func:`check_map_fits`).
 
@@ -590,8 +605,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     every record and writes the outputs, the others return the same results and write
     only their records.
 
-    ``holdout_frames``: the map's held-out references; given, each returned pose's covariance
-    gets the map's own error added, calibrated on them (:mod:`jaxloc.pose_floor`, kept in
+    ``map_dir``: the map's run folder; given, each returned pose's covariance gets the map's
+    own error added, calibrated on its references (:mod:`jaxloc.pose_floor`, kept in
     ``out_dir/pose_floor.json``)."""
     import jax
     from tqdm import tqdm
@@ -608,8 +623,9 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     loc = Localiser(nmap, extractor, config, refine_config, mesh=mesh, batch_size=batch_size,
                     retrieval_index=retrieval_index)
     identity = _run_identity(scene, nmap, extractor, config, loc.refine_config)
-    if holdout_frames:
-        loc.pose_floor = _pose_floor(loc, holdout_frames, out_dir)
+    if map_dir is not None:
+        loc.pose_floor = _pose_floor(loc, Path(map_dir), scene, out_dir)
+    if loc.pose_floor is not None:
         identity["pose_floor"] = loc.pose_floor.to_json()
     _check_resumable(qdir, identity)
     mine = distributed.process_share(len(queries))
@@ -716,23 +732,21 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     return results
 
 
-def _pose_floor(loc: Localiser, frames, out_dir: Path):
-    """The floor of ``out_dir/pose_floor.json``, else calibrated by localising ``frames``
-    (the map's held-out references) with ``loc`` and written there."""
-    from jaxloc import distributed, pose_floor
+def _pose_floor(loc: Localiser, map_dir: Path, scene, out_dir: Path):
+    """The floor of ``out_dir/pose_floor.json``, else calibrated on the map's references
+    (:func:`jaxloc.pose_floor.calibrate`) and written there; None for a map with no
+    held-out references."""
+    from jaxloc import pose_floor
 
     path = out_dir / pose_floor.FLOOR_JSON
     if path.is_file():
         return pose_floor.PoseFloor.from_json(json.loads(path.read_text()))
-    records = []
-    for batch in distributed.chunks(frames, loc.batch_size):
-        for rec, T_pnp, T_ref, _ in loc.localise_batch(batch):
-            rec["T_world_cam_pnp"], rec["T_world_cam"] = T_pnp, T_ref
-            records.append(rec)
-    floor = pose_floor.floor_from_records(records, frames)
+    floor = pose_floor.calibrate(loc, map_dir, scene)
+    if floor is None:
+        return None
     _write_json(path, floor.to_json())
-    print(f"map's own error from {floor.num_pnp} held-out references: camera-centre std floor "
-          f"{np.sqrt(3 * floor.pnp[0]) * 1e3:.2f} mm (PnP), "
+    print(f"map's own error from {floor.num_pnp} references with known poses: camera-centre std "
+          f"floor {np.sqrt(3 * floor.pnp[0]) * 1e3:.2f} mm (PnP), "
           f"{np.sqrt(3 * floor.refined[0]) * 1e3:.2f} mm (refined, {floor.num_refined} kept)")
     return floor
 
@@ -857,22 +871,19 @@ def _run(args: argparse.Namespace) -> int:
                      ransac_tight_threshold_px=args.ransac_tight_threshold or None,
                      refine=not args.no_refine, retrieval_k=args.retrieval_k)
     rcfg = refine_config_from_args(args)
+    map_dir = Path(args.map) if args.map else map_cache_dir(
+        args.dataset, scene.name, args.seed, args.features, args.preset)
     index = None
     if args.retrieval_k:
         from jaxloc.retrieval import load_index
 
-        index = load_index(Path(args.map) if args.map else map_cache_dir(
-            args.dataset, scene.name, args.seed, args.features, args.preset))
+        index = load_index(map_dir)
     mesh = distributed.local_mesh(args.devices)
     batch = args.batch_size or mesh.devices.size
-    from jaxloc.pose_floor import holdout_frames
-
-    holdout = holdout_frames(Path(args.map) if args.map else map_cache_dir(
-        args.dataset, scene.name, args.seed, args.features, args.preset), scene)
     results = evaluate(scene, nmap, extractor, process_out_dir(Path(args.out)), cfg,
                        refine_config=rcfg, max_queries=args.max_queries,
                        mesh=None if mesh.devices.size == 1 and batch == 1 else mesh,
-                       batch_size=batch, retrieval_index=index, holdout_frames=holdout)
+                       batch_size=batch, retrieval_index=index, map_dir=map_dir)
     if jax.process_index() != 0:
         print(f"process {jax.process_index()}: records in {process_out_dir(Path(args.out))}; "
               "process 0 writes the outputs")

@@ -348,6 +348,13 @@ def pose_covariance(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_world: n
     perturbation of ``T_world_cam`` in camera axes, so the trace of the translation block is
     the variance of the camera centre. All +inf when the matches do not fix the pose (fewer
     than 4, points behind the camera, or J^T J singular, e.g. collinear points).
+
+    Keypoint errors are not independent: the matches in one part of the image share the map's
+    error there (one misregistered surface, one badly exposed reference) and the query's
+    (rolling shutter, blur). So the estimate is the larger, by camera-centre variance, of the
+    one above and the block-clustered sandwich ``H^-1 M H^-1`` of the signed residuals
+    (:mod:`jaxloc.refine.covariance`, the same pixel blocks), which keeps whatever correlation
+    lives within a block and reduces to the i.i.d. estimate where there is none.
     """
     if len(uv_pixels) < 4:
         return np.full((6, 6), np.inf)
@@ -361,7 +368,28 @@ def pose_covariance(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_world: n
     info_n = info / np.outer(scale, scale)
     if not np.all(np.isfinite(info_n)) or np.linalg.cond(info_n) > 1e12:
         return np.full((6, 6), np.inf)
-    return noise**2 * np.linalg.inv(info_n) / np.outer(scale, scale)
+    info_inv = np.linalg.inv(info_n) / np.outer(scale, scale)
+    iid = noise**2 * info_inv
+    sandwich = info_inv @ _block_meat(T_cam_world, uv_pixels, xyz_world, K, J) @ info_inv
+    return sandwich if np.trace(sandwich[:3, :3]) > np.trace(iid[:3, :3]) else iid
+
+
+def _block_meat(T_cam_world, uv_pixels, xyz_world, K, J) -> np.ndarray:
+    """``M = G / (G - 1) sum_b g_b g_b^T`` with ``g_b = sum_{i in b} J_i^T r_i`` over the
+    pixel blocks of :data:`jaxloc.refine.covariance.BLOCK_PX` (G occupied blocks), ``r_i``
+    the signed reprojection residuals and ``J`` their stacked (2M, 6) Jacobian."""
+    from jaxloc.refine.covariance import BLOCK_PX
+
+    xyz_cam = xyz_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    proj = (xyz_cam @ np.asarray(K, np.float64).T)
+    proj = proj[:, :2] / proj[:, 2:3]
+    g = np.einsum("mki,mk->mi", J.reshape(-1, 2, 6), uv_pixels - proj)     # (M, 6)
+    block = np.floor(np.asarray(uv_pixels) / BLOCK_PX).astype(np.int64)
+    _, ids = np.unique(block[:, 0] + (1 << 20) * block[:, 1], return_inverse=True)
+    gb = np.zeros((ids.max() + 1, 6))
+    np.add.at(gb, ids.ravel(), g)
+    G = len(gb)
+    return gb.T @ gb * (G / max(G - 1, 1))
 
 
 def pose_std(covariance: np.ndarray) -> tuple[float, float]:

@@ -8,7 +8,9 @@ registration, and such an error moves every query localised against that part of
 alike. A query's own residuals cannot show it (the pose absorbs a shared error); the map's
 held-out references can: their poses are known and they fed neither the field nor the points
 (:func:`jaxloc.train.split_references`), so localised like queries, their errors exceed what
-their covariances predict by the map's share.
+their covariances predict by the map's share. The training references add many more frames
+for PnP poses, each localised against the map without its own keypoint points (leave one out:
+its neighbours' points, with their own depth errors, are what a query matches).
 
 Model, per held-out frame j with tangent error ``eps_j`` (left perturbation of
 ``T_cam_world``, translation first: ``T_cam_world_gt = exp(eps) T_cam_world_est``) and
@@ -41,6 +43,9 @@ from jaxtyping import Float
 
 FLOOR_JSON = "pose_floor.json"
 """File (in an eval's ``--out``) holding the floor calibrated for that run's map."""
+MAX_LEAVE_ONE_OUT = 48
+"""Training references localised leave-one-out per calibration: bounds its time on a large
+map; the method-of-moments estimate's relative error shrinks as 1 / sqrt(3 k)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,15 +120,52 @@ def floor_from_records(records: Sequence[dict], frames) -> PoseFloor:
                      num_pnp=len(pnp[0]), num_refined=len(refined[0]))
 
 
-def holdout_frames(run_dir: Path, scene) -> list:
-    """The scene's references that the map in ``run_dir`` held out (``train.json``'s
-    ``holdout_frames``); empty for a map that records none."""
+def split_frames(run_dir: Path, scene) -> tuple[list, list]:
+    """(training references, held-out references) of the map in ``run_dir``, by
+    ``train.json``'s ``holdout_frames``; both empty for a map that records none."""
     path = Path(run_dir) / "train.json"
     if not path.is_file():
-        return []
+        return [], []
     names = set(json.loads(path.read_text()).get("holdout_frames") or ())
-    return [f for f in scene.references if f.name in names]
+    if not names:
+        return [], []
+    return ([f for f in scene.references if f.name not in names],
+            [f for f in scene.references if f.name in names])
 
 
-__all__ = ["PoseFloor", "FLOOR_JSON", "tangent_error", "excess_variance", "floor_from_records",
-           "holdout_frames"]
+def calibrate(localiser, run_dir: Path, scene,
+              max_leave_one_out: int = MAX_LEAVE_ONE_OUT) -> PoseFloor | None:
+    """The floor of the map in ``run_dir`` (module docstring), None when it records no
+    held-out references. The held-out references are localised by ``localiser``'s whole
+    pipeline (a floor for PnP and refined poses); up to ``max_leave_one_out`` training
+    references, evenly spaced, by PnP against the map without their own keypoint points
+    (``RUN/retrieval.npz`` names each point's source reference): they are in the field, so
+    they calibrate the PnP floor only, with many more frames than are held out."""
+    from jaxloc.distributed import chunks
+    from jaxloc.retrieval import INDEX_FILE, load_index
+
+    train, held = split_frames(run_dir, scene)
+    if not held:
+        return None
+    records, frames = [], []
+    for batch in chunks(held, localiser.batch_size):
+        for rec, T_pnp, T_ref, _ in localiser.localise_batch(batch):
+            rec["T_world_cam_pnp"], rec["T_world_cam"] = T_pnp, T_ref
+            records.append(rec)
+    frames += held
+    index = load_index(run_dir) if (Path(run_dir) / INDEX_FILE).is_file() else None
+    if index is not None and index.num_refs == len(train):
+        rows_of = localiser._row_of_point[index.point_index]  # -1: not matchable
+        picks = np.unique(np.linspace(0, len(train) - 1, min(max_leave_one_out, len(train)))
+                          .round().astype(int))
+        for j in picks:
+            rec, T_pnp, _, _ = localiser.localise_without(
+                train[j], rows_of[(index.point_ref == j) & (rows_of >= 0)])
+            rec["T_world_cam_pnp"] = T_pnp
+            records.append(rec)
+            frames.append(train[j])
+    return floor_from_records(records, frames)
+
+
+__all__ = ["PoseFloor", "FLOOR_JSON", "MAX_LEAVE_ONE_OUT", "tangent_error", "excess_variance",
+           "floor_from_records", "split_frames", "calibrate"]

@@ -311,6 +311,42 @@ def test_pose_covariance_predicts_the_least_squares_spread():
     assert np.sqrt(np.mean(np.square(d_r))) == pytest.approx(std_deg, rel=0.15)
 
 
+def test_pose_covariance_predicts_the_spread_under_block_correlated_noise():
+    """Monte Carlo: keypoint noise shared by the matches of each 32 px block (a map error
+    moving neighbours together) scatters least-squares poses far beyond the i.i.d. estimate;
+    the block sandwich predicts the scatter (camera centre, RMS)."""
+    import cv2
+
+    from jaxloc.pnp import pose_covariance, pose_std, projection_jacobian
+    from jaxloc.refine.covariance import BLOCK_PX
+
+    rng = np.random.default_rng(13)
+    _, xyz, T_world_cam, _ = _matches(13, m=3000, outlier_ratio=0.0)
+    T_cam_world = np.linalg.inv(T_world_cam)
+    K = CAMERA.K()
+    rvec0 = cv2.Rodrigues(T_cam_world[:3, :3])[0]
+    uv0 = cv2.projectPoints(xyz, rvec0, T_cam_world[:3, 3], K, None)[0].reshape(-1, 2)
+    b = np.floor(uv0 / BLOCK_PX).astype(int)
+    _, block = np.unique(b[:, 0] + 1000 * b[:, 1], return_inverse=True)
+    J = projection_jacobian(T_cam_world, xyz, K).reshape(-1, 6)
+    d_t, predicted, iid = [], [], []
+    for _ in range(150):
+        uv = uv0 + rng.normal(size=(block.max() + 1, 2))[block] + 0.2 * rng.normal(size=uv0.shape)
+        rvec, tvec = cv2.solvePnPRefineLM(xyz, uv, K, None, rvec0.copy(),
+                                          T_cam_world[:3, 3].reshape(3, 1).copy())
+        R = cv2.Rodrigues(rvec)[0]
+        d_t.append(np.linalg.norm(-R.T @ tvec.ravel() - T_world_cam[:3, 3]))
+        T_fit = np.eye(4)
+        T_fit[:3, :3], T_fit[:3, 3] = R, tvec.ravel()
+        predicted.append(pose_std(pose_covariance(T_fit, uv, xyz, K, min_noise_px=0.0))[0])
+        r = np.linalg.norm(uv - cv2.projectPoints(xyz, rvec, tvec, K, None)[0].reshape(-1, 2), axis=1)
+        noise = np.median(r) / np.sqrt(2 * np.log(2))
+        iid.append(np.sqrt(np.trace(noise**2 * np.linalg.inv(J.T @ J)[:3, :3])))
+    rms = np.sqrt(np.mean(np.square(d_t)))
+    assert np.mean(iid) < 0.5 * rms
+    assert 0.6 * rms < np.mean(predicted) < 1.6 * rms
+
+
 def test_pose_covariance_is_infinite_without_a_unique_pose():
     from jaxloc.pnp import pose_covariance, pose_std
 

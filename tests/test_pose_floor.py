@@ -132,3 +132,23 @@ def test_localiser_reports_the_floored_covariance_of_the_returned_pose():
         measured = cov_refined if want_refined else np.array(rec["covariance_pnp"])
         np.testing.assert_allclose(rec["covariance"], floor.add_to(measured, want_refined),
                                    rtol=1e-6, atol=1e-12)
+
+
+def test_localise_without_leaves_out_the_given_points_only_for_that_call():
+    """Leave one out: the frame is matched against the map without the given rows, by PnP
+    alone; the Localiser's map and configuration are as before afterwards."""
+    from test_degenerate import _exact_localiser, _frame, _map_points
+
+    from jaxloc.eval import Localiser
+
+    _, _, desc = _map_points()
+    loc = _exact_localiser(refine=True)
+    loc.keep, loc.map_desc, loc.retrieval = np.arange(len(desc)), desc, None
+    full, config = loc.match_map, loc.config
+    rec, T_pnp, T_ref, _ = Localiser.localise_without(loc, _frame(), np.arange(150))
+    # the left-out points' keypoints match elsewhere at random: a chance inlier or two at most
+    assert len(desc) - 150 <= rec["inliers"] <= len(desc) - 150 + 3
+    rec_all, *_ = Localiser.localise_without(loc, _frame(), np.arange(0))
+    assert rec_all["inliers"] == len(desc)
+    assert rec["status"] == Status.PNP_ONLY and T_ref is T_pnp
+    assert loc.match_map is full and loc.config is config
