@@ -85,7 +85,7 @@ def _scores(records, floor, T_world_cam_gt: dict):
             "PnP + map floor": score("T_world_cam_pnp", "pnp_t_err_m",
                                      lambda r: None if pnp(r) is None
                                      else floor.add_to(pnp(r), False)),
-            "returned, as measured (before)": score("T_world_cam", "t_err_m", returned_measured),
+            "returned, without the floor": score("T_world_cam", "t_err_m", returned_measured),
             "returned + map floor (eval now)": score("T_world_cam", "t_err_m",
                                                      lambda r: r.get("covariance"))}
 
@@ -129,6 +129,11 @@ def main(argv=None):
                      f"pose localised by PnP (held-out ones and training ones left out), "
                      f"{floor.num_refined} held-out refinements kept.")
         print("\n".join(lines), flush=True)
+    notes.append("- 'as measured' is this code's covariance without the floor: PnP's is the larger "
+                 "of the i.i.d. and the block-sandwich estimate (jaxloc.pnp.pose_covariance).")
+    notes.append("- A training reference left out has its nearest remaining references farther "
+                 "away than a query has (on an alternate split its neighbours are queries), so "
+                 "its PnP error, and the PnP floor, err large: the floor is conservative.")
     notes.append("- 'returned' is the pose eval reports (the refined one where kept, else PnP's); "
                  "its floor column shows the refined floor where any refinement was kept (the PnP "
                  "floor applies to the queries that fell back).")

@@ -352,9 +352,10 @@ def pose_covariance(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_world: n
     Keypoint errors are not independent: the matches in one part of the image share the map's
     error there (one misregistered surface, one badly exposed reference) and the query's
     (rolling shutter, blur). So the estimate is the larger, by camera-centre variance, of the
-    one above and the block-clustered sandwich ``H^-1 M H^-1`` of the signed residuals
-    (:mod:`jaxloc.refine.covariance`, the same pixel blocks), which keeps whatever correlation
-    lives within a block and reduces to the i.i.d. estimate where there is none.
+    one above and the block-clustered sandwich ``H^-1 M H^-1`` of the signed residuals of the
+    inliers within 3 noise sigmas (:mod:`jaxloc.refine.covariance`, the same pixel blocks),
+    which keeps whatever correlation lives within a block and reduces to the i.i.d. estimate
+    where there is none.
     """
     if len(uv_pixels) < 4:
         return np.full((6, 6), np.inf)
@@ -362,28 +363,42 @@ def pose_covariance(T_cam_world: np.ndarray, uv_pixels: np.ndarray, xyz_world: n
     if np.any(z <= _MIN_DEPTH) or not np.all(np.isfinite(err)):
         return np.full((6, 6), np.inf)
     noise = max(float(np.median(err)) / np.sqrt(2 * np.log(2)), min_noise_px)
-    J = projection_jacobian(T_cam_world, xyz_world, K).reshape(-1, 6)
+    J = projection_jacobian(T_cam_world, xyz_world, K)                        # (M, 2, 6)
+    info_inv = _inverse_information(J.reshape(-1, 6))
+    if info_inv is None:
+        return np.full((6, 6), np.inf)
+    iid = noise**2 * info_inv
+    # the sandwich on the inliers' core (within 3 noise sigmas): a near-miss match inside a
+    # wide RANSAC threshold is an outlier the polish did not fit, not correlated noise
+    core = err <= _TRIM_SIGMAS * noise
+    core_inv = _inverse_information(J[core].reshape(-1, 6)) if core.sum() >= 4 else None
+    if core_inv is None:
+        return iid
+    sandwich = core_inv @ _block_meat(T_cam_world, uv_pixels[core], xyz_world[core], K,
+                                      J[core]) @ core_inv
+    return sandwich if np.trace(sandwich[:3, :3]) > np.trace(iid[:3, :3]) else iid
+
+
+def _inverse_information(J: np.ndarray) -> np.ndarray | None:
+    """``(J^T J)^-1`` of a stacked (2M, 6) Jacobian, None where it is singular."""
     info = J.T @ J
     scale = np.sqrt(np.maximum(np.diag(info), 1e-300))  # equilibrate metres against radians
     info_n = info / np.outer(scale, scale)
     if not np.all(np.isfinite(info_n)) or np.linalg.cond(info_n) > 1e12:
-        return np.full((6, 6), np.inf)
-    info_inv = np.linalg.inv(info_n) / np.outer(scale, scale)
-    iid = noise**2 * info_inv
-    sandwich = info_inv @ _block_meat(T_cam_world, uv_pixels, xyz_world, K, J) @ info_inv
-    return sandwich if np.trace(sandwich[:3, :3]) > np.trace(iid[:3, :3]) else iid
+        return None
+    return np.linalg.inv(info_n) / np.outer(scale, scale)
 
 
 def _block_meat(T_cam_world, uv_pixels, xyz_world, K, J) -> np.ndarray:
     """``M = G / (G - 1) sum_b g_b g_b^T`` with ``g_b = sum_{i in b} J_i^T r_i`` over the
     pixel blocks of :data:`jaxloc.refine.covariance.BLOCK_PX` (G occupied blocks), ``r_i``
-    the signed reprojection residuals and ``J`` their stacked (2M, 6) Jacobian."""
+    the signed reprojection residuals and ``J`` their (M, 2, 6) Jacobian."""
     from jaxloc.refine.covariance import BLOCK_PX
 
     xyz_cam = xyz_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     proj = (xyz_cam @ np.asarray(K, np.float64).T)
     proj = proj[:, :2] / proj[:, 2:3]
-    g = np.einsum("mki,mk->mi", J.reshape(-1, 2, 6), uv_pixels - proj)     # (M, 6)
+    g = np.einsum("mki,mk->mi", J, uv_pixels - proj)                          # (M, 6)
     block = np.floor(np.asarray(uv_pixels) / BLOCK_PX).astype(np.int64)
     _, ids = np.unique(block[:, 0] + (1 << 20) * block[:, 1], return_inverse=True)
     gb = np.zeros((ids.max() + 1, 6))

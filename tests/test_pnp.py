@@ -282,6 +282,19 @@ def test_projection_jacobian_matches_finite_differences():
     np.testing.assert_allclose(projection_jacobian(T_cam_world, xyz, K), fd, rtol=1e-5, atol=1e-4)
 
 
+def _exact_projections(seed: int, m: int):
+    """A known pose and m points: (xyz_world, T_world_cam, T_cam_world, K, its OpenCV rvec,
+    the points' exact projections uv (m, 2))."""
+    import cv2
+
+    _, xyz, T_world_cam, _ = _matches(seed, m=m, outlier_ratio=0.0)
+    T_cam_world = np.linalg.inv(T_world_cam)
+    K = CAMERA.K()
+    rvec0 = cv2.Rodrigues(T_cam_world[:3, :3])[0]
+    uv0 = cv2.projectPoints(xyz, rvec0, T_cam_world[:3, 3], K, None)[0].reshape(-1, 2)
+    return xyz, T_world_cam, T_cam_world, K, rvec0, uv0
+
+
 def test_pose_covariance_predicts_the_least_squares_spread():
     """Monte Carlo: plain least-squares poses (LM from the true pose) on 1 px noise scatter as
     the Gauss-Newton covariance predicts (camera centre and rotation angle, RMS)."""
@@ -290,11 +303,7 @@ def test_pose_covariance_predicts_the_least_squares_spread():
     from jaxloc.pnp import pose_covariance, pose_std
 
     rng = np.random.default_rng(12)
-    _, xyz, T_world_cam, _ = _matches(12, m=60, outlier_ratio=0.0)
-    T_cam_world = np.linalg.inv(T_world_cam)
-    K = CAMERA.K()
-    rvec0 = cv2.Rodrigues(T_cam_world[:3, :3])[0]
-    uv0 = cv2.projectPoints(xyz, rvec0, T_cam_world[:3, 3], K, None)[0].reshape(-1, 2)
+    xyz, T_world_cam, T_cam_world, K, rvec0, uv0 = _exact_projections(12, 60)
     d_t, d_r, predicted = [], [], []
     for _ in range(200):
         uv = uv0 + rng.normal(size=uv0.shape)
@@ -321,11 +330,7 @@ def test_pose_covariance_predicts_the_spread_under_block_correlated_noise():
     from jaxloc.refine.covariance import BLOCK_PX
 
     rng = np.random.default_rng(13)
-    _, xyz, T_world_cam, _ = _matches(13, m=3000, outlier_ratio=0.0)
-    T_cam_world = np.linalg.inv(T_world_cam)
-    K = CAMERA.K()
-    rvec0 = cv2.Rodrigues(T_cam_world[:3, :3])[0]
-    uv0 = cv2.projectPoints(xyz, rvec0, T_cam_world[:3, 3], K, None)[0].reshape(-1, 2)
+    xyz, T_world_cam, T_cam_world, K, rvec0, uv0 = _exact_projections(13, 3000)
     b = np.floor(uv0 / BLOCK_PX).astype(int)
     _, block = np.unique(b[:, 0] + 1000 * b[:, 1], return_inverse=True)
     J = projection_jacobian(T_cam_world, xyz, K).reshape(-1, 6)
@@ -345,6 +350,27 @@ def test_pose_covariance_predicts_the_spread_under_block_correlated_noise():
     rms = np.sqrt(np.mean(np.square(d_t)))
     assert np.mean(iid) < 0.5 * rms
     assert 0.6 * rms < np.mean(predicted) < 1.6 * rms
+
+
+def test_pose_covariance_ignores_near_miss_matches():
+    """Near-miss matches inside a wide RANSAC threshold (10 px off, 5 % of them) are outliers
+    the polish does not fit: they leave the covariance as it is without them (the sandwich
+    only sums the inliers' core); summed in, they would inflate it several times."""
+    from jaxloc.pnp import pose_covariance, pose_std
+
+    rng = np.random.default_rng(14)
+    xyz, _, T_cam_world, K, _, uv0 = _exact_projections(13, 3000)
+    uv = uv0 + 0.5 * rng.normal(size=uv0.shape)
+    near_miss = uv.copy()
+    near_miss[:150] += 10.0 * _unit_vectors(rng, 150)
+    clean = pose_std(pose_covariance(T_cam_world, uv, xyz, K, min_noise_px=0.0))[0]
+    with_near = pose_std(pose_covariance(T_cam_world, near_miss, xyz, K, min_noise_px=0.0))[0]
+    assert clean <= with_near < 1.3 * clean
+
+
+def _unit_vectors(rng, n):
+    v = rng.normal(size=(n, 2))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
 def test_pose_covariance_is_infinite_without_a_unique_pose():
