@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import io as _io
 import json
 import os
 import socket
@@ -54,12 +53,10 @@ def _json_default(o: Any):
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a unique temp file in the same folder, fsync, rename.
-
-    A reader sees the old file or the new one, never a half-written one; two writers never
-    share a temp name.
-    """
+@contextlib.contextmanager
+def _atomic_file(path: Path) -> Iterator[Any]:
+    """A binary file handle on a unique temp file in ``path``'s folder; on a clean exit it is
+    flushed, fsynced and renamed to ``path``, on any error removed (OS errors as one line)."""
     path = Path(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -68,7 +65,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -80,7 +77,17 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
-    return path
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a unique temp file in the same folder, fsync, rename.
+
+    A reader sees the old file or the new one, never a half-written one; two writers never
+    share a temp name.
+    """
+    with _atomic_file(path) as fh:
+        fh.write(data)
+    return Path(path)
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
@@ -109,10 +116,11 @@ def atomic_write_json(path: Path, obj: Any, indent: int | None = 1) -> Path:
 
 
 def atomic_savez(path: Path, **arrays: npt.ArrayLike) -> Path:
-    """``np.savez`` to ``path`` (kept exactly as named: no ``.npz`` appended), atomically."""
-    buf = _io.BytesIO()
-    np.savez(buf, **arrays)
-    return atomic_write_bytes(path, buf.getvalue())
+    """``np.savez`` to ``path`` (kept exactly as named: no ``.npz`` appended), atomically,
+    streamed into the temp file member by member: the archive is never whole in memory."""
+    with _atomic_file(path) as fh:
+        np.savez(fh, **arrays)
+    return Path(path)
 
 
 def prepare_out_dir(path: Path, what: str = "--out") -> Path:

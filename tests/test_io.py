@@ -53,6 +53,33 @@ def test_atomic_savez_keeps_the_exact_name(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "dense.out")["a"], np.arange(4))
 
 
+def test_atomic_savez_streams_to_its_temp_file(tmp_path):
+    """The archive is written member by member: the peak of Python allocations stays far
+    under the array's bytes (an in-memory archive would hold all of them; numpy writes a
+    member in buffers of a fixed size), and a member that
+    fails mid-write leaves neither the target nor a temp file."""
+    import tracemalloc
+
+    big = np.arange(8_000_000, dtype=np.float64)
+    tracemalloc.start()
+    try:
+        atomic_savez(tmp_path / "big.npz", big=big, small=np.arange(3))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < big.nbytes / 2
+    with np.load(tmp_path / "big.npz") as z:
+        np.testing.assert_array_equal(z["big"], big)
+
+    class Broken:
+        def __array__(self, *a, **k):
+            raise RuntimeError("no array")
+
+    with pytest.raises(RuntimeError, match="no array"):
+        atomic_savez(tmp_path / "bad.npz", a=np.arange(4), b=Broken())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.npz"]
+
+
 def test_prepare_out_dir(tmp_path):
     out = prepare_out_dir(tmp_path / "a" / "b")
     assert out.is_dir() and list(out.iterdir()) == []  # the write probe is gone
