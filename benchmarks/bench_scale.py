@@ -98,11 +98,11 @@ def tile_map(nmap, n_points: int):
     def tile(a):
         return _tiled([np.asarray(a)] * copies, n_f, want_f, want_k)
 
-    desc = _noisy_copies(np.asarray(nmap.descriptors), copies, slice(n_f, None))
+    desc = _noisy_copies(np.asarray(nmap.descriptors), copies, slice(None))  # keypoints only
     return nmap.replace(
         xyz_world=_tiled([xyz + np.float32([c * step, 0, 0]) for c in range(copies)], n_f,
                          want_f, want_k),
-        descriptors=_tiled(desc, n_f, want_f, want_k), scores=tile(nmap.scores),
+        descriptors=np.concatenate(desc)[:want_k], scores=tile(nmap.scores),
         is_keypoint=np.r_[np.zeros(want_f, bool), np.ones(want_k, bool)],
         **{k: tile(getattr(nmap, k)) for k in ("features", "rgb", "patch", "patch_A",
                                                "normal", "patch_mask", "confidence")})

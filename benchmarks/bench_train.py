@@ -104,7 +104,7 @@ def run(quick: bool = False) -> dict[str, float]:
         params, opt_state = out[0], out[1]
 
     nmap = NeuralMap(
-        xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors),
+        xyz_world=jnp.asarray(cloud.xyz_world), descriptors=jnp.asarray(cloud.descriptors[:0]),
         scores=jnp.ones(P),
         is_keypoint=jnp.zeros(P, bool), features=jnp.zeros((P, fc.feature_dim)),
         rgb=jnp.full((P, 3), 0.5),

@@ -115,6 +115,7 @@ class Localiser:
         import jax
 
         from jaxloc import distributed, match, pnp, refine, render
+        from jaxloc.neural_map import keypoint_rows
 
         self.nmap, self.extractor, self.config = nmap, extractor, config
         self._match, self._pnp, self._refine = match, pnp, refine
@@ -125,7 +126,8 @@ class Localiser:
             raise JaxlocError(f"only {len(keep)} map points have score >= {config.score_threshold}; "
                               "lower --score-threshold")
         self.keep = np.asarray(keep)
-        self.map_desc = np.asarray(nmap.descriptors)[self.keep].astype(np.float32)
+        self.map_desc = np.asarray(nmap.descriptors)[
+            keypoint_rows(nmap.is_keypoint, self.keep)].astype(np.float32)
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
         self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
         self.retrieval = retrieval_index if config.retrieval_k > 0 else None

@@ -2,8 +2,9 @@
 :func:`load_map`).
 
 The map holds every point of the neural point cloud (dense depth points first, then the
-back-projected reference keypoints): positions, scene-agnostic descriptors (of the keypoint
-points, the ones matched), learned scores S (Sec. 3.2), and the precomputed per-point
+back-projected reference keypoints): positions, scene-agnostic descriptors of the keypoint
+points only (the ones matched; the field points' descriptors only feed the adaptation module
+during training, so the map does not keep them), learned scores S (Sec. 3.2), and the precomputed per-point
 quantities the radiance field needs (scene-specific neural feature from the adaptation module,
 colour, confidence, normal, source-image patch with its own-surface mask). Only the dense
 points (the first ``num_field_points``) carry the radiance field and sit in the neighbour grid;
@@ -47,9 +48,10 @@ class NeuralMap:
 
     Attributes:
         xyz_world: (P, 3) float32 point positions.
-        descriptors: (P, D) float32 scene-agnostic descriptors (L2-normalised rows) of the
-            keypoint points, the ones matched; zero rows for the field points (their
-            descriptors only feed the adaptation module, whose output is ``features``).
+        descriptors: (K, D) float32 scene-agnostic descriptors (L2-normalised rows) of the K
+            keypoint points, the ones matched, in the order of their point indices: row j is
+            point ``flatnonzero(is_keypoint)[j]`` (:func:`keypoint_rows`). The field points'
+            descriptors only fed the adaptation module, whose output is ``features``.
         scores: (P,) float32 learned matchability score S in [0, 1].
         is_keypoint: (P,) bool, True for back-projected reference keypoints.
         features: (P_f, F) float32 scene-specific neural features of the field points.
@@ -77,7 +79,7 @@ class NeuralMap:
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
 
     xyz_world: Float[Array, "p 3"]
-    descriptors: Float[Array, "p d"]
+    descriptors: Float[Array, "k d"]
     scores: Float[Array, "p"]
     is_keypoint: Bool[Array, "p"]
     features: Float[Array, "pf f"]
@@ -105,6 +107,12 @@ class NeuralMap:
     @property
     def num_field_points(self) -> int:
         return int(self.features.shape[0])
+
+
+def keypoint_rows(is_keypoint: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Rows of :attr:`NeuralMap.descriptors` of the keypoint points ``points`` (point
+    indices, each with ``is_keypoint`` True): their ranks among the keypoint points."""
+    return np.searchsorted(np.flatnonzero(np.asarray(is_keypoint)), np.asarray(points))
 
 
 # ----------------------------------------------------------------------------- persistence
@@ -183,10 +191,13 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
             "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
     params = serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
-    is_kp = np.asarray(nmap.is_keypoint, bool)
+    n_kp, n_desc = int(np.count_nonzero(nmap.is_keypoint)), int(nmap.descriptors.shape[0])
+    if n_kp != n_desc:
+        raise JaxlocError(f"{run_dir}: the map has {n_kp} keypoint points but {n_desc} "
+                          "descriptor rows; give descriptors of the keypoint points only")
     arrays = dict(
         xyz_world=np.asarray(nmap.xyz_world, np.float32),
-        **quantise_descriptors(np.asarray(nmap.descriptors, np.float32)[is_kp]),
+        **quantise_descriptors(np.asarray(nmap.descriptors, np.float32)),
         scores=np.asarray(nmap.scores, np.float16),
         is_keypoint=np.asarray(nmap.is_keypoint, bool),
         features=np.asarray(nmap.features, np.float16),
@@ -274,8 +285,7 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
         meta = json.loads(a["meta"]().tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"]().tobytes())
         is_kp = np.asarray(a["is_keypoint"](), bool)
-        desc = np.zeros((len(is_kp), a["descriptors_q"]().shape[1]), np.float32)
-        desc[is_kp] = dequantise_descriptors(a["descriptors_q"](), a["descriptors_scale"]())
+        desc = dequantise_descriptors(a["descriptors_q"](), a["descriptors_scale"]())
     except _StaleMap as e:
         raise JaxlocError(f"{path}: {e}; retrain with python -m jaxloc.train") from None
     except Exception as e:  # zip, numpy, json and msgpack errors of a truncated/corrupt file

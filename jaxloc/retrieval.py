@@ -197,7 +197,7 @@ def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
     """Index of a map's keypoint points, given each point's source reference."""
     kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
     source = np.asarray(source)
-    return build_index(np.asarray(nmap.descriptors)[kp], kp, source[kp],
+    return build_index(np.asarray(nmap.descriptors), kp, source[kp],
                        int(source.max()) + 1 if len(source) else 0, n_words, seed)
 
 

@@ -420,7 +420,7 @@ def bake(state: TrainState, cloud: PointCloud, sampling: Sampling, config: Train
     pts = params["points"]
     return NeuralMap(
         xyz_world=jnp.asarray(cloud.xyz_world),
-        descriptors=jnp.asarray(np.where(cloud.is_keypoint[:, None], cloud.descriptors, 0.0)),
+        descriptors=jnp.asarray(cloud.descriptors[cloud.is_keypoint]),
         scores=jax.nn.sigmoid(jnp.asarray(logits)), is_keypoint=jnp.asarray(cloud.is_keypoint),
         features=jnp.asarray(feats[:n_dense]),
         rgb=jax.nn.sigmoid(pts["colour"]) if "colour" in pts else jnp.asarray(cloud.rgb[:n_dense]),

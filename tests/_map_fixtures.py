@@ -87,6 +87,16 @@ class PatchExtractor:
                          scores=e.ravel()[flat].astype(np.float32))
 
 
+def with_keypoints(nmap, is_keypoint: np.ndarray, seed: int = 0):
+    """``nmap`` with the points ``is_keypoint`` marked as keypoint points, each given a random
+    unit 4-d descriptor."""
+    import jax.numpy as jnp
+
+    desc = np.random.default_rng(seed).normal(size=(int(is_keypoint.sum()), 4)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    return nmap.replace(is_keypoint=jnp.asarray(is_keypoint), descriptors=jnp.asarray(desc))
+
+
 def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
     """An untrained NeuralMap of a square plane patch |x|, |y| <= half at z = PLANE_Z (no
     patches: each point has the texture's colour at its position)."""
@@ -107,11 +117,10 @@ def plane_map(voxel: float = 0.01, half: float = 0.3, seed: int = 0):
     params = init_field_params(field, jax.random.PRNGKey(seed))
     P = len(xyz)
     rng = np.random.default_rng(seed)
-    desc = rng.normal(size=(P, 4)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    rng.normal(size=(P, 4))   # the draw of the former per-point descriptors: same other arrays
     radius = cfg.radius_voxels * voxel
     return NeuralMap(
-        xyz_world=jnp.asarray(xyz), descriptors=jnp.asarray(desc),
+        xyz_world=jnp.asarray(xyz), descriptors=jnp.zeros((0, 4), jnp.float32),  # no keypoints
         scores=jnp.asarray(rng.uniform(size=P), jnp.float32), is_keypoint=jnp.zeros(P, bool),
         features=jnp.asarray(rng.normal(size=(P, cfg.feature_dim)) * 0.1, jnp.float32),
         rgb=jnp.asarray(texture(xyz[:, 0], xyz[:, 1])),

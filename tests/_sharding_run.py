@@ -41,7 +41,7 @@ def tiny_scene():
     n_f, n_k = nmap.num_field_points, len(xyz)
     nmap = nmap.replace(
         xyz_world=jnp.concatenate([nmap.xyz_world, jnp.asarray(xyz, jnp.float32)]),
-        descriptors=jnp.concatenate([jnp.zeros((n_f, ex.dim)), jnp.asarray(kps.descriptors)]),
+        descriptors=jnp.asarray(kps.descriptors),
         scores=jnp.concatenate([nmap.scores, jnp.ones(n_k)]),
         is_keypoint=jnp.concatenate([nmap.is_keypoint, jnp.ones(n_k, bool)]))
     queries = [plane_frame(90 + i, 0.03 + 0.01 * i, 0.02 + 0.005 * i) for i in range(5)]

@@ -11,19 +11,21 @@ from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import dequantise_descriptors, load_map, quantise_descriptors, save_map
 from jaxloc.render import render_pixels
 
-from _map_fixtures import camera, plane_map
+from _map_fixtures import camera, plane_map, with_keypoints
 
 
 def test_save_load_roundtrip_and_corrupt(tmp_path):
     nmap = plane_map(voxel=0.02, half=0.2)
     kp = np.arange(nmap.num_points) % 3 == 0
-    nmap = nmap.replace(is_keypoint=jnp.asarray(kp))
+    nmap = with_keypoints(nmap, kp)
+    with pytest.raises(JaxlocError, match="descriptors of the keypoint points only"):
+        save_map(nmap.replace(descriptors=jnp.zeros((nmap.num_points, 4))), tmp_path)
     path = save_map(nmap, tmp_path)
     back = load_map(tmp_path)
-    # only the keypoint points' descriptors are kept (int8: within 1e-2 of the unit rows)
-    np.testing.assert_allclose(np.asarray(back.descriptors)[kp], np.asarray(nmap.descriptors)[kp],
+    # the keypoint points' descriptors, in point order (int8: within 1e-2 of the unit rows)
+    assert back.descriptors.shape == (kp.sum(), 4)
+    np.testing.assert_allclose(np.asarray(back.descriptors), np.asarray(nmap.descriptors),
                                atol=1e-2)
-    np.testing.assert_array_equal(np.asarray(back.descriptors)[~kp], 0.0)
     uv = jnp.asarray([[23.5, 17.5], [21.0, 16.0]], jnp.float32)
     a = render_pixels(nmap, camera(), jnp.eye(4), uv)
     b = render_pixels(back, camera(), jnp.eye(4), uv)
@@ -160,7 +162,7 @@ def test_memory_mapped_load_equals_the_plain_load(tmp_path):
     from jaxloc.neural_map import _npz_members
 
     nmap = plane_map(voxel=0.02, half=0.2)
-    nmap = nmap.replace(is_keypoint=jnp.asarray(np.arange(nmap.num_points) % 4 == 0))
+    nmap = with_keypoints(nmap, np.arange(nmap.num_points) % 4 == 0)
     path = save_map(nmap, tmp_path)
     members = _npz_members(path)
     with np.load(path) as z:
@@ -192,3 +194,4 @@ def test_compressed_members_are_read_whole(tmp_path):
     assert not isinstance(got["a"](), np.memmap)
     np.testing.assert_array_equal(got["a"](), a)
     assert got["e"]().shape == (0, 3)
+

@@ -305,7 +305,7 @@ def _two_layer_map():
     front = xyz[::4] - np.array([0.0, 0.0, 0.1], np.float32)
     idx = np.concatenate([np.arange(len(xyz)), np.arange(len(xyz))[::4]])
     every = {k: jnp.asarray(np.asarray(getattr(nmap, k))[idx])
-             for k in ("descriptors", "scores", "is_keypoint", "features", "rgb", "patch",
+             for k in ("scores", "is_keypoint", "features", "rgb", "patch",
                        "patch_A", "normal", "patch_mask", "confidence")}
     both = np.concatenate([xyz, front])
     return nmap.replace(xyz_world=jnp.asarray(both), **every,

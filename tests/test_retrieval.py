@@ -89,7 +89,7 @@ def test_localiser_matches_only_the_retrieved_references_points(capsys):
     scores = rng.uniform(size=n + 50).astype(np.float32)
     is_kp = np.r_[np.zeros(50, bool), np.ones(n, bool)]  # 50 field points first
     nmap = SimpleNamespace(scores=scores, is_keypoint=is_kp,
-                           descriptors=np.r_[np.zeros((50, desc.shape[1]), np.float32), desc],
+                           descriptors=desc,   # of the keypoint points only
                            xyz_world=rng.normal(size=(n + 50, 3)).astype(np.float32))
     index = build_index(desc, np.arange(n) + 50, src, 12, n_words=40)
     query = desc[src == 4][::2]
