@@ -348,6 +348,37 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
                     occupied_probe=int(occupied_probe))
 
 
+# the arrays of a HashGrid that grid_state stores (all but the points)
+GRID_ARRAYS = ("origin", "table_keys", "table_rows", "cell_row", "cell_split", "candidates",
+                  "occupied", "occupied_keys", "occupied_dense", "empty_dense")
+
+
+def grid_state(grid: HashGrid) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, statics) from which :func:`grid_from_state` rebuilds ``grid`` exactly, without
+    the search :func:`build_grid` does: every array but the points (which the grid's owner
+    stores already) and the static settings as JSON-ready values."""
+    arrays = {name: np.asarray(getattr(grid, name)) for name in GRID_ARRAYS}
+    statics = {"radius": grid.radius, "cell_size": grid.cell_size, "k": grid.k,
+               "max_probe": grid.max_probe, "occupied_probe": grid.occupied_probe,
+               "dense_dims": None if grid.dense_dims is None else list(grid.dense_dims)}
+    return arrays, statics
+
+
+def grid_from_state(xyz_world: np.ndarray, read, statics: dict) -> HashGrid:
+    """The grid over ``xyz_world`` (the points it was built on) from :func:`grid_state`'s
+    statics and ``read(name)``, which returns that stored array (asked once per array, so a
+    memory-mapped reader holds one array's pages at a time)."""
+    xyz = np.asarray(xyz_world, np.float32)
+    xyz_pad = np.concatenate([xyz, np.full((1, 3), _SENTINEL_XYZ, np.float32)])
+    dims = statics["dense_dims"]
+    return HashGrid(xyz=jnp.asarray(xyz_pad), xyz_soa=jnp.asarray(xyz_pad.T.copy()),
+                    **{name: jnp.array(read(name)) for name in GRID_ARRAYS},
+                    radius=float(statics["radius"]), cell_size=float(statics["cell_size"]),
+                    k=int(statics["k"]), max_probe=int(statics["max_probe"]),
+                    occupied_probe=int(statics["occupied_probe"]),
+                    dense_dims=None if dims is None else tuple(int(d) for d in dims))
+
+
 def _chebyshev_distance(occupied: np.ndarray) -> np.ndarray:
     """int8 L-infinity distance (cells) of every cell to the nearest True cell of ``occupied``
     (3-D bool, at least one True), clipped to ``_MAX_EMPTY_CELLS``."""

@@ -27,16 +27,19 @@ from jaxtyping import Array, Bool, Float, UInt8, UInt32
 from jaxloc.configs import FieldConfig
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez
-from jaxloc.neighbours import HashGrid, build_grid
+from jaxloc.neighbours import GRID_ARRAYS, HashGrid, build_grid, grid_from_state, grid_state
 
 MAP_FILE = "map.npz"
 # 2: per-point patches; 3: normals, patch masks, int8 keypoint descriptors; 4: no colour
 # gradients (a version 3 file's ``rgb_grad`` is ignored: the patch colour model never read it);
-# 5: a checksum and the provenance (references and features it was trained with)
+# 5: a checksum and the provenance (references and features it was trained with); later
+# version 5 files also store the neighbour grid (``grid_*`` arrays, ``meta["grid"]``), which
+# a file without them rebuilds. A change to the grid's layout needs a new version.
 _MAP_VERSION = 5
 _READABLE_VERSIONS = (3, 4, 5)
 _CHECKSUM = "checksum"
 _warned_legacy: set[str] = set()
+_GRID_PREFIX = "grid_"
 _MAP_ARRAYS = ("xyz_world", "descriptors_q", "descriptors_scale", "scores", "is_keypoint",
                "features", "rgb", "patch", "patch_A", "normal", "patch_mask", "confidence",
                "field_params", "meta")
@@ -189,6 +192,7 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
             "patch_half": nmap.patch_half,
             "provenance": json.loads(nmap.provenance) if nmap.provenance else None,
             "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
+    grid_arrays, meta["grid"] = grid_state(nmap.grid)
     params = serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
     n_kp, n_desc = int(np.count_nonzero(nmap.is_keypoint)), int(nmap.descriptors.shape[0])
@@ -208,7 +212,8 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         patch_mask=np.asarray(nmap.patch_mask, np.uint32),
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
-        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        **{_GRID_PREFIX + k: v for k, v in grid_arrays.items()})
     arrays[_CHECKSUM] = _checksum(arrays)
     path = run_dir / MAP_FILE
     atomic_savez(path, **arrays)
@@ -251,7 +256,8 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
     memory map (:func:`_npz_members`): hashing and conversion hold one member's pages at a
     time instead of the whole file, which matters for maps of millions of points; the result
     equals ``mmap=False`` bit for bit. Maps without a checksum are always read whole (the zip
-    CRC-32 is then their only check)."""
+    CRC-32 is then their only check). The neighbour grid is read from the file (mapped like
+    the rest); a file written before the map stored it rebuilds it (:func:`build_grid`)."""
     path = Path(run_dir)
     if path.is_dir():
         path = path / MAP_FILE
@@ -279,7 +285,8 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
                 raise _CorruptMap()
         elif version >= 5:
             raise _CorruptMap()
-        a = {k: every[k] for k in _MAP_ARRAYS}
+        a = {k: every[k] for k in _MAP_ARRAYS + tuple(k for k in every
+                                                      if k.startswith(_GRID_PREFIX))}
         if not mapped:
             a = {k: (lambda v=v: v) for k, v in a.items()}
         meta = json.loads(a["meta"]().tobytes().decode())
@@ -303,7 +310,10 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
     cfg = FieldConfig(**{k: v for k, v in meta["field_config"].items() if k != "colour_residual"})
     xyz = np.array(a["xyz_world"](), np.float32)
     n_f = a["features"]().shape[0]
-    grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
+    if "grid" in meta and all(_GRID_PREFIX + n in a for n in GRID_ARRAYS):  # stored: no rebuild
+        grid = grid_from_state(xyz[:n_f], lambda name: a[_GRID_PREFIX + name](), meta["grid"])
+    else:
+        grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
 
     def device(name, dtype=None):  # one member at a time: mapped pages dropped after the copy
         return jnp.array(a[name](), dtype)

@@ -195,3 +195,40 @@ def test_compressed_members_are_read_whole(tmp_path):
     np.testing.assert_array_equal(got["a"](), a)
     assert got["e"]().shape == (0, 3)
 
+
+def _assert_same_grid(got, want):
+    import jax
+
+    leaves_g, tree_g = jax.tree_util.tree_flatten(got)
+    leaves_w, tree_w = jax.tree_util.tree_flatten(want)
+    assert tree_g == tree_w   # the static settings (probe lengths, dense box) included
+    for g, w in zip(leaves_g, leaves_w):
+        assert g.dtype == w.dtype
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+@pytest.mark.parametrize("mmap", [True, False])
+def test_stored_grid_equals_a_fresh_build(tmp_path, mmap):
+    """The map file stores the neighbour grid; the loaded one equals a grid built afresh over
+    the loaded field points, array for array, and a file written before the grid was stored
+    (no ``grid_*`` arrays) builds the same grid."""
+    from jaxloc.neighbours import build_grid
+
+    nmap = plane_map(voxel=0.02, half=0.2)
+    nmap = with_keypoints(nmap, np.arange(nmap.num_points) % 5 == 0)
+    path = save_map(nmap, tmp_path)
+    with np.load(path) as z:
+        assert {"grid_candidates", "grid_empty_dense"} <= set(z.files)
+    back = load_map(path, mmap=mmap)
+    xyz = np.asarray(back.xyz_world)[:back.num_field_points]
+    g = nmap.grid
+    fresh = build_grid(xyz, g.radius, g.k, cell_size=g.cell_size)
+    _assert_same_grid(back.grid, fresh)
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if not k.startswith("grid_") and k != "checksum"}
+    meta = json.loads(old["meta"].tobytes().decode())
+    del meta["grid"]
+    old["meta"] = np.frombuffer(json.dumps({**meta, "version": 4, "provenance": None}).encode(),
+                                np.uint8)
+    np.savez(tmp_path / "old.npz", **old)
+    _assert_same_grid(load_map(tmp_path / "old.npz", mmap=mmap).grid, fresh)
