@@ -10,8 +10,9 @@ for every copy. The field is the trained one (no retraining: the figures are mem
 seconds, not PSNR).
 
 Each size runs in two subprocesses, so that each peak RSS (``ru_maxrss``) belongs to one
-stage: ``make`` tiles the map and writes it (:func:`jaxloc.neural_map.save_map`); ``use``
-loads it (:func:`jaxloc.neural_map.load_map`, which rebuilds the neighbour grid), prepares
+stage: ``make`` tiles the map, builds its neighbour grid and writes it
+(:func:`jaxloc.neural_map.save_map`); ``use`` loads it (:func:`jaxloc.neural_map.load_map`,
+which reads the stored grid), prepares
 the :class:`jaxloc.eval.Localiser` and localises the default scene's first queries (the first
 compiles; the seconds are the median over the others); ``train`` tiles the map's training
 cloud the same way and runs a few training steps and the bake on it. ``base_rss_gb`` is the
@@ -98,14 +99,34 @@ def tile_map(nmap, n_points: int):
     def tile(a):
         return _tiled([np.asarray(a)] * copies, n_f, want_f, want_k)
 
+    from jaxloc.neighbours import build_grid
+
     desc = _noisy_copies(np.asarray(nmap.descriptors), copies, slice(None))  # keypoints only
+    xyz = _tiled([xyz + np.float32([c * step, 0, 0]) for c in range(copies)], n_f, want_f,
+                 want_k)
+    g = nmap.grid
     return nmap.replace(
-        xyz_world=_tiled([xyz + np.float32([c * step, 0, 0]) for c in range(copies)], n_f,
-                         want_f, want_k),
+        xyz_world=xyz, grid=build_grid(xyz[:want_f], g.radius, g.k, cell_size=g.cell_size),
         descriptors=np.concatenate(desc)[:want_k], scores=tile(nmap.scores),
         is_keypoint=np.r_[np.zeros(want_f, bool), np.ones(want_k, bool)],
         **{k: tile(getattr(nmap, k)) for k in ("features", "rgb", "patch", "patch_A",
                                                "normal", "patch_mask", "confidence")})
+
+
+def _tiled_into(a: np.ndarray, n_f: int, want_f: int, want_k: int, copies: int,
+                transform=None) -> np.ndarray:
+    """:func:`_tiled` of ``copies`` copies of ``a`` written into one preallocated array (no list
+    of whole copies: the training cloud's descriptors are its largest array), copy ``c``'s
+    rows passed through ``transform(c, rows)`` where given."""
+    out = np.empty((want_f + want_k,) + a.shape[1:], a.dtype)
+    for first, part, want in ((0, a[:n_f], want_f), (want_f, a[n_f:], want_k)):
+        for c in range(copies):
+            lo = first + c * len(part)
+            n = min(len(part), first + want - lo)
+            if n <= 0:
+                break
+            out[lo:lo + n] = part[:n] if transform is None else transform(c, part[:n])
+    return out
 
 
 def tile_cloud(cloud, labels, n_points: int):
@@ -118,15 +139,20 @@ def tile_cloud(cloud, labels, n_points: int):
     p = cloud.num_points
     n_f = int((~cloud.is_keypoint).sum())
     want_f, want_k, copies, step = _layout(n_f, p, n_points, cloud.xyz_world)
-    fields = {}
-    for f in dataclasses.fields(cloud):
-        a = getattr(cloud, f.name)
-        if f.name == "voxel_size":
-            continue
-        per_copy = ([a + np.float32([c * step, 0, 0]) for c in range(copies)]
-                    if f.name == "xyz_world" else _noisy_copies(a, copies, slice(None))
-                    if f.name == "descriptors" else [a] * copies)
-        fields[f.name] = _tiled(per_copy, n_f, want_f, want_k)
+    rng = np.random.default_rng(0)
+
+    def noisy(c, d):
+        if c == 0:
+            return d
+        d = d + rng.normal(size=d.shape).astype(np.float32) * np.float32(
+            _COPY_NOISE / np.sqrt(d.shape[1]))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    transforms = {"xyz_world": lambda c, x: x + np.float32([c * step, 0, 0]),
+                  "descriptors": noisy}
+    fields = {f.name: _tiled_into(getattr(cloud, f.name), n_f, want_f, want_k, copies,
+                                  transforms.get(f.name))
+              for f in dataclasses.fields(cloud) if f.name != "voxel_size"}
     idx = np.asarray(labels.idx)
     idx = np.where(idx < n_f, idx, idx - n_f + want_f)
     keep = idx < n_points

@@ -199,6 +199,10 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
     if n_kp != n_desc:
         raise JaxlocError(f"{run_dir}: the map has {n_kp} keypoint points but {n_desc} "
                           "descriptor rows; give descriptors of the keypoint points only")
+    if nmap.grid.num_points != nmap.num_field_points:
+        raise JaxlocError(f"{run_dir}: the neighbour grid holds {nmap.grid.num_points} points "
+                          f"but the map has {nmap.num_field_points} field points; build the grid "
+                          "over the field points (neighbours.build_grid)")
     arrays = dict(
         xyz_world=np.asarray(nmap.xyz_world, np.float32),
         **quantise_descriptors(np.asarray(nmap.descriptors, np.float32)),
