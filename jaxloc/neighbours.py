@@ -283,7 +283,16 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
     hi = np.floor(rel + (radius + margin) / s).astype(np.int64)
     span = int((hi - lo).max()) + 1
     offs = np.stack(np.meshgrid(*[np.arange(span)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    pt_list, cell_list = [], []
+    # Cells are packed into one int64 key (lexicographic, so key order is cell order); a pair
+    # is its point (int32) and its key, the fewest bytes per pair: pairs are the build's peak.
+    base = lo.min(0)
+    dims = hi.max(0) - base + 1
+
+    def pack(c):
+        c = c - base
+        return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
+
+    pt_list, key_list = [], []
     for chunk in np.array_split(np.arange(len(xyz)), max(1, len(xyz) * len(offs) // 4_000_000)):
         cells = lo[chunk, None, :] + offs[None]                      # (n, span^3, 3)
         box_lo = cells * s
@@ -291,33 +300,34 @@ def build_grid(xyz_world: np.ndarray, radius: float, k: int = 8, *,
                                     rel[chunk, None] * s - (box_lo + s)), 0.0)
         ok = (np.sum(gap * gap, -1) <= reach2) & np.all(cells <= hi[chunk, None], -1)
         ii, jj = np.nonzero(ok)
-        pt_list.append(chunk[ii])
-        cell_list.append(cells[ii, jj])
-    pts = np.concatenate(pt_list)
-    cells = np.concatenate(cell_list)
+        pt_list.append(chunk[ii].astype(np.int32))
+        key_list.append(pack(cells[ii, jj]))
+    pts, key = np.concatenate(pt_list), np.concatenate(key_list)
+    del pt_list, key_list
     # A point's own cell, computed exactly as the query computes cells (float32 ops), so that
     # ``occupied`` agrees with what :func:`cell_occupied` looks up.
     own = np.floor((xyz - origin) * np.float32(1.0 / s)).astype(np.int64)
 
-    dims = cells.max(0) + 2
-    def pack(c):
-        return (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
-    key = pack(cells)
-    order = np.lexsort((pts, key))
-    key, pts, cells = key[order], pts[order], cells[order]
-    ukey, start, count = np.unique(key, return_index=True, return_counts=True)
+    # pairs come in point order, so a stable sort by key leaves each cell's points sorted
+    order = np.argsort(key, kind="stable")
+    key, pts = key[order], pts[order]
+    del order
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ukey = key[start]
+    count = np.diff(np.r_[start, len(key)])
+    del key
     n_cells = len(ukey)
     length = max(int(count.max()), int(k))
     cand = np.full((n_cells + 1, length), len(xyz), np.int32)
-    row_of_pair = np.repeat(np.arange(n_cells), count)
-    col_of_pair = np.arange(len(key)) - np.repeat(start, count)
-    cand[row_of_pair, col_of_pair] = pts
-    ucells_all = cells[start]
+    cand[:-1][np.arange(length) < count[:, None]] = pts   # row-major: each cell's pairs in order
+    del pts
+    rest, c2 = np.divmod(ukey, dims[2])
+    ucells_all = np.stack(np.divmod(rest, dims[1]) + (c2,), -1) + base
     occupied = np.zeros(n_cells + 1, bool)
     own_row = np.searchsorted(ukey, pack(own))
     assert np.all(ukey[own_row] == pack(own)), "own cell missing from the table"
     occupied[own_row] = True
-    ucells = cells[start].astype(np.int32)
+    ucells = ucells_all.astype(np.int32)
 
     cand, cell_row, cell_split = _split_long_lists(cand, count, ucells_all, xyz, origin, s,
                                                    reach2, int(k))
