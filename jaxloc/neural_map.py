@@ -2,8 +2,9 @@
 :func:`load_map`).
 
 The map holds every point of the neural point cloud (dense depth points first, then the
-back-projected reference keypoints): positions, scene-agnostic descriptors (of the keypoint
-points, the ones matched), learned scores S (Sec. 3.2), and the precomputed per-point
+back-projected reference keypoints): positions, scene-agnostic descriptors of the keypoint
+points only (the ones matched; the field points' descriptors only feed the adaptation module
+during training, so the map does not keep them), learned scores S (Sec. 3.2), and the precomputed per-point
 quantities the radiance field needs (scene-specific neural feature from the adaptation module,
 colour, confidence, normal, source-image patch with its own-surface mask). Only the dense
 points (the first ``num_field_points``) carry the radiance field and sit in the neighbour grid;
@@ -26,16 +27,19 @@ from jaxtyping import Array, Bool, Float, UInt8, UInt32
 from jaxloc.configs import FieldConfig
 from jaxloc.errors import JaxlocError
 from jaxloc.io import atomic_savez
-from jaxloc.neighbours import HashGrid, build_grid
+from jaxloc.neighbours import GRID_ARRAYS, HashGrid, build_grid, grid_from_state, grid_state
 
 MAP_FILE = "map.npz"
 # 2: per-point patches; 3: normals, patch masks, int8 keypoint descriptors; 4: no colour
 # gradients (a version 3 file's ``rgb_grad`` is ignored: the patch colour model never read it);
-# 5: a checksum and the provenance (references and features it was trained with)
+# 5: a checksum and the provenance (references and features it was trained with); later
+# version 5 files also store the neighbour grid (``grid_*`` arrays, ``meta["grid"]``), which
+# a file without them rebuilds. A change to the grid's layout needs a new version.
 _MAP_VERSION = 5
 _READABLE_VERSIONS = (3, 4, 5)
 _CHECKSUM = "checksum"
 _warned_legacy: set[str] = set()
+_GRID_PREFIX = "grid_"
 _MAP_ARRAYS = ("xyz_world", "descriptors_q", "descriptors_scale", "scores", "is_keypoint",
                "features", "rgb", "patch", "patch_A", "normal", "patch_mask", "confidence",
                "field_params", "meta")
@@ -47,9 +51,10 @@ class NeuralMap:
 
     Attributes:
         xyz_world: (P, 3) float32 point positions.
-        descriptors: (P, D) float32 scene-agnostic descriptors (L2-normalised rows) of the
-            keypoint points, the ones matched; zero rows for the field points (their
-            descriptors only feed the adaptation module, whose output is ``features``).
+        descriptors: (K, D) float32 scene-agnostic descriptors (L2-normalised rows) of the K
+            keypoint points, the ones matched, in the order of their point indices: row j is
+            point ``flatnonzero(is_keypoint)[j]`` (:func:`keypoint_rows`). The field points'
+            descriptors only fed the adaptation module, whose output is ``features``.
         scores: (P,) float32 learned matchability score S in [0, 1].
         is_keypoint: (P,) bool, True for back-projected reference keypoints.
         features: (P_f, F) float32 scene-specific neural features of the field points.
@@ -77,7 +82,7 @@ class NeuralMap:
     __no_type_check__ = True  # a pytree: JAX unflattens it through __init__ with any leaves
 
     xyz_world: Float[Array, "p 3"]
-    descriptors: Float[Array, "p d"]
+    descriptors: Float[Array, "k d"]
     scores: Float[Array, "p"]
     is_keypoint: Bool[Array, "p"]
     features: Float[Array, "pf f"]
@@ -105,6 +110,12 @@ class NeuralMap:
     @property
     def num_field_points(self) -> int:
         return int(self.features.shape[0])
+
+
+def keypoint_rows(is_keypoint: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Rows of :attr:`NeuralMap.descriptors` of the keypoint points ``points`` (point
+    indices, each with ``is_keypoint`` True): their ranks among the keypoint points."""
+    return np.searchsorted(np.flatnonzero(np.asarray(is_keypoint)), np.asarray(points))
 
 
 # ----------------------------------------------------------------------------- persistence
@@ -181,12 +192,20 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
             "patch_half": nmap.patch_half,
             "provenance": json.loads(nmap.provenance) if nmap.provenance else None,
             "radius": nmap.grid.radius, "cell_size": nmap.grid.cell_size, "k": nmap.grid.k}
+    grid_arrays, meta["grid"] = grid_state(nmap.grid)
     params = serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(nmap.field_params)))
-    is_kp = np.asarray(nmap.is_keypoint, bool)
+    n_kp, n_desc = int(np.count_nonzero(nmap.is_keypoint)), int(nmap.descriptors.shape[0])
+    if n_kp != n_desc:
+        raise JaxlocError(f"{run_dir}: the map has {n_kp} keypoint points but {n_desc} "
+                          "descriptor rows; give descriptors of the keypoint points only")
+    if nmap.grid.num_points != nmap.num_field_points:
+        raise JaxlocError(f"{run_dir}: the neighbour grid holds {nmap.grid.num_points} points "
+                          f"but the map has {nmap.num_field_points} field points; build the grid "
+                          "over the field points (neighbours.build_grid)")
     arrays = dict(
         xyz_world=np.asarray(nmap.xyz_world, np.float32),
-        **quantise_descriptors(np.asarray(nmap.descriptors, np.float32)[is_kp]),
+        **quantise_descriptors(np.asarray(nmap.descriptors, np.float32)),
         scores=np.asarray(nmap.scores, np.float16),
         is_keypoint=np.asarray(nmap.is_keypoint, bool),
         features=np.asarray(nmap.features, np.float16),
@@ -197,7 +216,8 @@ def save_map(nmap: NeuralMap, run_dir: Path) -> Path:
         patch_mask=np.asarray(nmap.patch_mask, np.uint32),
         confidence=np.asarray(nmap.confidence, np.float16),
         field_params=np.frombuffer(params, np.uint8),
-        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        **{_GRID_PREFIX + k: v for k, v in grid_arrays.items()})
     arrays[_CHECKSUM] = _checksum(arrays)
     path = run_dir / MAP_FILE
     atomic_savez(path, **arrays)
@@ -240,7 +260,8 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
     memory map (:func:`_npz_members`): hashing and conversion hold one member's pages at a
     time instead of the whole file, which matters for maps of millions of points; the result
     equals ``mmap=False`` bit for bit. Maps without a checksum are always read whole (the zip
-    CRC-32 is then their only check)."""
+    CRC-32 is then their only check). The neighbour grid is read from the file (mapped like
+    the rest); a file written before the map stored it rebuilds it (:func:`build_grid`)."""
     path = Path(run_dir)
     if path.is_dir():
         path = path / MAP_FILE
@@ -268,14 +289,14 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
                 raise _CorruptMap()
         elif version >= 5:
             raise _CorruptMap()
-        a = {k: every[k] for k in _MAP_ARRAYS}
+        a = {k: every[k] for k in _MAP_ARRAYS + tuple(k for k in every
+                                                      if k.startswith(_GRID_PREFIX))}
         if not mapped:
             a = {k: (lambda v=v: v) for k, v in a.items()}
         meta = json.loads(a["meta"]().tobytes().decode())
         params = serialization.msgpack_restore(a["field_params"]().tobytes())
         is_kp = np.asarray(a["is_keypoint"](), bool)
-        desc = np.zeros((len(is_kp), a["descriptors_q"]().shape[1]), np.float32)
-        desc[is_kp] = dequantise_descriptors(a["descriptors_q"](), a["descriptors_scale"]())
+        desc = dequantise_descriptors(a["descriptors_q"](), a["descriptors_scale"]())
     except _StaleMap as e:
         raise JaxlocError(f"{path}: {e}; retrain with python -m jaxloc.train") from None
     except Exception as e:  # zip, numpy, json and msgpack errors of a truncated/corrupt file
@@ -293,7 +314,10 @@ def load_map(run_dir: Path, *, mmap: bool = True) -> NeuralMap:
     cfg = FieldConfig(**{k: v for k, v in meta["field_config"].items() if k != "colour_residual"})
     xyz = np.array(a["xyz_world"](), np.float32)
     n_f = a["features"]().shape[0]
-    grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
+    if "grid" in meta and all(_GRID_PREFIX + n in a for n in GRID_ARRAYS):  # stored: no rebuild
+        grid = grid_from_state(xyz[:n_f], lambda name: a[_GRID_PREFIX + name](), meta["grid"])
+    else:
+        grid = build_grid(xyz[:n_f], meta["radius"], meta["k"], cell_size=meta["cell_size"])
 
     def device(name, dtype=None):  # one member at a time: mapped pages dropped after the copy
         return jnp.array(a[name](), dtype)
