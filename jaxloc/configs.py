@@ -126,6 +126,12 @@ class TrainConfig:
     (:func:`jaxloc.adapt.matchability_labels`) on random cloud points; ``"distinctive"``,
     on the keypoint points (the ones matched): re-detected in another reference and passing
     the ratio test against the rest of the map (:func:`jaxloc.adapt.distinctiveness_labels`)."""
+    refine_ref_poses: bool = False
+    """Before back-projecting, align the reference poses to each other by direct RGB-D
+    alignment of neighbouring references and a pose graph anchored to the recorded poses
+    (:mod:`jaxloc.ref_poses`): for recordings whose poses are off by millimetres and fractions
+    of a degree (motion capture with clock offset or calibration error). Also reports
+    ``psnr_holdout_aligned``, held-out frames rendered at their poses aligned the same way."""
     holdout_every: int = 20
     """Every n-th reference frame is held out: not used for rays nor for points."""
     holdout_pixels: int = 20_000

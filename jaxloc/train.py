@@ -62,7 +62,7 @@ _NOT_IN_CHECKPOINT = ("name", "steps", "checkpoint_every", "checkpoint_seconds",
                       "max_bad_steps")
 """The TrainConfig fields a checkpoint does not depend on (a run may be extended by steps)."""
 _CLI_FIELDS = ("steps", "rays_per_step", "lr_mlp", "lr_points", "holdout_every",
-               "checkpoint_every", "checkpoint_seconds", "appearance")
+               "checkpoint_every", "checkpoint_seconds", "appearance", "refine_ref_poses")
 
 
 # ----------------------------------------------------------------------------- 1. references
@@ -139,7 +139,12 @@ def cloud_provenance(identity: dict, extractor, config: TrainConfig) -> dict:
     return {"scene": identity, "features": extractor_identity(extractor),
             "config": {"points": dataclasses.asdict(config.points),
                        **{k: getattr(config, k) for k in _CLOUD_FIELDS},
-                       **_score_label_record(config)}}
+                       **_score_label_record(config), **_ref_pose_record(config)}}
+
+
+def _ref_pose_record(config: TrainConfig) -> dict:
+    """``refine_ref_poses`` where it is on, so caches written before it existed still match."""
+    return {"refine_ref_poses": True} if config.refine_ref_poses else {}
 
 
 def _score_label_record(config: TrainConfig) -> dict:
@@ -152,8 +157,9 @@ def checkpoint_provenance(identity: dict, extractor, config: TrainConfig) -> dic
     """What ``checkpoint.msgpack`` depends on: the cloud's inputs and the training settings."""
     return {"scene": identity, "features": extractor_identity(extractor),
             "config": {**{k: v for k, v in dataclasses.asdict(config).items()
-                          if k not in _NOT_IN_CHECKPOINT and k != "score_label"},
-                       **_score_label_record(config)}}
+                          if k not in _NOT_IN_CHECKPOINT
+                          and k not in ("score_label", "refine_ref_poses")},
+                       **_score_label_record(config), **_ref_pose_record(config)}}
 
 
 def _json_bytes(obj) -> np.ndarray:
@@ -494,6 +500,15 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     out_dir = prepare_out_dir(Path(out_dir))
     extractor_name = getattr(extractor, "name", "unknown")
     refs = load_references(scene, config)
+    held_aligned, pose_summary = None, None
+    if config.refine_ref_poses:
+        from jaxloc import ref_poses
+
+        T_train, T_held, pose_summary = ref_poses.aligned_poses(
+            refs, *split_references(len(scene.references), config.holdout_every), out_dir,
+            rebuild=rebuild_stale)
+        refs = dataclasses.replace(refs, T_world_cams=T_train)
+        held_aligned = [dataclasses.replace(f, T_world_cam=T) for f, T in zip(refs.holdout, T_held)]
     t_build = time.perf_counter()
     cloud, labels = build_cloud(refs, config, out_dir, extractor, rebuild_stale=rebuild_stale)
     seconds_build = time.perf_counter() - t_build
@@ -519,6 +534,9 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     map_path = save_map(nmap, out_dir)
     save_index(index_from_map(nmap, cloud.source, seed=config.seed), out_dir)
     metrics = evaluate(nmap, refs.holdout, labels, config)
+    if held_aligned:
+        metrics["psnr_holdout_aligned"] = holdout_metrics(nmap, held_aligned,
+                                                          config.holdout_pixels, config.seed)[0]
     n_dense = n_field_points(cloud)
     scores = np.asarray(nmap.scores)
     report = {
@@ -543,6 +561,9 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         "extractor": extractor_name,
         "config": dataclasses.asdict(config),
     }
+    if pose_summary is not None:
+        report["psnr_holdout_aligned"] = metrics.get("psnr_holdout_aligned", float("nan"))
+        report["ref_pose_alignment"] = pose_summary
     # not atomic_write_json: the held-out metrics are NaN where a scene has none to score
     atomic_write_text(out_dir / TRAIN_JSON, json.dumps(report, indent=1, default=float))
     return nmap

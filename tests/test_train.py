@@ -263,3 +263,15 @@ def test_training_writes_the_retrieval_index(resumed_run):
     kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
     np.testing.assert_array_equal(np.sort(index.point_index), kp)
     assert index.num_refs == 6 and index.ref_vectors.shape[1] == len(index.words)
+
+
+def test_refine_ref_poses_keys_the_caches_only_when_on():
+    """Caches written before the setting existed still match with it off; on, both the cloud
+    and the checkpoint record it (a cloud built on other poses is not reused)."""
+    from jaxloc.train import checkpoint_provenance, cloud_provenance
+
+    ex, ident = PatchExtractor(), {"id": 1}
+    on = dataclasses.replace(TINY, refine_ref_poses=True)
+    for prov in (cloud_provenance, checkpoint_provenance):
+        assert "refine_ref_poses" not in json.dumps(prov(ident, ex, TINY))
+        assert prov(ident, ex, on)["config"]["refine_ref_poses"] is True
