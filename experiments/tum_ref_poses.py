@@ -73,10 +73,12 @@ def main(argv=None):
              f"{summary.get('rotate_deg_median', float('nan')):.2f} deg (max "
              f"{summary.get('move_m_max', float('nan')) * 100:.2f} cm / "
              f"{summary.get('rotate_deg_max', float('nan')):.2f} deg), from {summary['edges']} of "
-             f"{summary['edges_tried']} neighbour alignments; the held-out frames by "
-             f"{json.dumps(summary.get('holdout', {}))};\n"
-             "- eval errors are against the recorded (motion-capture) query poses, which carry "
-             "the same frame-to-frame error the alignment removes from the references.\n")
+             f"{summary['edges_tried']} neighbour alignments; the held-out frames by a median "
+             f"{summary.get('holdout', {}).get('move_m_median', float('nan')) * 100:.2f} cm / "
+             f"{summary.get('holdout', {}).get('rotate_deg_median', float('nan')):.2f} deg;\n"
+             "- eval errors are against the recorded (motion-capture) query poses; a map built on "
+             "moved references localises the queries in its own frame, so its errors include "
+             "how far the pose graph moved the map as a whole.\n")
     write_result(args.name, "TUM fr1/rpy: maps on recorded vs aligned reference poses",
                  "\n".join(lines), notes)
 
