@@ -382,7 +382,7 @@ class Localiser:
         mask[rows[rows >= 0]] = True
         if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
             return self.match_map
-        return self._match.prepare_map(self.map_desc, map_mask=mask,
+        return self._match.select_rows(self.match_map, np.flatnonzero(mask),
                                        min_rows=self._retrieved_rows)
 
 

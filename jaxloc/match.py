@@ -106,7 +106,8 @@ class MatchMap:
         return int(self.desc.shape[0])
 
 
-def _normalise(x: np.ndarray) -> np.ndarray:
+def normalise_rows(x: np.ndarray) -> np.ndarray:
+    """(N, D) float32 rows scaled to unit L2 norm (zero rows stay zero)."""
     n = np.linalg.norm(x, axis=1, keepdims=True)
     return (x / np.where(n > 0, n, 1.0)).astype(np.float32)
 
@@ -141,13 +142,42 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
     p, d = len(index), map_desc.shape[1]
     n_pad = _chunk_bucket(-(-max(p, int(min_rows)) // chunk)) * chunk
     desc = np.zeros((n_pad, d), np.float32)
-    desc[:p] = _normalise(map_desc[index] if map_mask is not None else map_desc)
+    desc[:p] = normalise_rows(map_desc[index] if map_mask is not None else map_desc)
     desc[:p][~np.isfinite(desc[:p]).all(1)] = 0.0
     index_pad = np.full(n_pad, -1, np.int32)
     index_pad[:p] = index
     return MatchMap(jnp.asarray(desc.reshape(-1, chunk, d)), jnp.asarray(index_pad),
                     jnp.asarray(p, jnp.int32), chunk)
 
+
+
+@functools.partial(jax.jit, static_argnames=("n_pad", "chunk"))
+def _gather_rows(desc: Float[Array, "n d"], index: Int[Array, "n"], rows: Int[Array, "r"],
+                 num_rows: Int[Array, ""], n_pad: int, chunk: int
+                 ) -> tuple[Float[Array, "c k d"], Int[Array, "r"]]:
+    keep = jnp.arange(n_pad) < num_rows
+    sub = jnp.where(keep[:, None], desc[rows], 0.0)
+    return sub.reshape(-1, chunk, desc.shape[-1]), jnp.where(keep, index[rows], -1)
+
+
+def select_rows(mmap: MatchMap, rows: np.ndarray, *, min_rows: int = 0) -> MatchMap:
+    """The prepared map restricted to its rows ``rows`` (positions among its ``num_points``
+    real rows, e.g. one query's retrieved points), gathered on the device: the same
+    :class:`MatchMap` as :func:`prepare_map` with the matching ``map_mask`` (``index`` keeps
+    the original map indices), without normalising or uploading descriptors again. Padded as
+    there to at least ``min_rows`` rows (one shape, one compile)."""
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    n_real = int(mmap.num_points)
+    if rows.size and (rows.min() < 0 or rows.max() >= n_real):
+        raise JaxlocError(f"match.select_rows: rows must lie in [0, {n_real}), got "
+                          f"[{rows.min()}, {rows.max()}]; index the rows of the prepared map")
+    p, chunk = len(rows), mmap.chunk
+    n_pad = _chunk_bucket(-(-max(p, int(min_rows)) // chunk)) * chunk
+    rows_pad = np.zeros(n_pad, np.int32)
+    rows_pad[:p] = rows
+    desc, index = _gather_rows(mmap.desc.reshape(-1, mmap.desc.shape[-1]), mmap.index,
+                               jnp.asarray(rows_pad), jnp.asarray(p, jnp.int32), n_pad, chunk)
+    return MatchMap(desc, index, jnp.asarray(p, jnp.int32), chunk)
 
 def _first_argmax(sim, best, axis: int, positions):
     """First index along ``axis`` where ``sim`` equals its maximum ``best`` (= np.argmax).
@@ -250,7 +280,7 @@ def _prepare_queries(query_desc: np.ndarray, mmap: MatchMap) -> tuple[np.ndarray
                           "use the same extractor for both")
     if query_desc.shape[0] == 0:
         return np.zeros((0, d), np.float32), np.zeros(0, bool)
-    q = _normalise(query_desc)
+    q = normalise_rows(query_desc)
     q_ok = np.isfinite(q).all(1) & (np.abs(q).sum(1) > 0)
     q[~q_ok] = 0.0
     return q, q_ok
@@ -327,4 +357,4 @@ def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_quer
 
 
 __all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "MatchMap", "filter_by_score", "prepare_map",
-           "match_descriptors", "match_batch", "batch_kernel"]
+           "select_rows", "normalise_rows", "match_descriptors", "match_batch", "batch_kernel"]

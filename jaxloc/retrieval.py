@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from jaxloc.errors import JaxlocError
+from jaxloc.match import normalise_rows
 
 INDEX_FILE = "retrieval.npz"
 DEFAULT_WORDS = 256
@@ -60,14 +61,9 @@ class RetrievalIndex:
         return int(self.ref_vectors.shape[0])
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(x, axis=1, keepdims=True)
-    return (x / np.where(n > 0, n, 1.0)).astype(np.float32)
-
-
 def assign_words(desc: Float[np.ndarray, "n d"], words: Float[np.ndarray, "v d"]) -> np.ndarray:
     """(N,) int64 word of each descriptor: the centroid of highest cosine similarity."""
-    desc = _unit(np.asarray(desc, np.float32))
+    desc = normalise_rows(np.asarray(desc, np.float32))
     out = np.empty(len(desc), np.int64)
     for s in range(0, len(desc), _CHUNK):
         out[s:s + _CHUNK] = np.argmax(desc[s:s + _CHUNK] @ words.T, axis=1)
@@ -81,7 +77,7 @@ def kmeans_vocabulary(desc: Float[np.ndarray, "n d"], n_words: int = DEFAULT_WOR
     Initialised at distinct random descriptors; an emptied word is re-seeded at the descriptor
     farthest from its centroid. ``V = min(n_words, number of descriptors)``.
     """
-    desc = _unit(np.asarray(desc, np.float32))
+    desc = normalise_rows(np.asarray(desc, np.float32))
     rng = np.random.default_rng(seed)
     if len(desc) > _KMEANS_SAMPLES:
         desc = desc[rng.choice(len(desc), _KMEANS_SAMPLES, replace=False)]
@@ -98,7 +94,7 @@ def kmeans_vocabulary(desc: Float[np.ndarray, "n d"], n_words: int = DEFAULT_WOR
         if empty.size:
             sim = np.einsum("nd,nd->n", desc, words[a])
             sums[empty] = desc[np.argsort(sim)[:empty.size]]
-        words = _unit(sums)
+        words = normalise_rows(sums)
     return words
 
 
@@ -107,7 +103,7 @@ def _tfidf(word_lists: list[np.ndarray], n_words: int, idf: np.ndarray) -> np.nd
     for i, w in enumerate(word_lists):
         if len(w):
             out[i] = np.bincount(w, minlength=n_words) / len(w)
-    return _unit(out * idf[None])
+    return normalise_rows(out * idf[None])
 
 
 def build_index(map_desc: Float[np.ndarray, "n d"], point_index: Int[np.ndarray, "n"],

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.match import _chunk_bucket, filter_by_score, match_descriptors, prepare_map
+from jaxloc.match import (_chunk_bucket, filter_by_score, match_descriptors, prepare_map,
+                          select_rows)
 
 _SIM_TOL = 1e-5  # float32 dot products of unit 32-d vectors, different summation orders
 
@@ -159,3 +160,23 @@ def test_min_rows_pads_to_one_shape_with_the_same_matches():
         np.testing.assert_array_equal(idx, np.argmax(qn @ mn.T, axis=1))
         assert valid.all()
     assert match._match_kernel._cache_size() == n
+
+
+@pytest.mark.parametrize("p", [0, 1, 77, 300])
+def test_select_rows_equals_preparing_the_masked_map(p):
+    """Rows gathered from the prepared full map (a zero and a non-finite row among them) are
+    the map prepare_map builds from the same mask: same descriptors, indices, padding."""
+    rng = np.random.default_rng(5)
+    m = rng.standard_normal((300, 16)).astype(np.float32)
+    m[3] = 0.0
+    m[7, 2] = np.nan
+    mask = np.zeros(300, bool)
+    mask[rng.choice(300, p, replace=False)] = True
+    mask[[3, 7]] = p > 1
+    want = prepare_map(m, chunk=64, map_mask=mask, min_rows=200)
+    got = select_rows(prepare_map(m, chunk=64), np.flatnonzero(mask), min_rows=200)
+    assert got.chunk == want.chunk and int(got.num_points) == int(want.num_points)
+    np.testing.assert_array_equal(np.asarray(got.desc), np.asarray(want.desc))
+    np.testing.assert_array_equal(np.asarray(got.index), np.asarray(want.index))
+    with pytest.raises(JaxlocError, match="select_rows"):
+        select_rows(prepare_map(m[:10], chunk=64), np.array([10]))
