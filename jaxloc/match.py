@@ -152,11 +152,11 @@ def prepare_map(map_desc: np.ndarray, *, chunk: int = DEFAULT_CHUNK,
 
 
 @functools.partial(jax.jit, static_argnames=("n_pad", "chunk"))
-def _gather_rows(desc: Float[Array, "n d"], index: Int[Array, "n"], rows: Int[Array, "r"],
+def _gather_rows(desc: Float[Array, "c0 k0 d"], index: Int[Array, "n"], rows: Int[Array, "r"],
                  num_rows: Int[Array, ""], n_pad: int, chunk: int
                  ) -> tuple[Float[Array, "c k d"], Int[Array, "r"]]:
     keep = jnp.arange(n_pad) < num_rows
-    sub = jnp.where(keep[:, None], desc[rows], 0.0)
+    sub = jnp.where(keep[:, None], desc.reshape(-1, desc.shape[-1])[rows], 0.0)
     return sub.reshape(-1, chunk, desc.shape[-1]), jnp.where(keep, index[rows], -1)
 
 
@@ -175,7 +175,7 @@ def select_rows(mmap: MatchMap, rows: np.ndarray, *, min_rows: int = 0) -> Match
     n_pad = _chunk_bucket(-(-max(p, int(min_rows)) // chunk)) * chunk
     rows_pad = np.zeros(n_pad, np.int32)
     rows_pad[:p] = rows
-    desc, index = _gather_rows(mmap.desc.reshape(-1, mmap.desc.shape[-1]), mmap.index,
+    desc, index = _gather_rows(mmap.desc, mmap.index,
                                jnp.asarray(rows_pad), jnp.asarray(p, jnp.int32), n_pad, chunk)
     return MatchMap(desc, index, jnp.asarray(p, jnp.int32), chunk)
 
