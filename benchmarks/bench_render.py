@@ -12,7 +12,9 @@
   :func:`jaxloc.render.render_pixels` (marched, :func:`jaxloc.render.render_rays_marched`) at
   4096 pixels of a 640x480 camera after compilation (``render_once_compile_s`` apart), side by
   side with the old path (:func:`jaxloc.render.render_pixels_reference`,
-  ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and the largest colour
+  ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and with the marched
+  rendering in the two passes (half the samples, then the rest) it used before three
+  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), and the largest colour
   and depth differences between the two (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
   ``render_once_cpu_s_vga`` is the process CPU time of one render (less sensitive than the wall
   time to other load on a shared machine). ``render_once_s_vga_map_1_4`` / ``_1_2`` / ``_1_1``
@@ -30,12 +32,15 @@ import numpy as np
 
 import os
 import time
+from functools import partial
 from pathlib import Path
 
 from benchmarks.bench_neighbours import room_points
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
 from jaxloc.render import composite, render_pixels, render_pixels_reference, sample_rays
+
+TWO_PASSES = (0.5, 1.0)  # render_pixels' pass_samples before the three-pass default
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -97,7 +102,8 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
     T = jnp.asarray(T_world_cam, jnp.float32)
     out = {}
     fast, ref = jax.jit(render_pixels), jax.jit(render_pixels_reference)
-    for name, fn in (("", fast), ("reference_", ref)):
+    two = jax.jit(partial(render_pixels, pass_samples=TWO_PASSES))
+    for name, fn in (("", fast), ("reference_", ref), ("two_pass_", two)):
         compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
         out[f"{prefix}render_once_{name}s_vga"] = run_s
         out[f"{prefix}render_once_{name}compile_s"] = compile_s

@@ -318,40 +318,46 @@ def render_rays(field: PointField, field_params: dict, grid: HashGrid, point_att
     return rgb_r, depth_t, acc
 
 
-FIRST_PASS_SAMPLES = 0.5  # render_rays_marched: share of the samples shaded on every ray
-SECOND_PASS_BUCKETS = (0.25, 1.0)  # ... shares of the rays whose later samples it shades
-LEFT_OUT_TRANSMITTANCE = 1e-4  # ... a ray more opaque than this after the first pass is done
+PASS_SAMPLES = (0.25, 0.5, 1.0)  # render_rays_marched: shares of the samples shaded by its passes
+LEFT_OUT_TRANSMITTANCE = 1e-4  # ... a ray more opaque than this after a pass is done
+PASS_CHUNKS = 16  # ... a later pass shades the rays that need it this share (1/16) at a time
+
+
+def pass_bounds(n_samples: int, pass_samples: tuple[float, ...] = PASS_SAMPLES
+                ) -> tuple[int, ...]:
+    """Sample index at which each pass of :func:`render_rays_marched` ends: increasing, at
+    least 1, the last ``n_samples``."""
+    ends = {min(n_samples, max(1, int(round(f * n_samples)))) for f in pass_samples}
+    return tuple(sorted(ends | {n_samples}))
 
 
 def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
                         point_attrs: Callable, origins: Float[Array, "r 3"],
                         dirs: Float[Array, "r 3"], near: float, far: float, n_samples: int,
                         n_candidates: int, patch_half: int = 0,
-                        first_samples: int | None = None
+                        pass_samples: tuple[float, ...] = PASS_SAMPLES
                         ) -> tuple[Float[Array, "r 3"], Float[Array, "r"], Float[Array, "r"],
                                    Bool[Array, "r"]]:
     """:func:`render_rays` (no jitter, default ``step_len``) at a cost that does not grow with
     the map: the samples come from :func:`march_rays`, and the field shades only those that
     can still contribute.
 
-    Two passes: the field shades the first ``first_samples`` samples of every ray (default
-    ``FIRST_PASS_SAMPLES`` of them); the rays with further samples whose transmittance after
-    them exceeds ``LEFT_OUT_TRANSMITTANCE`` get the rest shaded too, and all of it is
-    composited as :func:`render_rays` does. The second pass runs on the smallest share of the
-    rays in ``SECOND_PASS_BUCKETS`` that holds them all (static shapes, one compiled branch
-    per bucket, only one runs), those of highest transmittance first. A ray left out loses
-    only the weight of its later samples, at most its transmittance after the first pass (the
-    intervals of the samples kept do not change: every interval is capped at the candidate
-    spacing, which also separates consecutive samples): colour within that of
-    :func:`render_rays`, depth within that times ``far``.
+    Passes (:func:`pass_bounds` of ``pass_samples``): the first shades samples ``[0, e_1)``
+    of every ray; pass ``i`` shades samples ``[e_{i-1}, e_i)`` of the rays that pass
+    ``i - 1`` shaded, that have a sample at ``e_{i-1}`` and whose transmittance after the
+    samples shaded so far exceeds ``LEFT_OUT_TRANSMITTANCE``; then all of it is composited as
+    :func:`render_rays` does. A later pass takes those rays most transparent first,
+    ``1 / PASS_CHUNKS`` of the rays at a time (static shapes, one compiled body, a loop that
+    stops at the first chunk with no ray left), so its cost follows the rays that need it.
+    A ray left out loses only the weight of its later samples, at most its transmittance
+    after the pass that left it out (the intervals of the samples kept do not change: every
+    interval is capped at the candidate spacing, which also separates consecutive samples):
+    colour within that of :func:`render_rays`, depth within that times ``far``.
 
     Returns rgb, depth_t, acc as :func:`render_rays`, and the rays the march finished
     (:func:`march_rays`; with the dense box of the grid, which this needs).
     """
     n_rays = origins.shape[0]
-    s1 = first_samples if first_samples is not None else max(
-        1, int(round(FIRST_PASS_SAMPLES * n_samples)))
-    s1 = min(s1, n_samples)
     step = (far - near) / n_candidates
     t, svalid, finished = march_rays(grid, jax.lax.stop_gradient(origins),
                                      jax.lax.stop_gradient(dirs), near, far, n_samples,
@@ -360,49 +366,63 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
     def shade(o, d, t, valid):
         return _shade(field, field_params, grid, point_attrs, o, d, t, valid, patch_half)
 
-    sigma, rgb_s, t_surf = shade(origins, dirs, t[:, :s1], svalid[:, :s1])
-    if s1 < n_samples:
-        # transmittance after the first pass (its intervals are those of the full ray)
-        sig1 = jax.lax.stop_gradient(jnp.where(svalid[:, :s1], sigma, 0.0))
-        delta1 = sample_deltas(t[:, :s1], svalid[:, :s1], step, step)
-        trans1 = jnp.exp(-jnp.sum(jnp.minimum(sig1 * delta1, _MAX_OPTICAL_DEPTH), -1))
-        score = jnp.where(svalid[:, s1] & (trans1 > LEFT_OUT_TRANSMITTANCE), trans1, -1.0)
-        sizes = sorted({max(1, min(n_rays, int(np.ceil(f * n_rays))))
-                        for f in SECOND_PASS_BUCKETS} | {n_rays})
-        pad = ((0, 0), (0, n_samples - s1))
-        first = (jnp.pad(sigma, pad), jnp.pad(rgb_s, pad + ((0, 0),)), jnp.pad(t_surf, pad))
+    ends = pass_bounds(n_samples, pass_samples)
+    e1 = ends[0]
+    first = shade(origins, dirs, t[:, :e1], svalid[:, :e1])
+    pad = ((0, 0), (0, n_samples - e1))
+    sigma, rgb_s, t_surf = (jnp.pad(first[0], pad), jnp.pad(first[1], pad + ((0, 0),)),
+                            jnp.pad(first[2], pad))
+    shaded = jnp.ones(n_rays, bool)       # the rays whose samples [0, e) are all shaded
+    chunk = -(-n_rays // PASS_CHUNKS)
+    n_chunks = -(-n_rays // chunk)
+    for e0, e in zip(ends[:-1], ends[1:]):
+        # transmittance after the samples shaded so far (their intervals are the full ray's)
+        sig0 = jax.lax.stop_gradient(jnp.where(svalid[:, :e0], sigma[:, :e0], 0.0))
+        delta0 = sample_deltas(t[:, :e0], svalid[:, :e0], step, step)
+        trans0 = jnp.exp(-jnp.sum(jnp.minimum(sig0 * delta0, _MAX_OPTICAL_DEPTH), -1))
+        need = shaded & svalid[:, e0] & (trans0 > LEFT_OUT_TRANSMITTANCE)
+        order = jnp.argsort(jnp.where(need, -trans0, 1.0))       # needing rays first
+        order = jnp.pad(order, (0, n_chunks * chunk - n_rays), constant_values=order[-1])
+        need_sorted = need[order]
 
-        def second_pass(size):
-            def run(first):
-                top, sel = jax.lax.top_k(score, size)
-                chosen = jnp.zeros(n_rays, bool).at[sel].set(top > 0)
-                later = shade(origins[sel], dirs[sel], t[sel, s1:], svalid[sel, s1:])
-                out = tuple(a.at[sel, s1:].set(b) for a, b in zip(first, later))
-                return out + (chosen,)
-            return run
+        def cond(carry, need_sorted=need_sorted):
+            c = carry[0]
+            return (c < n_chunks) & need_sorted[jnp.minimum(c * chunk, n_chunks * chunk - 1)]
 
-        need = jnp.sum(score > 0)
-        bucket = jnp.sum(need > jnp.array(sizes[:-1]))
-        sigma, rgb_s, t_surf, chosen = jax.lax.switch(
-            bucket, [second_pass(n) for n in sizes], first)
-        svalid = svalid & ((jnp.arange(n_samples) < s1)[None, :] | chosen[:, None])
+        def body(carry, e0=e0, e=e, order=order, need=need):
+            c, sigma, rgb_s, t_surf = carry
+            sel = jax.lax.dynamic_slice(order, (c * chunk,), (chunk,))
+            ok = need[sel]
+            later = shade(origins[sel], dirs[sel], t[sel, e0:e], svalid[sel, e0:e] & ok[:, None])
+            # rows that do not need the pass (or repeat one in the padding) keep their values
+            out = tuple(a.at[sel, e0:e].set(jnp.where(ok.reshape((-1,) + (1,) * (b.ndim - 1)),
+                                                      b, a[sel, e0:e]))
+                        for a, b in zip((sigma, rgb_s, t_surf), later))
+            return (c + 1,) + out
+
+        _, sigma, rgb_s, t_surf = jax.lax.while_loop(
+            cond, body, (jnp.asarray(0), sigma, rgb_s, t_surf))
+        svalid = svalid & ((jnp.arange(n_samples) < e0)[None, :] | need[:, None])
+        shaded = need
     rgb_r, depth_t, _, acc = composite(sigma, rgb_s, t, svalid, last_delta=step,
                                        max_delta=step, t_depth=t_surf)
     return rgb_r, depth_t, acc, finished
 
 
 def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
-                  uv_pixels: Float[Array, "n 2"]) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
+                  uv_pixels: Float[Array, "n 2"], pass_samples: tuple[float, ...] = PASS_SAMPLES
+                  ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     """Render colour and camera-z depth at pixels (Eq. 1-2); pure, jit-able, differentiable
     w.r.t. ``T_world_cam`` (sample placement is held fixed, positions move with the pose).
 
     By :func:`render_rays_marched` where the grid has its dense box, else (and in
-    :func:`render_pixels_reference`) by :func:`render_rays`.
+    :func:`render_pixels_reference`) by :func:`render_rays`; ``pass_samples`` (static) as
+    there.
 
     Returns rgb (N, 3) in [0, 1] (0 on blank rays) and depth_z (N,) camera z, 0 = blank.
     """
     return _render_pixels(nmap, camera, T_world_cam, uv_pixels,
-                          marched=nmap.grid.dense_dims is not None)
+                          marched=nmap.grid.dense_dims is not None, pass_samples=pass_samples)
 
 
 def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
@@ -414,7 +434,8 @@ def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[
 
 
 def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
-                   uv_pixels: Float[Array, "n 2"], marched: bool
+                   uv_pixels: Float[Array, "n 2"], marched: bool,
+                   pass_samples: tuple[float, ...] = PASS_SAMPLES
                    ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     T = jnp.asarray(T_world_cam, jnp.float32)
     o, d, z_per_t = pixel_rays(camera, T, jnp.asarray(uv_pixels, jnp.float32))
@@ -426,7 +447,8 @@ def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4
     args = (make_field(nmap.field_config, nmap.voxel_size), nmap.field_params, nmap.grid, attrs,
             o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
     if marched:
-        rgb, depth_t, _, _ = render_rays_marched(*args, patch_half=nmap.patch_half)
+        rgb, depth_t, _, _ = render_rays_marched(*args, patch_half=nmap.patch_half,
+                                                 pass_samples=pass_samples)
     else:
         rgb, depth_t, _ = render_rays(*args, patch_half=nmap.patch_half)
     return rgb, depth_t * z_per_t

@@ -9,7 +9,7 @@ import pytest
 
 from jaxloc.geometry import pixel_rays, se3_exp
 from jaxloc.neighbours import build_grid, query_neighbours
-from jaxloc.render import (LEFT_OUT_TRANSMITTANCE, composite, march_rays, render_pixels,
+from jaxloc.render import (LEFT_OUT_TRANSMITTANCE, PASS_SAMPLES, composite, march_rays, render_pixels,
                            render_pixels_reference, render_rays, render_rays_marched,
                            sample_deltas, sample_rays)
 
@@ -313,11 +313,11 @@ def _two_layer_map():
                                         cell_size=nmap.grid.cell_size))
 
 
-@pytest.mark.parametrize("first_samples", [None, 1])
-def test_marched_rendering_equals_the_reference(first_samples):
+@pytest.mark.parametrize("pass_samples", [PASS_SAMPLES, (1 / 8, 1.0), (1 / 8, 2 / 8, 5 / 8)])
+def test_marched_rendering_equals_the_reference(pass_samples):
     """render_rays_marched against render_rays on a two-layer map: colour within
-    _MARCHED_RGB_ATOL, depth within that times far; first_samples=1 puts nearly every ray
-    through the second pass."""
+    _MARCHED_RGB_ATOL, depth within that times far; a first pass of one sample puts nearly
+    every ray through the second; the last case runs four passes."""
     from jaxloc.field import make_field
 
     nmap = _two_layer_map()
@@ -337,7 +337,7 @@ def test_marched_rendering_equals_the_reference(first_samples):
     rgb, depth, acc = (np.asarray(a) for a in render_rays(*args))
     rgb_m, depth_m, acc_m, done = (np.asarray(a) for a in jax.jit(
         lambda o, d: render_rays_marched(*args[:4], o, d, *args[6:],
-                                         first_samples=first_samples))(o, d))
+                                         pass_samples=pass_samples))(o, d))
     assert done.all()
     assert (acc > 0.5).mean() > 0.3 and (depth == 0).any()  # surfaces and blank rays
     np.testing.assert_allclose(rgb_m, rgb, atol=_MARCHED_RGB_ATOL)
