@@ -52,13 +52,33 @@ _RESIDUAL_INIT_STD = 1e-3  # the colour residual starts close to 0: the copied c
 _MIN_COS = 0.1         # rays more grazing than this to a point's plane read the patch at x itself
 
 
+def sin_cos_pi(y: Float[ArrayLike, "..."]) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """``(sin(pi y), cos(pi y))`` by fused polynomials: ``y = n + r`` with n the nearest
+    integer, ``r`` in [-1/2, 1/2], ``sin(pi y) = (-1)^n sin(pi r)`` (and cos alike) with the
+    Taylor series of ``sin`` to ``z^11`` and of ``cos`` to ``z^12`` at ``z = pi r`` (their
+    first left-out terms stay below 1e-7 on [-pi/2, pi/2]). XLA on CPU evaluates ``jnp.sin``
+    element by element; this is a few multiply-adds that it vectorises, and as exact for
+    ``y`` of moderate size (``pi y`` is never rounded as one product)."""
+    n = jnp.round(y)
+    z = (y - n) * np.float32(np.pi)
+    z2 = z * z
+    s = z * (1 + z2 * (-1 / 6 + z2 * (1 / 120 + z2 * (-1 / 5040 + z2 * (
+        1 / 362880 + z2 * (-1 / 39916800))))))
+    c = 1 + z2 * (-1 / 2 + z2 * (1 / 24 + z2 * (-1 / 720 + z2 * (1 / 40320 + z2 * (
+        -1 / 3628800 + z2 * (1 / 479001600))))))
+    sign = 1 - 2 * (n - 2 * jnp.floor(n * 0.5))          # (-1)^n
+    return s * sign, c * sign
+
+
 def positional_encoding(x: Float[ArrayLike, "... c"], n_freqs: int) -> Float[ArrayLike, "... e"]:
-    """NeRF encoding [x, sin(2^l pi x), cos(2^l pi x)]_{l < n_freqs}; e = c (1 + 2 n_freqs)."""
+    """NeRF encoding [x, sin(2^l pi x), cos(2^l pi x)]_{l < n_freqs} (frequency-major within
+    the sines and the cosines); e = c (1 + 2 n_freqs). By :func:`sin_cos_pi`."""
     if n_freqs == 0:
         return x
-    scales = (2.0 ** jnp.arange(n_freqs)) * jnp.pi
-    xs = (x[..., None, :] * scales[:, None]).reshape(*x.shape[:-1], -1)
-    return jnp.concatenate([x, jnp.sin(xs), jnp.cos(xs)], -1)
+    scales = 2.0 ** np.arange(n_freqs, dtype=np.float32)  # exact: pi is applied after reduction
+    ys = (x[..., None, :] * scales[:, None]).reshape(*x.shape[:-1], -1)
+    s, c = sin_cos_pi(ys)
+    return jnp.concatenate([x, s, c], -1)
 
 
 def idw_weights(rel: Float[Array, "r s k 3"], gamma: Float[Array, "r s k"],

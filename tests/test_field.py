@@ -66,6 +66,23 @@ def test_positional_encoding():
     np.testing.assert_allclose(e[0, 3:6], np.sin(np.pi * np.asarray(x[0])), atol=1e-6)
 
 
+_SIN_COS_ATOL = 5e-7  # the polynomials' truncation (< 1e-7) plus float32 rounding of the result
+
+
+def test_positional_encoding_matches_float64_sines_at_every_frequency():
+    # the float32 inputs taken exactly, sin / cos of 2^l pi x in float64 as the reference;
+    # integers, half-integers and large arguments included (range reduction, signs)
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-3, 3, 4000), np.arange(-6, 6.5, 0.5),
+                        rng.uniform(-300, 300, 1000)]).astype(np.float32)
+    n_freqs = 6
+    e = np.asarray(positional_encoding(jnp.asarray(x[:, None]), n_freqs), np.float64)
+    arg = np.pi * x.astype(np.float64)[:, None] * 2.0 ** np.arange(n_freqs)
+    np.testing.assert_array_equal(e[:, 0], x)
+    np.testing.assert_allclose(e[:, 1:1 + n_freqs], np.sin(arg), atol=_SIN_COS_ATOL)
+    np.testing.assert_allclose(e[:, 1 + n_freqs:], np.cos(arg), atol=_SIN_COS_ATOL)
+
+
 def test_point_colours_patch_closed_form():
     n, half = 5, 2
     u, v = np.meshgrid(np.arange(n), np.arange(n))                 # patch[row v, col u]
