@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
-from jaxtyping import Array, Bool, Float, UInt8, UInt32
+from jaxtyping import Array, ArrayLike, Bool, Float, UInt8, UInt32
 
 from jaxloc.configs import FieldConfig
 from jaxloc.errors import JaxlocError
@@ -112,9 +112,10 @@ class NeuralMap:
         return int(self.features.shape[0])
 
 
-def keypoint_rows(is_keypoint: np.ndarray, points: np.ndarray) -> np.ndarray:
+def keypoint_rows(is_keypoint: ArrayLike, points: ArrayLike) -> np.ndarray:
     """Rows of :attr:`NeuralMap.descriptors` of the keypoint points ``points`` (point
-    indices, each with ``is_keypoint`` True): their ranks among the keypoint points."""
+    indices, each with ``is_keypoint`` True): their ranks among the keypoint points. Either
+    may be a device array (a map fresh from training) or a numpy one (a loaded map)."""
     return np.searchsorted(np.flatnonzero(np.asarray(is_keypoint)), np.asarray(points))
 
 
