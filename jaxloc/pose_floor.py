@@ -64,7 +64,10 @@ class PoseFloor:
         return np.asarray(covariance, np.float64) + np.diag([var_t] * 3 + [var_r] * 3)
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain JSON types (lists, not tuples), so that a floor read back from its file gives
+        the same dict: eval compares it with the run identity it resumes."""
+        return {"pnp": [float(v) for v in self.pnp], "refined": [float(v) for v in self.refined],
+                "num_pnp": int(self.num_pnp), "num_refined": int(self.num_refined)}
 
     @classmethod
     def from_json(cls, d: dict) -> "PoseFloor":

@@ -40,6 +40,9 @@ def test_floor_adds_in_quadrature():
     np.testing.assert_allclose(std_t, np.sqrt(14e-6 + 3 * 2e-5), rtol=1e-12)
     np.testing.assert_allclose(floor.add_to(cov, refined=True)[3, 3], 1e-4 + 1e-6, rtol=1e-12)
     assert PoseFloor.from_json(floor.to_json()) == floor
+    # read back from its file it gives the same dict: eval resumes a run only on an equal identity
+    import json
+    assert json.loads(json.dumps(floor.to_json())) == floor.to_json()
 
 
 def _random_covariances(rng, k):
