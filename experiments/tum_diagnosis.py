@@ -62,45 +62,22 @@ def sharpness(rgb) -> float:
 
 
 def reference_reprojection_psnr(frame, refs, uv) -> float | None:
-    """The better :func:`reprojection_psnr` of the query against its two nearest reference
-    frames (by camera centre): how consistent the recording's poses, exposure and blur are,
-    with no learned map; a map rendered from the references can hardly agree better."""
+    """The better :func:`jaxloc.rgbd_align.reprojection_psnr` of the query against its two
+    nearest reference frames (by camera centre), at the query's pixels ``uv`` with its sensor
+    depth and both ground-truth poses: how consistent the recording's poses, exposure and blur
+    are, with no learned map; a map rendered from the references can hardly agree better."""
     import numpy as np
+
+    from jaxloc.rgbd_align import relative_pose, reprojection_psnr
 
     T_q = np.asarray(frame.T_world_cam, np.float64)
     near = np.argsort([np.linalg.norm(np.asarray(r.T_world_cam)[:3, 3] - T_q[:3, 3]) for r in refs])
-    got = [reprojection_psnr(frame, refs[k], uv) for k in near[:2]]
+    rgb, depth = frame.rgb(), frame.depth()
+    got = [reprojection_psnr(rgb, depth, refs[k].rgb(), frame.camera,
+                             relative_pose(T_q, refs[k].T_world_cam), uv_a=uv)
+           for k in near[:2]]
     got = [g for g in got if g is not None]
     return max(got) if got else None
-
-
-def reprojection_psnr(frame, ref, uv) -> float | None:
-    """PSNR of ``frame``'s colour at ``uv`` against ``ref``'s at the same surface points (the
-    frame's sensor depth, both ground-truth poses)."""
-    import numpy as np
-
-    from jaxloc.pointcloud import sample_bilinear
-
-    T_q = np.asarray(frame.T_world_cam, np.float64)
-    cam, depth = frame.camera, frame.depth()
-    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)
-    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1)
-    z = depth[vi, ui]
-    ok = z > 0
-    x = np.stack([(uv[:, 0] - float(cam.cx)) / float(cam.fx) * z,
-                  (uv[:, 1] - float(cam.cy)) / float(cam.fy) * z, z], -1)
-    T_ref_q = np.linalg.inv(np.asarray(ref.T_world_cam, np.float64)) @ T_q
-    xr = x @ T_ref_q[:3, :3].T + T_ref_q[:3, 3]
-    rc = ref.camera
-    ur = np.stack([xr[:, 0] / xr[:, 2] * float(rc.fx) + float(rc.cx),
-                   xr[:, 1] / xr[:, 2] * float(rc.fy) + float(rc.cy)], -1)
-    ok &= (xr[:, 2] > 0.1) & (ur[:, 0] >= 0) & (ur[:, 0] <= rc.width - 1) \
-        & (ur[:, 1] >= 0) & (ur[:, 1] <= rc.height - 1)
-    if ok.sum() < 10:
-        return None
-    a = sample_bilinear(frame.rgb(), uv[ok])
-    b = sample_bilinear(ref.rgb(), ur[ok])
-    return float(-10 * np.log10(max(np.mean((a - b) ** 2), 1e-12)))
 
 
 def diagnose_query(loc, frame, rcfg, refs):

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxloc.geometry import rotation_error_deg
 from jaxloc.io import atomic_savez
 from jaxloc.pose_graph import solve_pose_graph
 from jaxloc.provenance import accept_cache
@@ -49,11 +50,6 @@ MAX_CORRECTION_M = 0.10
 MAX_CORRECTION_DEG = 10.0
 
 
-def _rotation_deg(T: np.ndarray) -> float:
-    c = (np.trace(T[:3, :3]) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def measure_edge(a, b, T_world_a, T_world_b, config: AlignConfig):
     """``T_b_a`` aligned from frames ``a``, ``b`` = (rgb float [0, 1], depth, camera), or None
     (not converged, or moved beyond the plausibility bound)."""
@@ -62,7 +58,8 @@ def measure_edge(a, b, T_world_a, T_world_b, config: AlignConfig):
     if not al.ok:
         return None
     d = np.linalg.inv(T0) @ al.T_b_a
-    if np.linalg.norm(d[:3, 3]) > MAX_CORRECTION_M or _rotation_deg(d) > MAX_CORRECTION_DEG:
+    if (np.linalg.norm(d[:3, 3]) > MAX_CORRECTION_M
+            or float(rotation_error_deg(T0[:3, :3], al.T_b_a[:3, :3])) > MAX_CORRECTION_DEG):
         return None
     return al.T_b_a
 
@@ -111,7 +108,7 @@ def align_to_fixed(frame, T_world_init, neighbours, config: AlignConfig = AlignC
 def correction_summary(T_before: np.ndarray, T_after: np.ndarray) -> dict:
     """Median and max moves of the camera centres (m) and rotations (deg)."""
     dt = np.linalg.norm(T_before[:, :3, 3] - T_after[:, :3, 3], axis=1)
-    dr = np.array([_rotation_deg(np.linalg.inv(a) @ b) for a, b in zip(T_before, T_after)])
+    dr = np.asarray(rotation_error_deg(T_before[:, :3, :3], T_after[:, :3, :3]), np.float64)
     return {"move_m_median": float(np.median(dt)), "move_m_max": float(dt.max()),
             "rotate_deg_median": float(np.median(dr)), "rotate_deg_max": float(dr.max())}
 

@@ -34,11 +34,15 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from jaxloc.geometry import Camera, se3_exp, se3_log
+from jaxloc.geometry import Camera, project, se3_exp
+from jaxloc.refine.config import RefineConfig
+from jaxloc.refine.robust import robust_s2
 from jaxloc.warp import bilinear_sample
 
 NUM_PARAMS = 8
 """6 pose tangent + log gain + bias."""
+_CAUCHY = RefineConfig(robust_loss="cauchy")
+"""Selects Cauchy's loss in :func:`jaxloc.refine.robust.robust_s2` (it reads nothing else)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,24 +80,30 @@ def sample_points(rgb: np.ndarray, depth: np.ndarray, camera: Camera, step: int
     return uv, xyz, rgb[v, u].astype(np.float64)
 
 
-def _project(K, x):
-    z = x[:, 2]
-    zs = jnp.where(jnp.abs(z) < 1e-6, 1e-6, z)
-    return jnp.stack([K[0] * x[:, 0] / zs + K[2], K[1] * x[:, 1] / zs + K[3]], -1), z
+def points_at(rgb: np.ndarray, depth: np.ndarray, camera: Camera, uv_pixels: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uv (n, 2), xyz_cam (n, 3), rgb (n, 3)) of the sub-pixel positions ``uv_pixels`` whose
+    nearest pixel has depth: the point at that depth on the ray through the position, and the
+    colour sampled bilinearly there."""
+    from jaxloc.pointcloud import sample_bilinear
 
-
-def _cauchy(r):
-    r2 = r * r
-    small = r2 < 1e-8
-    return r * jnp.sqrt(jnp.where(small, 1.0, jnp.log1p(r2) / jnp.where(small, 1.0, r2)))
+    uv = np.asarray(uv_pixels, np.float64)
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1)
+    z = depth[vi, ui].astype(np.float64)
+    uv = uv[z > 0]
+    z = z[z > 0]
+    xyz = np.stack([(uv[:, 0] - float(camera.cx)) / float(camera.fx) * z,
+                    (uv[:, 1] - float(camera.cy)) / float(camera.fy) * z, z], -1)
+    return uv, xyz, sample_bilinear(rgb, uv).astype(np.float64)
 
 
 def warped(params: Float[Array, "8"], args) -> tuple[Float[Array, "n 4"], Float[Array, "n"]]:
     """Unrobustified scaled residuals (n, 4) and the validity mask (n,) as 0/1 floats."""
-    xyz_a, rgb_a, image_b, depth_b, T_b_a0, K, scales = args
+    xyz_a, rgb_a, image_b, depth_b, T_b_a0, camera, scales = args
     T = se3_exp(params[:6]) @ T_b_a0
     x_b = xyz_a @ T[:3, :3].T + T[:3, 3]
-    uv, z = _project(K, x_b)
+    uv, z = project(camera, x_b)
     col, inside = bilinear_sample(image_b, uv)
     dep, _ = bilinear_sample(depth_b, uv)
     has, _ = bilinear_sample((depth_b > 0).astype(depth_b.dtype), uv)
@@ -109,8 +119,11 @@ def warped(params: Float[Array, "8"], args) -> tuple[Float[Array, "n 4"], Float[
 
 
 def robust_residual(params: Float[Array, "8"], args) -> Float[Array, "n 4"]:
-    """The residual optimistix minimises (Cauchy-robustified, masked)."""
-    return _cauchy(warped(params, args)[0])
+    """The residual optimistix minimises (Cauchy-robustified, masked): each scalar residual
+    ``r`` scaled by ``sqrt(s2(r^2))``, :func:`jaxloc.refine.robust.robust_s2` at unit scale."""
+    r = warped(params, args)[0]
+    s2, _ = robust_s2(jnp.ravel(r * r), _CAUCHY)
+    return r * jnp.sqrt(s2).reshape(r.shape)
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps",))
@@ -148,8 +161,8 @@ def align_pair(rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray, depth_
                ) -> PairAlignment:
     """Relative pose of frame ``a`` in frame ``b`` by direct RGB-D alignment, from ``T_b_a0``."""
     T_b_a0 = np.asarray(T_b_a0, np.float64)
-    K = jnp.asarray([float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)],
-                    jnp.float32)
+    cam = Camera(*jnp.asarray([float(camera.fx), float(camera.fy), float(camera.cx),
+                               float(camera.cy)], jnp.float32), camera.width, camera.height)
     scales = jnp.asarray([config.colour_scale, config.depth_scale, config.max_depth_jump],
                          jnp.float32)
     d_b = jnp.asarray(depth_b[..., None], jnp.float32)
@@ -163,7 +176,7 @@ def align_pair(rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray, depth_
         xyz = np.concatenate([xyz, np.zeros((n_grid - len(xyz), 3))])
         col_a = np.concatenate([col_a, np.zeros((n_grid - len(col_a), 3))])
         args = (jnp.asarray(xyz, jnp.float32), jnp.asarray(col_a, jnp.float32),
-                jnp.asarray(_blur(rgb_b, sigma), jnp.float32), d_b, T0, K, scales)
+                jnp.asarray(_blur(rgb_b, sigma), jnp.float32), d_b, T0, cam, scales)
         n_valid = int(jnp.sum(warped(params, args)[1]))
         if n_valid < config.min_points:
             return PairAlignment(T_b_a0, False, n_valid)
@@ -177,11 +190,16 @@ def align_pair(rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray, depth_
 
 def reprojection_psnr(rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray, camera: Camera,
                       T_b_a: np.ndarray, step: int = 4, min_points: int = 10,
-                      fit_exposure: bool = False) -> float | None:
+                      fit_exposure: bool = False, uv_a: np.ndarray | None = None
+                      ) -> float | None:
     """PSNR (dB) of ``a``'s colour at its depth pixels against ``b``'s at the same surface
     points under ``T_b_a``; None when fewer than ``min_points`` land inside ``b``. With
-    ``fit_exposure``, after mapping ``b``'s colour by the least-squares gain and bias."""
-    _, xyz, col_a = sample_points(rgb_a, depth_a, camera, step)
+    ``fit_exposure``, after mapping ``b``'s colour by the least-squares gain and bias.
+
+    The pixels are every ``step``-th one (:func:`sample_points`), or the sub-pixel positions
+    ``uv_a`` (n, 2) of ``a`` where given (:func:`points_at`)."""
+    _, xyz, col_a = (sample_points(rgb_a, depth_a, camera, step) if uv_a is None
+                     else points_at(rgb_a, depth_a, camera, uv_a))
     T = np.asarray(T_b_a, np.float64)
     x_b = xyz @ T[:3, :3].T + T[:3, 3]
     z = x_b[:, 2]
@@ -205,8 +223,3 @@ def reprojection_psnr(rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray,
 def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
     """``T_b_a = T_world_b^-1 T_world_a``."""
     return np.linalg.inv(np.asarray(T_world_b, np.float64)) @ np.asarray(T_world_a, np.float64)
-
-
-def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """Tangent (6,) of ``T_b T_a^-1`` (translation first)."""
-    return np.asarray(se3_log(jnp.asarray(np.asarray(T_b) @ np.linalg.inv(T_a), jnp.float32)))

@@ -68,3 +68,17 @@ def test_stage_is_cached(tmp_path, monkeypatch):
     monkeypatch.setattr(ref_poses, "align_training_poses", lambda *a, **k: 1 / 0)
     T2, _, s2 = ref_poses.aligned_poses(refs, [0, 1, 2, 3], [], tmp_path, config=_CONFIG)
     assert np.array_equal(np.stack(T1), np.stack(T2)) and s1 == s2
+
+
+def test_correction_summary_rotation_on_float32_poses():
+    # recorded poses arrive as float32 rotations, orthonormal to ~1e-7 only; arccos of the
+    # trace turns that into errors of ~2e-4 deg at the sub-degree moves this stage makes (it
+    # fails here), the quaternion route of geometry.rotation_error_deg does not
+    rng = np.random.default_rng(3)
+    for deg in (0.02, 0.35, 3.0):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        T_before = pose(rng.normal(size=6)).astype(np.float32).astype(np.float64)
+        T_after = T_before @ pose(np.r_[0.0, 0.0, 0.0, np.radians(deg) * axis])
+        s = ref_poses.correction_summary(T_before[None], T_after[None])
+        assert abs(s["rotate_deg_max"] - deg) < 2e-5, (deg, s["rotate_deg_max"])
