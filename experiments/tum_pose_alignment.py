@@ -47,8 +47,8 @@ def main(argv=None):
 
     from jaxloc import rgbd_align as ra
     from jaxloc.data import load_scene
-    from jaxloc.data import time_offset as to
     from jaxloc.geometry import pose_error
+    import time_offset as to  # experiments/, beside this script
 
     scene = load_scene("tum", data_dir=args.data_dir, split=args.split)
     refs, queries = list(scene.references), list(scene.queries)

@@ -1,12 +1,17 @@
 """The ground-truth clock offset estimator recovers an offset injected into a synthetic
 recording of the exactly rendered corner, and keeps 0 for a camera that does not move."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from _rgbd_fixtures import CAMERA, pose, render
-from jaxloc.data.time_offset import estimate_time_offset, pose_at
-from jaxloc.geometry import rotation_to_quaternion
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+from _rgbd_fixtures import CAMERA, pose, render  # noqa: E402
+from jaxloc.geometry import rotation_to_quaternion  # noqa: E402
+from time_offset import estimate_time_offset, pose_at  # noqa: E402
 
 _RECOVER_S = 0.003
 

@@ -1,4 +1,6 @@
-"""The time offset between a recording's ground-truth clock and its camera clock.
+"""The time offset between a recording's ground-truth clock and its camera clock: a diagnosis
+tool of :mod:`tum_pose_alignment` (next to it here, outside the package), tested by
+``tests/test_time_offset.py``.
 
 Motion capture and camera run on separate clocks; ground truth interpolated at the colour
 timestamps ``t`` is wrong by the camera's angular velocity times the clock offset. With the
