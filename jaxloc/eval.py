@@ -742,7 +742,7 @@ def _pose_floor(loc: Localiser, map_dir: Path, scene, out_dir: Path):
 
     path = out_dir / pose_floor.FLOOR_JSON
     if path.is_file():
-        return pose_floor.PoseFloor.from_json(json.loads(path.read_text()))
+        return pose_floor.read_floor(path)
     floor = pose_floor.calibrate(loc, map_dir, scene)
     if floor is None:
         return None

@@ -75,6 +75,24 @@ class PoseFloor:
                    num_pnp=int(d["num_pnp"]), num_refined=int(d["num_refined"]))
 
 
+def read_floor(path: Path) -> PoseFloor:
+    """The floor written to ``path`` (:meth:`PoseFloor.to_json`). A file that does not read
+    as one (cut off, edited, not JSON) is a one-line :class:`jaxloc.errors.JaxlocError`
+    naming it, as a corrupt cache in ``--out`` is elsewhere: the floor is part of a run's
+    identity, so it is never replaced silently under records made with it."""
+    from jaxloc.errors import JaxlocError
+
+    try:
+        floor = PoseFloor.from_json(json.loads(Path(path).read_text()))
+        if not all(len(v) == 2 and all(np.isfinite(x) and x >= 0 for x in v)
+                   for v in (floor.pnp, floor.refined)):
+            raise ValueError("variances")
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        raise JaxlocError(f"{path}: cannot read the pose floor ({type(e).__name__}); delete "
+                          "it to recalibrate") from None
+    return floor
+
+
 def tangent_error(T_world_cam_gt: Float[np.ndarray, "4 4"],
                   T_world_cam_est: Float[np.ndarray, "4 4"]) -> np.ndarray:
     """(6,) ``eps`` with ``T_cam_world_gt = exp(eps) T_cam_world_est`` (translation first)."""
@@ -170,5 +188,5 @@ def calibrate(localiser, run_dir: Path, scene,
     return floor_from_records(records, frames)
 
 
-__all__ = ["PoseFloor", "FLOOR_JSON", "MAX_LEAVE_ONE_OUT", "tangent_error", "excess_variance",
-           "floor_from_records", "split_frames", "calibrate"]
+__all__ = ["PoseFloor", "FLOOR_JSON", "MAX_LEAVE_ONE_OUT", "read_floor", "tangent_error",
+           "excess_variance", "floor_from_records", "split_frames", "calibrate"]

@@ -384,16 +384,20 @@ def case_r2d2_min_size_above_max(tmp):
 
 # ---------------------------------------------------------------- caches and maps of another scene
 
-def _sift_map(tmp: Path, trained_on: Path, extractor: str = "sift") -> Path:
-    """A tiny map recording that it was trained on the references of ``trained_on``."""
+def _sift_map(tmp: Path, trained_on: Path, extractor: str = "sift",
+              keypoints: bool = False) -> Path:
+    """A tiny map recording that it was trained on the references of ``trained_on``; with
+    ``keypoints``, every point matchable (a map eval gets past loading)."""
     import json
 
-    from _map_fixtures import plane_map
+    from _map_fixtures import plane_map, with_keypoints
     from jaxloc.neural_map import save_map
 
     prov = {"scene": load_scene("replica", data_dir=trained_on).reference_identity(),
             "features": {"name": extractor, "weights_sha256": None}}
     nmap = plane_map(voxel=0.05, half=0.2).replace(extractor=extractor, provenance=json.dumps(prov))
+    if keypoints:
+        nmap = with_keypoints(nmap, np.ones(nmap.xyz_world.shape[0], bool))
     return save_map(nmap, tmp / "maprun").parent
 
 
@@ -446,6 +450,15 @@ def case_eval_map_flipped_byte(tmp):
     p.write_bytes(bytes(data))
     return (_eval, ["--dataset", "replica", "--data-dir", str(s), "--map", str(run), "--out",
                     str(tmp / "res")], "maprun/map.npz", "corrupt")
+
+
+def case_eval_corrupt_pose_floor(tmp):
+    s = _replica(tmp)
+    run = _sift_map(tmp, s, keypoints=True)
+    (tmp / "res").mkdir()
+    (tmp / "res" / "pose_floor.json").write_text('{"pnp": [1e-06, 2e-0')  # cut off mid-write
+    return (_eval, ["--dataset", "replica", "--data-dir", str(s), "--map", str(run), "--out",
+                    str(tmp / "res")], "res/pose_floor.json", "delete it to recalibrate")
 
 
 ERROR_CASES = {name[5:]: fn for name, fn in dict(globals()).items() if name.startswith("case_")}

@@ -1,14 +1,18 @@
 """Tests of the map's error floor under a pose's covariance (jaxloc.pose_floor)."""
 
 import dataclasses
+import json
 import types
 
 import numpy as np
+import pytest
 
 from jaxloc.eval import COVERAGE_CHI2_6DOF_95
 from jaxloc.geometry import se3_exp
 from jaxloc.pnp import pose_std
-from jaxloc.pose_floor import PoseFloor, excess_variance, floor_from_records, tangent_error
+from jaxloc.errors import JaxlocError
+from jaxloc.pose_floor import (PoseFloor, excess_variance, floor_from_records, read_floor,
+                               tangent_error)
 from jaxloc.status import Status
 
 _MC_COVERAGE_TOL = 0.02  # 3 binomial stds of a 95 % share over the 4000 test draws, rounded up
@@ -17,6 +21,34 @@ _MC_COVERAGE_TOL = 0.02  # 3 binomial stds of a 95 % share over the 4000 test dr
 def _unit(rng, k):
     v = rng.normal(size=(k, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+_FLOOR = PoseFloor(pnp=(1e-6, 2e-5), refined=(3e-7, 4e-6), num_pnp=9, num_refined=4)
+
+
+def test_read_floor_round_trip(tmp_path):
+    path = tmp_path / "pose_floor.json"
+    path.write_text(json.dumps(_FLOOR.to_json()))
+    got = read_floor(path)
+    assert got == _FLOOR and got.to_json() == _FLOOR.to_json()
+
+
+@pytest.mark.parametrize("text", [
+    "", '{"pnp": [1e-06, 2e-0', "[1, 2]", '"floor"',
+    json.dumps({k: v for k, v in _FLOOR.to_json().items() if k != "refined"}),
+    json.dumps({**_FLOOR.to_json(), "pnp": [1e-6]}),
+    json.dumps({**_FLOOR.to_json(), "refined": [-1e-6, 0.0]}),
+    json.dumps({**_FLOOR.to_json(), "pnp": ["a", 0.0]}),
+    json.dumps({**_FLOOR.to_json(), "num_pnp": "nine"}),
+], ids=["empty", "cut-off", "list", "string", "no-refined", "short", "negative", "text",
+        "count"])
+def test_unreadable_floor_is_one_line_naming_the_file(tmp_path, text):
+    path = tmp_path / "pose_floor.json"
+    path.write_text(text)
+    with pytest.raises(JaxlocError) as e:
+        read_floor(path)
+    msg = str(e.value)
+    assert "\n" not in msg and str(path) in msg and "delete it to recalibrate" in msg
 
 
 def test_excess_variance_closed_form():
