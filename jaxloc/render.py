@@ -429,7 +429,11 @@ def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[
                             uv_pixels: Float[Array, "n 2"]
                             ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     """:func:`render_pixels` by :func:`render_rays` (every occupancy candidate, every sample
-    shaded): the reference of the marched rendering."""
+    shaded): the reference of the marched rendering.
+
+    No stage of the pipeline calls it: it is the slow reference implementation the marched
+    renderer is tested against (``tests/test_render.py``) and timed beside
+    (``benchmarks/bench_render.py``), kept in the package next to the code it checks."""
     return _render_pixels(nmap, camera, T_world_cam, uv_pixels, marched=False)
 
 
