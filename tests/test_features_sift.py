@@ -192,3 +192,104 @@ def test_bad_inputs_are_one_line_errors():
     d = ext.describe(noise, uv)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(d[3], ext.describe(noise, np.array([[39, 39]], np.float32))[0])
+
+
+# --- the faster orientation / dedup against the implementations they replaced -----------------
+
+ORIENTATION_TOL_DEG = 1e-3
+"""New vs reference orientation (degrees, circular): the rewrite keeps float32 gradients and
+float64 histograms, so only float rounding may differ (measured: bit-identical)."""
+
+
+def _dominant_orientations_reference(gray, uv_pixels, sigma):
+    """The whole-image implementation that ``dominant_orientations`` replaced (kept verbatim)."""
+    img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma)
+    h, w = img.shape
+    dx = np.zeros_like(img)
+    dy = np.zeros_like(img)
+    dx[:, 1:-1] = img[:, 2:] - img[:, :-2]
+    dy[1:-1, :] = img[:-2, :] - img[2:, :]
+    n_bins = 36
+    mag = np.hypot(dx, dy)
+    mag[0, :] = mag[-1, :] = mag[:, 0] = mag[:, -1] = 0.0
+    bins = (np.rint(np.arctan2(dy, dx) * (n_bins / (2 * np.pi))).astype(np.int32) % n_bins)
+    r = int(round(4.5 * sigma))
+    mag = np.pad(mag, r)
+    bins = np.pad(bins, r)
+    wp = w + 2 * r
+    off = np.arange(-r, r + 1)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
+    offsets = (oy * wp + ox).ravel().astype(np.int64)
+    m = uv_pixels.shape[0]
+    u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
+    lin = ((v + r) * wp + (u + r))[:, None] + offsets[None]
+    vals = np.take(mag.ravel(), lin) * weight[None]
+    flat = np.take(bins.ravel(), lin) + (np.arange(m, dtype=np.int32) * n_bins)[:, None]
+    hist = np.bincount(flat.ravel(), weights=vals.ravel(), minlength=m * n_bins).reshape(m, n_bins)
+    hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
+            + (np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) * (4.0 / 16.0) + hist * (6.0 / 16.0))
+    k = hist.argmax(1)
+    rows = np.arange(m)
+    left, centre, right = hist[rows, (k - 1) % n_bins], hist[rows, k], hist[rows, (k + 1) % n_bins]
+    den = left - 2.0 * centre + right
+    ok = np.abs(den) > 1e-12
+    offset = np.where(ok, 0.5 * (left - right) / np.where(ok, den, 1.0), 0.0)
+    peak = np.mod(k + offset, n_bins)
+    return np.mod(360.0 - peak * (360.0 / n_bins), 360.0).astype(np.float32)
+
+
+def _real_images(shared_dir, n=3):
+    """A few TUM fr1/rpy frames (float RGB) where the shared data is present, else the
+    astronaut views."""
+    files = sorted((shared_dir / "data" / "tum-fr1-rpy" / "rgb").glob("*.png"))[::40][:n]
+    if not files:
+        return [v for v in _views(20)[:2]]
+    return [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+            for f in files]
+
+
+def test_orientations_equal_the_reference(shared_dir):
+    """dominant_orientations = the whole-image reference, at detected keypoints (the describe
+    path: pyrDown'd image, sigma 3), at random and border pixels, at two more scales."""
+    from jaxloc.features.sift import to_gray_uint8
+
+    rng = np.random.default_rng(0)
+    ex = SiftExtractor()
+    checked = 0
+    for rgb in _real_images(shared_dir):
+        gray = to_gray_uint8(rgb)
+        h, w = gray.shape
+        uv = np.concatenate([ex.detect(rgb, 1024).uv,
+                             rng.uniform([-3, -3], [w + 3, h + 3], (200, 2)).astype(np.float32),
+                             np.array([[0, 0], [w - 1, h - 1], [0, h - 1], [w - 1, 0]], np.float32)])
+        for img, pts, sigma in ((cv2.pyrDown(gray), uv / 2, 3.0), (gray, uv, 1.0),
+                                (gray.astype(np.float64), uv, 2.5)):
+            new = dominant_orientations(img, pts, sigma)
+            ref = _dominant_orientations_reference(img, pts, sigma)
+            assert new.dtype == np.float32 and new.shape == ref.shape
+            diff = np.abs((new.astype(np.float64) - ref + 180.0) % 360.0 - 180.0)
+            assert diff.max() <= ORIENTATION_TOL_DEG, (sigma, diff.max(), int((diff > 0).sum()))
+            checked += len(pts)
+    assert checked > 3000
+
+
+def test_detect_dedup_equals_the_reference(shared_dir):
+    """detect keeps exactly the keypoints (same order, same pixels) the np.unique(axis=0)
+    dedup kept, and its descriptors are describe's at them."""
+    from jaxloc.features.sift import to_gray_uint8
+
+    ex = SiftExtractor()
+    for rgb in _real_images(shared_dir, 2):
+        kps = ex._sift.detect(to_gray_uint8(rgb), None)
+        uv = np.array([k.pt for k in kps], np.float32)
+        resp = np.array([k.response for k in kps], np.float32)
+        order = np.argsort(-resp, kind="stable")
+        uv, resp = uv[order], resp[order]
+        _, first = np.unique(np.round(uv * 16).astype(np.int64), axis=0, return_index=True)
+        keep = np.sort(first)[:500]
+        kp = ex.detect(rgb, 500)
+        np.testing.assert_array_equal(kp.uv, uv[keep])
+        np.testing.assert_array_equal(kp.scores, resp[keep])
+        np.testing.assert_allclose(kp.descriptors, ex.describe(rgb, kp.uv), atol=1e-6)

@@ -20,6 +20,7 @@ cameras.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -62,6 +63,18 @@ def to_gray_uint8(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(u8), cv2.COLOR_RGB2GRAY)
 
 
+@functools.lru_cache(maxsize=8)
+def _window(r: int, padded_width: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The (2r+1)^2 orientation window: float32 Gaussian weights (sigma_w = 1.5 sigma) and
+    int64 flat offsets in an image padded_width wide, row-major (read-only, cached)."""
+    off = np.arange(-r, r + 1)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
+    offsets = (oy * padded_width + ox).ravel().astype(np.int64)
+    weight.flags.writeable = offsets.flags.writeable = False
+    return weight, offsets
+
+
 def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float) -> np.ndarray:
     """Dominant gradient orientation at each pixel, as OpenCV's SIFT computes it for a keypoint.
 
@@ -78,33 +91,30 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     """
     import cv2
 
-    img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma)
+    img = cv2.GaussianBlur(gray.astype(np.float32, copy=False), (0, 0), sigma)
     h, w = img.shape
-    dx = np.zeros_like(img)
-    dy = np.zeros_like(img)
-    dx[:, 1:-1] = img[:, 2:] - img[:, :-2]
-    dy[1:-1, :] = img[:-2, :] - img[2:, :]  # up is positive, as in OpenCV's calcOrientationHist
     n_bins = 36
-    # interior mask folded into the magnitude: OpenCV skips the one-pixel border
-    mag = np.hypot(dx, dy)
-    mag[0, :] = mag[-1, :] = mag[:, 0] = mag[:, -1] = 0.0
-    bins = (np.rint(np.arctan2(dy, dx) * (n_bins / (2 * np.pi))).astype(np.int32) % n_bins)
-
     r = int(round(4.5 * sigma))
-    # pad by r (magnitude 0 outside) so every window is a fixed set of flat-index offsets
-    mag = np.pad(mag, r)
-    bins = np.pad(bins, r)
+    # padded by r with magnitude 0 (the one-pixel border too: OpenCV skips it), so every window
+    # is a fixed set of flat-index offsets; gradients only on the interior, written in place
     wp = w + 2 * r
-    off = np.arange(-r, r + 1)
-    oy, ox = np.meshgrid(off, off, indexing="ij")
-    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
-    offsets = (oy * wp + ox).ravel().astype(np.int64)
+    weight, offsets = _window(r, wp, float(sigma))
+    dx = img[1:-1, 2:] - img[1:-1, :-2]
+    dy = img[:-2, 1:-1] - img[2:, 1:-1]  # up is positive, as in OpenCV's calcOrientationHist
+    mag = np.zeros((h + 2 * r, wp), np.float32)
+    bins = np.zeros((h + 2 * r, wp), np.int64)  # int64: bincount's index type, no cast later
+    mag[r + 1:r + h - 1, r + 1:r + w - 1] = np.hypot(dx, dy)
+    angle = np.arctan2(dy, dx)
+    angle *= n_bins / (2 * np.pi)
+    bins[r + 1:r + h - 1, r + 1:r + w - 1] = np.rint(angle).astype(np.int64) % n_bins
     m = uv_pixels.shape[0]
     u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
     lin = ((v + r) * wp + (u + r))[:, None] + offsets[None]
-    vals = np.take(mag.ravel(), lin) * weight[None]
-    flat = np.take(bins.ravel(), lin) + (np.arange(m, dtype=np.int32) * n_bins)[:, None]
+    vals = mag.ravel()[lin]
+    vals *= weight
+    flat = bins.ravel()[lin]
+    flat += (np.arange(m, dtype=np.int64) * n_bins)[:, None]
     hist = np.bincount(flat.ravel(), weights=vals.ravel(), minlength=m * n_bins).reshape(m, n_bins)
     hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
             + (np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) * (4.0 / 16.0) + hist * (6.0 / 16.0))
@@ -158,11 +168,15 @@ class SiftExtractor:
             return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, self.dim), np.float32),
                              np.zeros((0,), np.float32))
         # pyrDown's output pixel i is centred on input pixel 2 i
-        uv = np.array([k.pt for k in kps], np.float32) * (2.0 if halved else 1.0)
+        uv = cv2.KeyPoint_convert(kps).astype(np.float32, copy=False) * (2.0 if halved else 1.0)
         resp = np.array([k.response for k in kps], np.float32)
         order = np.argsort(-resp, kind="stable")
         uv, resp = uv[order], resp[order]
-        _, first = np.unique(np.round(uv * 16).astype(np.int64), axis=0, return_index=True)
+        # one per position at 1/16 px: the first (strongest) of each; a 1-D key (the rows in
+        # lexicographic order) instead of np.unique(axis=0), which sorts structured rows
+        q = np.round(uv * 16).astype(np.int64)
+        q -= q.min(0)
+        _, first = np.unique(q[:, 0] * (q[:, 1].max() + 1) + q[:, 1], return_index=True)
         keep = np.sort(first)[:max_keypoints]
         uv, resp = uv[keep], resp[keep]
         return Keypoints(uv, self._describe_gray(gray, uv), resp)
