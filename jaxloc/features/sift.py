@@ -63,6 +63,10 @@ def to_gray_uint8(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(u8), cv2.COLOR_RGB2GRAY)
 
 
+_ORIENTATION_CHUNK = 64
+"""Keypoints per histogram pass in :func:`dominant_orientations` (bounds its buffers)."""
+
+
 @functools.lru_cache(maxsize=8)
 def _window(r: int, padded_width: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """The (2r+1)^2 orientation window: float32 Gaussian weights (sigma_w = 1.5 sigma) and
@@ -110,12 +114,26 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     m = uv_pixels.shape[0]
     u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
-    lin = ((v + r) * wp + (u + r))[:, None] + offsets[None]
-    vals = mag.ravel()[lin]
-    vals *= weight
-    flat = bins.ravel()[lin]
-    flat += (np.arange(m, dtype=np.int64) * n_bins)[:, None]
-    hist = np.bincount(flat.ravel(), weights=vals.ravel(), minlength=m * n_bins).reshape(m, n_bins)
+    centre_lin = (v + r) * wp + (u + r)
+    # histograms in chunks of keypoints through reused buffers: one (M, (2r+1)^2) gather at
+    # once is megabytes of fresh pages per call, whose page faults cost more than the gather;
+    # the per-keypoint sums are in the same order either way
+    chunk = _ORIENTATION_CHUNK
+    lin = np.empty((min(m, chunk), offsets.size), np.int64)
+    vals = np.empty(lin.shape, np.float32)
+    flat = np.empty(lin.shape, np.int64)
+    bin_base = (np.arange(lin.shape[0], dtype=np.int64) * n_bins)[:, None]
+    hist = np.empty((m, n_bins), np.float64)
+    mag_flat, bins_flat = mag.ravel(), bins.ravel()
+    for s in range(0, m, chunk):
+        c = min(chunk, m - s)
+        np.add(centre_lin[s:s + c, None], offsets[None], out=lin[:c])
+        np.take(mag_flat, lin[:c], out=vals[:c])
+        vals[:c] *= weight
+        np.take(bins_flat, lin[:c], out=flat[:c])
+        flat[:c] += bin_base[:c]
+        hist[s:s + c] = np.bincount(flat[:c].ravel(), weights=vals[:c].ravel(),
+                                    minlength=c * n_bins).reshape(c, n_bins)
     hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
             + (np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) * (4.0 / 16.0) + hist * (6.0 / 16.0))
     k = hist.argmax(1)
