@@ -2,7 +2,8 @@
 ``detectAndCompute``, on TUM frames, calls interleaved so a changing load falls on all alike.
 
 Prints wall and process-CPU medians (ms) per piece; CPU time is the steadier figure on a shared
-machine. ``python benchmarks/prof_sift.py [REPEATS] [OLD_SIFT_PY]``: with a path to an older
+machine, but with cv2 threads > 1 it counts OpenCV's idle workers spinning too
+(``cv2.setNumThreads(1)`` first for a clean per-piece CPU split). ``python benchmarks/prof_sift.py [REPEATS] [OLD_SIFT_PY]``: with a path to an older
 ``sift.py`` (e.g. ``git show HEAD~1:jaxloc/features/sift.py > /tmp/sift_old.py``) its ``detect``
 is timed beside the current one.
 """
@@ -30,6 +31,7 @@ def _timed(out: dict, name: str, fn):
 
 
 def pieces(ex: SiftExtractor, opencv, old, rgb: np.ndarray) -> dict:
+    old_orient = sys.modules["sift_old"].dominant_orientations if old is not None else None
     T: dict = {}
     s = ex._sift
     gray = _timed(T, "gray", lambda: to_gray_uint8(rgb))
@@ -37,6 +39,8 @@ def pieces(ex: SiftExtractor, opencv, old, rgb: np.ndarray) -> dict:
     uv = ex.detect(rgb, 1024).uv
     small = _timed(T, "pyrDown", lambda: cv2.pyrDown(gray))
     ang = _timed(T, "orientation", lambda: dominant_orientations(small, uv / 2, 3.0))
+    if old is not None:
+        _timed(T, "orientation (old)", lambda: old_orient(small, uv / 2, 3.0))
     kl = _timed(T, "cv2.KeyPoint list", lambda: [
         cv2.KeyPoint(float(u), float(v), 12.0, float(a), 0.0, 1)
         for (u, v), a in zip(uv.tolist(), ang.tolist())])

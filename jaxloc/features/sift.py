@@ -107,10 +107,13 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     dy = img[:-2, 1:-1] - img[2:, 1:-1]  # up is positive, as in OpenCV's calcOrientationHist
     mag = np.zeros((h + 2 * r, wp), np.float32)
     bins = np.zeros((h + 2 * r, wp), np.int64)  # int64: bincount's index type, no cast later
-    mag[r + 1:r + h - 1, r + 1:r + w - 1] = np.hypot(dx, dy)
+    inner = (slice(r + 1, r + h - 1), slice(r + 1, r + w - 1))
+    np.hypot(dx, dy, out=mag[inner])
     angle = np.arctan2(dy, dx)
     angle *= n_bins / (2 * np.pi)
-    bins[r + 1:r + h - 1, r + 1:r + w - 1] = np.rint(angle).astype(np.int64) % n_bins
+    np.rint(angle, out=angle)
+    np.remainder(angle, n_bins, out=angle)  # integral values: exact, in [0, n_bins)
+    bins[inner] = angle
     m = uv_pixels.shape[0]
     u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
