@@ -12,7 +12,11 @@ JAX's own machinery does the work; nothing here schedules or talks over sockets 
   ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID`` environment
   variables. Evaluation gives each process every ``process_count``-th query
   (:func:`process_share`); process 0 gathers the other processes' records through a JAX
-  all-gather (:func:`gather_records`), so no shared file system is needed.
+  all-gather (:func:`gather_records`), so no shared file system is needed. Training runs one
+  SPMD program over the mesh of every process's devices (:func:`global_mesh`; ``jax.device_put``
+  of the same value in every process makes a global replicated array); process 0's checkpoint
+  reaches the others through a JAX broadcast (:func:`broadcast_bytes`) and :func:`assert_same`
+  checks that the processes built the same inputs.
 
 Batches have one static size (:func:`batch_size_for`: a multiple of the mesh size), the last
 one padded by repeating a query (:func:`pad_batch`), so nothing recompiles.
@@ -114,6 +118,40 @@ def gather_records(records: dict[int, dict]) -> dict[int, dict]:
     return merged
 
 
+def broadcast_bytes(blob: bytes) -> bytes:
+    """Process 0's ``blob`` in every process (collective: every process calls it; the others'
+    ``blob`` is ignored). One process: returned as is."""
+    if jax.process_count() == 1:
+        return blob
+    from jax.experimental import multihost_utils
+
+    size = int(multihost_utils.broadcast_one_to_all(np.array([len(blob)], np.int64))[0])
+    padded = np.zeros(max(size, 1), np.uint8)
+    if jax.process_index() == 0:
+        padded[:size] = np.frombuffer(blob, np.uint8)
+    return np.asarray(multihost_utils.broadcast_one_to_all(padded))[:size].tobytes()
+
+
+def assert_same(what: str, arrays: Sequence[np.ndarray], fix: str) -> None:
+    """Raise the same one-line error in every process unless every process holds the same
+    ``arrays`` (a SHA-256 of their bytes, all-gathered; collective). ``fix``: what to do."""
+    if jax.process_count() == 1:
+        return
+    import hashlib
+
+    from jax.experimental import multihost_utils
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    digests = np.asarray(multihost_utils.process_allgather(np.frombuffer(h.digest(), np.uint8)))
+    differ = [p for p in range(len(digests)) if not np.array_equal(digests[p], digests[0])]
+    if differ:
+        raise JaxlocError(f"{what} of process(es) {differ} differ(s) from process 0's; {fix}")
+
+
 # ----------------------------------------------------------------------------- the mesh
 
 def local_mesh(devices: int | None = None) -> Mesh:
@@ -125,6 +163,24 @@ def local_mesh(devices: int | None = None) -> Mesh:
                           f"{local[0].platform} device(s); pass at most {len(local)} (on CPU, "
                           "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N)")
     return Mesh(np.array(local[:n]), (AXIS,))
+
+
+def global_mesh(devices: int | None = None) -> Mesh:
+    """1-D mesh (axis :data:`AXIS`) of the first ``devices`` devices (None: all) of every
+    process, by process then device id; one process: :func:`local_mesh`. Every process must
+    pass the same ``devices``."""
+    if jax.process_count() == 1:
+        return local_mesh(devices)
+    local_mesh(devices)  # the range check, in this process's words
+    n = len(jax.local_devices()) if devices is None else devices
+    by_process: dict[int, list] = {}
+    for d in sorted(jax.devices(), key=lambda d: (d.process_index, d.id)):
+        by_process.setdefault(d.process_index, []).append(d)
+    short = [p for p, ds in by_process.items() if len(ds) < n]
+    if short:
+        raise JaxlocError(f"--devices {n}: process(es) {short} have fewer devices; pass at most "
+                          f"{min(len(ds) for ds in by_process.values())}")
+    return Mesh(np.array([d for p in sorted(by_process) for d in by_process[p][:n]]), (AXIS,))
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -183,5 +239,6 @@ def chunks(items: Sequence, size: int) -> list[list]:
 
 
 __all__ = ["AXIS", "add_args", "initialize", "initialize_from_args", "process_share",
-           "gather_records", "local_mesh", "replicated", "ray_sharding",
+           "gather_records", "broadcast_bytes", "assert_same", "local_mesh", "global_mesh",
+           "replicated", "ray_sharding",
            "shard_over_axis", "batch_size_for", "pad_batch", "chunks"]

@@ -19,6 +19,17 @@ a cache is reused only when it records the same references, extractor and settin
 4. :func:`bake`: per-point neural features, colours, confidences and scores -> ``RUN/map.npz``.
 5. :func:`evaluate`: the held-out frames rendered and the held-out score labels ranked ->
    ``RUN/train.json``.
+
+Several processes (hosts; ``--coordinator``, ``--num-processes``, ``--process-id`` or the
+``JAX_*`` variables, :func:`jaxloc.distributed.initialize`) train one map together: every
+process reads the same scene and builds the same cloud and initial state (deterministic; checked
+across the processes, :func:`jaxloc.distributed.assert_same`), the mesh holds every process's
+devices and each step's rays are split over all of them (:func:`fit`), so the loss curve is the
+one-process run's on as many devices. Only process 0 reads and writes ``RUN/``: the map,
+checkpoints and train.json; the other processes keep their caches in a temporary folder deleted
+at the end, and on resume get process 0's checkpoint through a JAX broadcast
+(:func:`jaxloc.distributed.broadcast_bytes`), so the run folder need not be shared. Baking and
+the held-out evaluation run in every process (local, no collectives, the same result).
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import argparse
 import dataclasses
 import json
 import math
+import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -273,19 +285,21 @@ def save_checkpoint(path: Path, state: TrainState, *, provenance: dict) -> None:
 
 
 def load_checkpoint(path: Path, template: TrainState, provenance: dict | None = None, *,
-                    rebuild: bool = False) -> TrainState | None:
+                    rebuild: bool = False, raw_bytes: bytes | None = None) -> TrainState | None:
     """The state saved in ``path``; ``template`` gives the tree structure and the cloud size.
 
     With ``provenance`` the checkpoint must record the same (:func:`checkpoint_provenance`):
     else, or with no record (an older jaxloc's checkpoint), a one-line error (a user's --out),
     or with ``rebuild`` the file is deleted and None returned (training restarts).
     ``provenance=None`` reads it unchecked (for inspecting a run's own checkpoint).
+    ``raw_bytes``: the file's content, read elsewhere (another process's checkpoint).
     """
     from flax import serialization
 
     tmpl = template.to_state_dict()
     try:
-        raw = serialization.msgpack_restore(path.read_bytes())
+        raw = serialization.msgpack_restore(path.read_bytes() if raw_bytes is None
+                                            else raw_bytes)
         recorded = raw.pop("provenance", None) if isinstance(raw, dict) else None
         recorded = json.loads(recorded) if recorded is not None else None
     except Exception as e:  # truncated / corrupt
@@ -306,6 +320,31 @@ def load_checkpoint(path: Path, template: TrainState, provenance: dict | None = 
         raise JaxlocError(f"{path}: checkpoint is for a cloud of {d['num_points']} points, "
                           f"not {template.num_points}; delete it to restart training")
     return TrainState.from_state_dict(d)
+
+
+def resume_state(path: Path, state: TrainState, provenance: dict, *,
+                 rebuild: bool = False) -> TrainState:
+    """The state of checkpoint ``path`` (:func:`load_checkpoint`), else ``state``. Several
+    processes: process 0 reads and checks its own ``path`` and broadcasts the file's bytes, or
+    its one-line error, to the others (a collective: every process calls it)."""
+    from jaxloc import distributed
+
+    if jax.process_count() == 1:
+        resumed = load_checkpoint(path, state, provenance, rebuild=rebuild) if path.is_file() \
+            else None
+        return state if resumed is None else resumed
+    blob = b""
+    if jax.process_index() == 0:
+        try:
+            if path.is_file() and load_checkpoint(path, state, provenance,
+                                                  rebuild=rebuild) is not None:
+                blob = b"S" + path.read_bytes()
+        except JaxlocError as e:
+            blob = b"E" + str(e).encode()
+    blob = distributed.broadcast_bytes(blob)
+    if blob[:1] == b"E":
+        raise JaxlocError(blob[1:].decode())
+    return state if not blob else load_checkpoint(path, state, raw_bytes=blob[1:])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,9 +368,11 @@ def fit(state: TrainState, data: RayData, sampling: Sampling, config: TrainConfi
     ``checkpoint_every``-th step, after the first step that ends ``checkpoint_seconds`` after
     the last checkpoint (``clock``, seconds) and at the end.
 
-    ``mesh`` (:func:`jaxloc.distributed.local_mesh`): data parallel, each step's rays split
-    over its devices, the parameters, optimiser state and frames replicated; the same rays
-    as on one device, so the same loss curve up to the order of the float sums."""
+    ``mesh`` (:func:`jaxloc.distributed.local_mesh`, or :func:`~jaxloc.distributed.global_mesh`
+    over several processes, each calling ``fit`` with the same arguments): data parallel, each
+    step's rays split over its devices, the parameters, optimiser state and frames replicated;
+    the same rays as on one device, so the same loss curve up to the order of the float sums.
+    The returned state's arrays then live on the mesh (fully replicated)."""
     from tqdm import tqdm
 
     end_step = config.steps if end_step is None else end_step
@@ -495,9 +536,29 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
 
     ``max_steps`` stops early after that many steps in total (for tests of resumption); the
     map and train.json are then still written. ``mesh``: data-parallel steps (:func:`fit`).
+
+    Several processes (``jax.distributed``): each calls this with the same arguments and
+    ``mesh`` :func:`jaxloc.distributed.global_mesh`; only process 0 touches ``out_dir`` (the
+    module docstring says how the others get its checkpoint).
     """
+    if jax.process_index() > 0:  # its caches in a scratch folder; nothing in the run folder
+        with tempfile.TemporaryDirectory(prefix="jaxloc-train-") as scratch:
+            return _train_map(scene, config, Path(out_dir), extractor, progress=False,
+                              jit=jit, max_steps=max_steps, rebuild_stale=rebuild_stale,
+                              mesh=mesh, cache_dir=Path(scratch))
+    return _train_map(scene, config, prepare_out_dir(Path(out_dir)), extractor,
+                      progress=progress, jit=jit, max_steps=max_steps,
+                      rebuild_stale=rebuild_stale, mesh=mesh, cache_dir=Path(out_dir))
+
+
+def _train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress: bool,
+               jit: bool, max_steps: int | None, rebuild_stale: bool, mesh,
+               cache_dir: Path) -> NeuralMap:
+    """:func:`train_map` with this process's cache folder (``out_dir`` on process 0)."""
+    from jaxloc import distributed
+
     t_start = time.perf_counter()
-    out_dir = prepare_out_dir(Path(out_dir))
+    lead = jax.process_index() == 0
     extractor_name = getattr(extractor, "name", "unknown")
     refs = load_references(scene, config)
     held_aligned, pose_summary = None, None
@@ -505,12 +566,12 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
         from jaxloc import ref_poses
 
         T_train, T_held, pose_summary = ref_poses.aligned_poses(
-            refs, *split_references(len(scene.references), config.holdout_every), out_dir,
+            refs, *split_references(len(scene.references), config.holdout_every), cache_dir,
             rebuild=rebuild_stale)
         refs = dataclasses.replace(refs, T_world_cams=T_train)
         held_aligned = [dataclasses.replace(f, T_world_cam=T) for f, T in zip(refs.holdout, T_held)]
     t_build = time.perf_counter()
-    cloud, labels = build_cloud(refs, config, out_dir, extractor, rebuild_stale=rebuild_stale)
+    cloud, labels = build_cloud(refs, config, cache_dir, extractor, rebuild_stale=rebuild_stale)
     seconds_build = time.perf_counter() - t_build
     sampling = sampling_for(cloud, refs, config)
     train_labels = ~labels.holdout_mask()
@@ -521,19 +582,29 @@ def train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress:
     state = init_state(cloud, config, key, num_images=len(refs.rgbs))
     ck_path = out_dir / CHECKPOINT_FILE
     ck_provenance = checkpoint_provenance(refs.identity, extractor, config)
-    if ck_path.is_file():
-        resumed = load_checkpoint(ck_path, state, ck_provenance, rebuild=rebuild_stale)
-        state = state if resumed is None else resumed
+    state = resume_state(ck_path, state, ck_provenance, rebuild=rebuild_stale)
+    distributed.assert_same(
+        "the point cloud, score labels or training state",
+        [*(np.asarray(getattr(cloud, f.name)) for f in dataclasses.fields(cloud)), labels.idx,
+         labels.value, _json_bytes(refs.identity),
+         *map(np.asarray, jax.tree_util.tree_leaves(state.to_state_dict()))],
+        f"give every process the same scene files and jaxloc, and delete {out_dir / POINTS_FILE} "
+        "on process 0 so that every process builds the cloud afresh")
     end_step = config.steps if max_steps is None else min(config.steps, max_steps)
     state, log = fit(state, data, sampling, config, key, end_step=end_step,
-                     checkpoint_fn=partial(save_checkpoint, ck_path, provenance=ck_provenance),
-                     progress=progress, jit=jit, mesh=mesh)
+                     checkpoint_fn=partial(save_checkpoint, ck_path, provenance=ck_provenance)
+                     if lead else None, progress=progress, jit=jit, mesh=mesh)
+    if jax.process_count() > 1:  # off the global mesh: the rest runs in each process alone
+        state = state.replace(params=jax.device_get(state.params),
+                              opt_state=jax.device_get(state.opt_state))
 
     nmap = bake(state, cloud, sampling, config, extractor_name).replace(provenance=json.dumps(
         {"scene": refs.identity, "features": extractor_identity(extractor)}))
+    metrics = evaluate(nmap, refs.holdout, labels, config)
+    if not lead:
+        return nmap
     map_path = save_map(nmap, out_dir)
     save_index(index_from_map(nmap, cloud.source, seed=config.seed), out_dir)
-    metrics = evaluate(nmap, refs.holdout, labels, config)
     if held_aligned:
         metrics["psnr_holdout_aligned"] = holdout_metrics(nmap, held_aligned,
                                                           config.holdout_pixels, config.seed)[0]
@@ -594,6 +665,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import contextlib
+
     from jaxloc.cli import scene_from_args
     from jaxloc.config_cli import config_from_args
     from jaxloc.features import get_extractor
@@ -606,14 +679,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.field is not None:
         config = with_field(config, args.field)
     config = config_from_args(config, args, _CLI_FIELDS)
-    if args.coordinator or (args.num_processes or 1) > 1:
-        raise JaxlocError("python -m jaxloc.train runs in one process (its --devices are that "
-                          "process's); run several processes for python -m jaxloc.eval only")
-    mesh = distributed.local_mesh(args.devices)
-    with out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.train"):
+    distributed.initialize_from_args(args)
+    mesh = distributed.global_mesh(args.devices)
+    lead = jax.process_index() == 0
+    with (out_dir_lock(prepare_out_dir(Path(args.out)), "python -m jaxloc.train") if lead
+          else contextlib.nullcontext()):
         extractor = get_extractor(args.features, args.weights)
         scene = scene_from_args(args)
         train_map(scene, config, Path(args.out), extractor, mesh=mesh)
+    if not lead:
+        print(f"process {jax.process_index()}: trained with process 0, which wrote {args.out}")
+        return 0
     report = json.loads((Path(args.out) / TRAIN_JSON).read_text())
     print(f"map: {args.out}/map.npz  field {report['field']}  points {report['num_points']}  "
           f"steps {report['steps']}  "
