@@ -1,11 +1,12 @@
 """Subprocess side of tests/test_distributed_train.py (private).
 
-``python tests/_distributed_train_run.py single OUT STEPS``: the tiny plane scene trained in one
-process on a mesh of 2 devices (run with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
-``... process OUT STEPS PID``: process PID of a 2-process run on localhost (one device each;
-coordinator port in $JAXLOC_TEST_PORT); like ``python -m jaxloc.train --coordinator ...`` it
-starts ``jax.distributed`` before anything touches a device, then trains on the mesh of both
-processes' devices.
+``python tests/_distributed_train_run.py single OUT STEPS[,STEPS...]``: the tiny plane scene
+trained in one process on a mesh of 2 devices (run with
+``XLA_FLAGS=--xla_force_host_platform_device_count=2``), stopped after each STEPS in turn (each
+call after the first resumes from the checkpoint). ``... process OUT STEPS[,...] PID``: process
+PID of a 2-process run on localhost (one device each; coordinator port in $JAXLOC_TEST_PORT);
+like ``python -m jaxloc.train --coordinator ...`` it starts ``jax.distributed`` before anything
+touches a device, then trains on the mesh of both processes' devices.
 """
 
 from __future__ import annotations
@@ -34,9 +35,10 @@ def train(out: Path, steps: int) -> None:
 
 
 if __name__ == "__main__":
-    mode, out, steps = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
+    mode, out = sys.argv[1], Path(sys.argv[2])
     if mode == "process":
         from jaxloc import distributed
 
         distributed.initialize(f"localhost:{os.environ['JAXLOC_TEST_PORT']}", 2, int(sys.argv[4]))
-    train(out, steps)
+    for steps in map(int, sys.argv[3].split(",")):
+        train(out, steps)

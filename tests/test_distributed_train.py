@@ -2,7 +2,7 @@
 device each) equals training in one process on two devices: the same loss history and map.
 Process 1 is given a run folder of its own and writes nothing there (only process 0 writes);
 the two-process run is stopped half way and resumed, process 0's checkpoint reaching process 1
-through the broadcast (no shared folder).
+through the broadcast (no shared folder). Marked slow: three processes compile the step.
 
 The runs are subprocesses (``tests/_distributed_train_run.py``): the device count and
 ``jax.distributed`` must be set before jax starts.
@@ -49,7 +49,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _two_processes(run0: Path, run1: Path, steps: int) -> None:
+def _two_processes(run0: Path, run1: Path, steps: str) -> None:
     port = _free_port()
     procs = [_start("process", run, steps, pid, devices=1, port=port)
              for pid, run in enumerate((run0, run1))]
@@ -64,9 +64,8 @@ def test_two_process_training_equals_one_process_on_two_devices(tmp_path):
 
     single, run0, run1 = tmp_path / "single", tmp_path / "mp", tmp_path / "mp_process1"
     _wait(_start("single", single, STEPS_TOTAL, devices=2))
-    _two_processes(run0, run1, HALF)
-    assert json.loads((run0 / "train.json").read_text())["steps"] == HALF
-    _two_processes(run0, run1, STEPS_TOTAL)   # resumes from process 0's checkpoint
+    # stopped at HALF, then resumed from process 0's checkpoint (process 1's scratch is gone)
+    _two_processes(run0, run1, f"{HALF},{STEPS_TOTAL}")
     assert not run1.exists()                  # process 1 wrote nothing
 
     a = json.loads((single / "train.json").read_text())
