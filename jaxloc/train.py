@@ -601,13 +601,13 @@ def _train_map(scene, config: TrainConfig, out_dir: Path, extractor, *, progress
     nmap = bake(state, cloud, sampling, config, extractor_name).replace(provenance=json.dumps(
         {"scene": refs.identity, "features": extractor_identity(extractor)}))
     metrics = evaluate(nmap, refs.holdout, labels, config)
+    if held_aligned:
+        metrics["psnr_holdout_aligned"] = holdout_metrics(nmap, held_aligned,
+                                                          config.holdout_pixels, config.seed)[0]
     if not lead:
         return nmap
     map_path = save_map(nmap, out_dir)
     save_index(index_from_map(nmap, cloud.source, seed=config.seed), out_dir)
-    if held_aligned:
-        metrics["psnr_holdout_aligned"] = holdout_metrics(nmap, held_aligned,
-                                                          config.holdout_pixels, config.seed)[0]
     n_dense = n_field_points(cloud)
     scores = np.asarray(nmap.scores)
     report = {

@@ -34,11 +34,31 @@ def train(out: Path, steps: int) -> None:
               mesh=distributed.global_mesh())
 
 
+def check_collectives(pid: int) -> None:
+    """The broadcast gives process 0's bytes everywhere; inputs that differ raise in both."""
+    import numpy as np
+
+    from jaxloc import distributed
+    from jaxloc.errors import JaxlocError
+
+    assert distributed.broadcast_bytes(f"from {pid}".encode()) == b"from 0"
+    assert distributed.broadcast_bytes(b"" if pid == 0 else b"x") == b""
+    distributed.assert_same("the same", [np.arange(3)], "-")
+    try:
+        distributed.assert_same("the probe", [np.array([pid])], "fix it")
+    except JaxlocError as e:
+        assert "the probe of process(es) [1] differ(s) from process 0's; fix it" in str(e), e
+    else:
+        raise AssertionError("assert_same let differing inputs through")
+
+
 if __name__ == "__main__":
     mode, out = sys.argv[1], Path(sys.argv[2])
     if mode == "process":
         from jaxloc import distributed
 
-        distributed.initialize(f"localhost:{os.environ['JAXLOC_TEST_PORT']}", 2, int(sys.argv[4]))
+        pid = int(sys.argv[4])
+        distributed.initialize(f"localhost:{os.environ['JAXLOC_TEST_PORT']}", 2, pid)
+        check_collectives(pid)
     for steps in map(int, sys.argv[3].split(",")):
         train(out, steps)

@@ -84,3 +84,14 @@ def test_two_process_training_equals_one_process_on_two_devices(tmp_path):
     for name in ("features", "scores", "rgb", "confidence", "patch", "xyz_world"):
         np.testing.assert_allclose(np.asarray(getattr(mb, name)), np.asarray(getattr(ma, name)),
                                    atol=MAP_ATOL, err_msg=name)
+
+
+def test_one_process_helpers_are_the_single_process_path():
+    """In one process the several-process helpers change nothing (single-process training stays
+    as it was): the global mesh is the local one, the broadcast returns its input, the check of
+    equal inputs passes."""
+    from jaxloc import distributed
+
+    assert distributed.global_mesh(1).devices.tolist() == distributed.local_mesh(1).devices.tolist()
+    assert distributed.broadcast_bytes(b"abc") == b"abc"
+    distributed.assert_same("x", [np.zeros(3)], "nothing")
