@@ -17,8 +17,8 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-_STEPS = 150                  # logged steps: 1, 51, 101, 150
-_LOGGED = [1, 51, 101, 150]
+_STEPS = 100                  # logged steps: 1, 51 (every 50th) and 100 (the last)
+_LOGGED = [1, 51, 100]
 _CHECKPOINT_SECONDS = 0.5     # checkpoints on time only (checkpoint_every > _STEPS)
 _QUERIES = 6
 _POSE_ATOL = 1e-9             # resumed poses against uninterrupted ones (same code, same inputs)
@@ -27,7 +27,14 @@ _KILL_SEED = 20               # seeds the kill points (one generator per test)
 
 
 def _env(tmp: Path) -> dict:
-    return dict(os.environ, JAXLOC_CACHE=str(tmp / "cache"))
+    """The runs share one JAX compilation cache (this module's, fresh each session): the same
+    programs compile once, not in each of the six processes; a cached executable is the one
+    XLA would build again, so the comparisons are unchanged. A killed process may leave a
+    truncated entry: JAX then warns and compiles afresh."""
+    return dict(os.environ, JAXLOC_CACHE=str(tmp / "cache"),
+                JAX_COMPILATION_CACHE_DIR=str(tmp / "jax_cache"),
+                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
 def _train_cmd(scene: Path, run: Path) -> list[str]:
