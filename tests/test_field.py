@@ -171,8 +171,10 @@ def test_every_trainable_parameter_gets_gradient(kind, tmp_path):
     from jaxloc.train_state import make_loss
 
     cfg, _, _, _, sampling, data, state = _tiny_setup(kind, tmp_path)
-    grads = jax.grad(lambda p: make_loss(cfg, sampling)(p, data, sampling.grid,
-                                                        jax.random.PRNGKey(1))[0])(state.params)
+    # jitted as in training: one compilation, not an eager dispatch per operation
+    grads = jax.jit(jax.grad(lambda p: make_loss(cfg, sampling)(p, data, sampling.grid,
+                                                                jax.random.PRNGKey(1))[0]))(
+        state.params)
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
     assert not dead, f"{kind}: no gradient reaches {dead}"
