@@ -62,11 +62,12 @@ class EvalConfig:
     99 %, :func:`jaxloc.pnp.consistent_with_inliers`); else the PnP pose, status
     ``Status.FALLBACK_INCONSISTENT``. The rendering-based refinement cannot beat
     the rendering's own accuracy; this keeps it from undoing a better-constrained PnP pose."""
-    retrieval_k: int = 0
-    """> 0: match only the keypoint points of the ``k`` references most similar to the query
-    by bag of visual words (:mod:`jaxloc.retrieval`, hloc's top-k retrieval), so matching
-    touches a bounded set of points; 0 = match the whole (score-filtered) map. Needs the
-    map's retrieval index (``RUN/retrieval.npz``); without one, off with a warning."""
+    retrieval_k: int | None = None
+    """Match only the keypoint points of the ``k`` references most similar to the query by bag
+    of visual words (:mod:`jaxloc.retrieval`, hloc's top-k retrieval), so that matching
+    touches a bounded share of the map. None (the default): ``k`` from the map's number of
+    references, :func:`jaxloc.retrieval.default_k`; 0: match the whole (score-filtered) map.
+    Needs the map's retrieval index (``RUN/retrieval.npz``); without one, the whole map."""
     num_strips: int = 3
     """Queries shown in strips.png (query | render at PnP | render at refined)."""
 
@@ -86,6 +87,11 @@ class _Query:
     pnp: object = None
     T_pnp: np.ndarray | None = None
     result: tuple | None = None
+    candidates: object = None
+    """The :class:`jaxloc.match.MatchMap` this query is matched against; None: the
+    Localiser's (the whole map, or the query's retrieved references)."""
+    refine: bool = True
+    """False: stop after PnP whatever the configuration says."""
 
     def fail(self, status: Status, detail: str) -> None:
         self.times.update({k: self.times.get(k, 0.0) for k in STAGES})
@@ -109,6 +115,8 @@ class Localiser:
     mesh = None
     batch_size = 1
     retrieval = None
+    retrieval_k = 0
+    """References retrieved per query (0: retrieval off, the whole map is matched)."""
     pose_floor = None
     """The map's own error (:class:`jaxloc.pose_floor.PoseFloor`), added to the covariance of
     each returned pose; None: the covariances as measured."""
@@ -133,12 +141,19 @@ class Localiser:
             keypoint_rows(nmap.is_keypoint, self.keep)].astype(np.float32)
         self.map_xyz = np.asarray(nmap.xyz_world)[self.keep].astype(np.float64)
         self.match_map = match.prepare_map(self.map_desc)  # normalised, padded, uploaded once
-        self.retrieval = retrieval_index if config.retrieval_k > 0 else None
-        if config.retrieval_k > 0 and retrieval_index is None:
+        k = config.retrieval_k
+        self.retrieval = None if k == 0 else retrieval_index
+        if k and retrieval_index is None:
             print("warning: --retrieval-k given but the map has no retrieval index; matching "
                   "the whole map")
-        self._retrieved_rows = 0 if self.retrieval is None else config.retrieval_k * int(
-            np.bincount(self.retrieval.point_ref).max(initial=0))  # one shape: one compile
+        if self.retrieval is not None:
+            from jaxloc.retrieval import default_k
+
+            refs = self.retrieval.num_refs
+            self.retrieval_k = min(default_k(refs) if k is None else int(k), refs)
+            # the most candidates k references can hold: one padded shape, one compile
+            per_ref = np.sort(np.bincount(self.retrieval.point_ref, minlength=refs))[::-1]
+            self._retrieved_rows = int(per_ref[:self.retrieval_k].sum())
         self._row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
         self._row_of_point[self.keep] = np.arange(len(self.keep))
         self.refine_config = refine_config or refine.RefineConfig()
@@ -174,14 +189,11 @@ class Localiser:
         own points were not in the map (leave one out, :mod:`jaxloc.pose_floor`)."""
         mask = np.ones(len(self.keep), bool)
         mask[rows] = False
-        kept = (self.match_map, self.config, self.retrieval)
-        self.match_map = self._match.prepare_map(self.map_desc, map_mask=mask,
-                                                 min_rows=len(self.keep))
-        self.config, self.retrieval = dataclasses.replace(self.config, refine=False), None
-        try:
-            return self.localise_batch([frame])[0]
-        finally:
-            self.match_map, self.config, self.retrieval = kept
+        query = self._guarded(self._detect, frame)
+        query.candidates = self._match.select_rows(self.match_map, np.flatnonzero(mask),
+                                                   min_rows=len(self.keep))  # one shape
+        query.refine = False
+        return self._localise_queries([query])[0]
 
     def localise_batch(self, frames) -> list[tuple]:
         """:meth:`localise` of each frame (at most ``batch_size``); a query that fails or
@@ -190,7 +202,10 @@ class Localiser:
         if len(frames) > self.batch_size:
             raise JaxlocError(f"Localiser.localise_batch: {len(frames)} frames exceed the batch "
                               f"of {self.batch_size}; pass at most that many")
-        queries = [self._guarded(self._detect, f) for f in frames]
+        return self._localise_queries([self._guarded(self._detect, f) for f in frames])
+
+    def _localise_queries(self, queries: list[_Query]) -> list[tuple]:
+        """Matching, PnP and refinement of detected queries (:meth:`localise_batch`)."""
         self._guarded_stage(self._match_all, [q for q in queries if q.result is None])
         pending = [q for q in queries if q.result is None]
         if self.mesh is None:
@@ -246,10 +261,11 @@ class Localiser:
     def _match_all(self, queries: list[_Query]) -> None:
         """2D-3D matches of each query (one sharded kernel call with a mesh)."""
         t0 = time.perf_counter()
-        if self.retrieval is not None:  # each query against its own retrieved candidates
-            found, n_cand = [], []
+        if self.retrieval is not None or any(q.candidates is not None for q in queries):
+            found, n_cand = [], []  # each query against its own candidates
             for q in queries:
-                candidates = self._candidates(q.kps.descriptors)
+                candidates = (self._candidates(q.kps.descriptors) if q.candidates is None
+                              else q.candidates)
                 found.append(self._match.match_descriptors(q.kps.descriptors, candidates))
                 n_cand.append(int(candidates.num_points))
         elif self.mesh is None or len(queries) == 1 and self.batch_size == 1:
@@ -298,7 +314,7 @@ class Localiser:
         q.record["status"] = Status.PNP_ONLY.value
         if res.covariance is not None and np.all(np.isfinite(res.covariance)):
             q.record["covariance_pnp"] = np.asarray(res.covariance, np.float64).tolist()
-        if not cfg.refine:
+        if not (cfg.refine and q.refine):
             if self.pose_floor is not None and "covariance_pnp" in q.record:
                 q.record["covariance"] = self.pose_floor.add_to(res.covariance, False).tolist()
             else:
@@ -405,7 +421,7 @@ class Localiser:
         from jaxloc.retrieval import candidate_points, retrieve
 
         rows = self._row_of_point[candidate_points(
-            self.retrieval, retrieve(self.retrieval, query_desc, self.config.retrieval_k))]
+            self.retrieval, retrieve(self.retrieval, query_desc, self.retrieval_k))]
         mask = np.zeros(len(self.keep), bool)
         mask[rows[rows >= 0]] = True
         if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
@@ -787,7 +803,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-keypoints", type=positive_int, default=EvalConfig.max_keypoints)
     p.add_argument("--retrieval-k", type=nonneg_int, default=EvalConfig.retrieval_k,
                    help="match only the keypoint points of the k references most similar to "
-                        "the query (bag of words, the map's retrieval.npz); 0 = the whole map")
+                        "the query (bag of words, the map's retrieval.npz); 0 = the whole map "
+                        "[default: a quarter of the map's references, at least 10 and at most "
+                        "50: jaxloc.retrieval.default_k]")
     p.add_argument("--ransac-iterations", type=positive_int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=positive_float,
                    default=EvalConfig.ransac_threshold_px)
@@ -876,7 +894,7 @@ def _run(args: argparse.Namespace) -> int:
     map_dir = Path(args.map) if args.map else map_cache_dir(
         args.dataset, scene.name, args.seed, args.features, args.preset)
     index = None
-    if args.retrieval_k:
+    if args.retrieval_k != 0:
         from jaxloc.retrieval import load_index
 
         index = load_index(map_dir)

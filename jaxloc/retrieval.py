@@ -16,11 +16,19 @@ descriptors (Sivic & Zisserman 2003; Nister & Stewenius 2006, with a flat vocabu
 
 The index is built at training time from the map and the cloud's ``source`` and stored next
 to the map (``RUN/retrieval.npz``); a map without one localises without retrieval.
+
+How many references a query retrieves by default scales with the map (:func:`default_k`): a
+fixed fraction of its ``R`` references, so that the candidates are a bounded share of the map,
+with a floor (a small map's few references each see little of the query's view) and a cap (a
+large map's matching cost stays bounded as it grows):
+
+    k(R) = min(R, max(K_MIN, min(K_MAX, ceil(K_FRACTION * R))))
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +41,12 @@ INDEX_FILE = "retrieval.npz"
 DEFAULT_WORDS = 256
 """Vocabulary size. A coarse vocabulary: the references are few and share one scene, so the
 words must be common enough to recur between views of the same place."""
+DEFAULT_K_FRACTION = 0.25
+"""Share of the map's references retrieved per query by default (:func:`default_k`)."""
+DEFAULT_K_MIN = 10
+"""Fewest references retrieved by default (all of them in a map of fewer)."""
+DEFAULT_K_MAX = 50
+"""Most references retrieved by default, however many the map holds (hloc retrieves 20-50)."""
 _KMEANS_SAMPLES = 50_000  # descriptors the vocabulary is fitted on (a random subset)
 _KMEANS_ITERATIONS = 15
 _CHUNK = 8192
@@ -141,6 +155,16 @@ def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int
     return np.argsort(-sim, kind="stable")[:max(int(k), 0)]
 
 
+def default_k(num_refs: int) -> int:
+    """References retrieved per query by default for a map of ``num_refs`` references (module
+    docstring): ``min(R, max(DEFAULT_K_MIN, min(DEFAULT_K_MAX, ceil(DEFAULT_K_FRACTION R))))``."""
+    if num_refs < 0:
+        raise JaxlocError(f"retrieval.default_k: {num_refs} references; pass the index's "
+                          "num_refs (>= 0)")
+    k = min(DEFAULT_K_MAX, math.ceil(DEFAULT_K_FRACTION * num_refs))
+    return min(int(num_refs), max(DEFAULT_K_MIN, k))
+
+
 def candidate_points(index: RetrievalIndex, refs: np.ndarray) -> np.ndarray:
     """Ascending map indices of the keypoint points of references ``refs``."""
     return np.sort(index.point_index[np.isin(index.point_ref, refs)])
@@ -197,6 +221,7 @@ def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
                        int(source.max()) + 1 if len(source) else 0, n_words, seed)
 
 
-__all__ = ["INDEX_FILE", "DEFAULT_WORDS", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
+__all__ = ["INDEX_FILE", "DEFAULT_WORDS", "DEFAULT_K_FRACTION", "DEFAULT_K_MIN",
+           "DEFAULT_K_MAX", "default_k", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
            "build_index", "query_vector", "retrieve", "candidate_points", "save_index",
            "load_index", "index_for_run", "index_from_map"]

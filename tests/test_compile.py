@@ -11,6 +11,7 @@ import pytest
 from jaxloc.data.types import Scene
 from jaxloc.eval import EvalConfig, Localiser
 from jaxloc.refine import RefineConfig
+from jaxloc.retrieval import load_index
 from jaxloc.train import train_map
 
 from _map_fixtures import PatchExtractor, plane_frame, plane_scene
@@ -43,12 +44,19 @@ def localiser(tmp_path_factory):
                      progress=False)
     rcfg = RefineConfig(num_pixels=256, margin_px=4)
     loc = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500), rcfg)
-    return loc, queries
+    # 3 of the 9 references: each query's candidates are another subset of the map
+    retrieving = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500,
+                                                              retrieval_k=3), rcfg,
+                           retrieval_index=load_index(root / "map"))
+    return loc, retrieving, queries
 
 
 @pytest.mark.slow
-def test_no_compile_after_the_first_query(localiser):
-    loc, queries = localiser
+@pytest.mark.parametrize("retrieval", [False, True], ids=["whole-map", "retrieval"])
+def test_no_compile_after_the_first_query(localiser, retrieval):
+    """With retrieval too: each query's retrieved candidates are padded to one shape."""
+    loc, retrieving, queries = localiser
+    loc = retrieving if retrieval else loc
     counter = CompileCounter()
     counter.active = True
     first = loc.localise(queries[0])
@@ -59,5 +67,8 @@ def test_no_compile_after_the_first_query(localiser):
     # the queries ran every stage, so the test covers the render and the refinement
     for record, T_pnp, _, times in [first, *later]:
         assert T_pnp is not None and times["render"] > 0, record
+    if retrieval:  # each query matched a subset of the map: the padding did its work
+        assert all(0 < r["num_candidates"] < int(loc.match_map.num_points)
+                   for r, *_ in [first, *later])
     assert compiled_first, "the first query compiled nothing: the counter is not listening"
     assert counter.names == [], f"recompiled after the first query: {counter.names}"

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.retrieval import (assign_words, build_index, candidate_points, kmeans_vocabulary,
-                              load_index, query_vector, retrieve, save_index)
+from jaxloc.retrieval import (assign_words, build_index, candidate_points, default_k,
+                              kmeans_vocabulary, load_index, query_vector, retrieve, save_index)
 
 
 def _unit(x):
@@ -103,3 +103,58 @@ def test_localiser_matches_only_the_retrieved_references_points(capsys):
     off = Localiser(nmap, None, EvalConfig(retrieval_k=2), None, retrieval_index=None)
     assert "no retrieval index" in capsys.readouterr().out
     assert off._candidates(query) is off.match_map
+
+
+def test_default_k_is_a_quarter_of_the_references_within_its_floor_and_cap():
+    """k(R) = min(R, max(10, min(50, ceil(R / 4)))): every reference of a small map, a quarter
+    of a middling one (the 58-frame TUM map: 15; the 190-frame default scene: 48), 50 of a
+    large one."""
+    got = {r: default_k(r) for r in (0, 1, 7, 10, 39, 40, 41, 58, 190, 200, 201, 5000)}
+    assert got == {0: 0, 1: 1, 7: 7, 10: 10, 39: 10, 40: 10, 41: 11, 58: 15, 190: 48, 200: 50,
+                   201: 50, 5000: 50}
+    with pytest.raises(JaxlocError, match="num_refs"):
+        default_k(-1)
+
+
+def _localiser(config):
+    """A Localiser over the :func:`_scene` references' descriptors as the map's keypoint
+    points (50 field points first), with its retrieval index."""
+    from types import SimpleNamespace
+
+    from jaxloc.eval import Localiser
+
+    _, _, desc, src = _scene(n_refs=48)
+    n = len(desc)
+    rng = np.random.default_rng(2)
+    nmap = SimpleNamespace(scores=rng.uniform(size=n + 50).astype(np.float32),
+                           is_keypoint=np.r_[np.zeros(50, bool), np.ones(n, bool)],
+                           descriptors=desc,   # of the keypoint points only
+                           xyz_world=rng.normal(size=(n + 50, 3)).astype(np.float32))
+    index = build_index(desc, np.arange(n) + 50, src, 48, n_words=40)
+    return Localiser(nmap, None, config, None, retrieval_index=index), desc, src
+
+
+def test_default_config_retrieves_and_retrieved_matching_is_brute_force_on_the_candidates():
+    """With the default EvalConfig and an index, a query is matched against the keypoint
+    points of its default_k(R) references (here 12 of 48) only; the match of every query
+    keypoint is the brute-force argmax of cosine similarity over exactly those points.
+    ``retrieval_k=0`` matches the whole map."""
+    from jaxloc import match
+    from jaxloc.eval import EvalConfig
+
+    loc, desc, src = _localiser(EvalConfig())
+    assert loc.retrieval_k == default_k(48) == 12
+    rng = np.random.default_rng(3)
+    query = _unit(desc[src == 20][::3] + 0.05 * rng.normal(size=(50, 64))).astype(np.float32)
+    mm = loc._candidates(query)
+    rows = np.asarray(mm.index)[:int(mm.num_points)]  # rows of loc.map_desc
+    want_rows = np.flatnonzero(np.isin(src, retrieve(loc.retrieval, query, 12)))
+    np.testing.assert_array_equal(rows, want_rows)  # score filter off: S_t = 0
+    assert len(rows) < len(desc) / 3
+    idx, sim, valid = match.match_descriptors(query, mm)
+    brute = query @ _unit(loc.map_desc[rows]).T
+    np.testing.assert_array_equal(idx, rows[np.argmax(brute, axis=1)])
+    np.testing.assert_allclose(sim, brute.max(1), atol=1e-5)
+    assert valid.all()
+    off, *_ = _localiser(EvalConfig(retrieval_k=0))
+    assert off.retrieval is None and off._candidates(query) is off.match_map
