@@ -41,7 +41,8 @@ class EvalConfig:
     """S_t: only map points with learned score S >= S_t are matched (the paper: 0.7 for its
     score). Ours is a calibrated probability of a correct cross-view match; on the synthetic
     scene every S_t > 0 costs recall (``experiments/results/score_threshold.md``), so the
-    default matches every keypoint point and S_t is the speed knob."""
+    default passes every keypoint point, and retrieval (``retrieval_k``) bounds what is
+    matched."""
     max_keypoints: int = 1024
     """Query keypoints kept by the extractor."""
     ransac_iterations: int = 20000
@@ -261,16 +262,19 @@ class Localiser:
     def _match_all(self, queries: list[_Query]) -> None:
         """2D-3D matches of each query (one sharded kernel call with a mesh)."""
         t0 = time.perf_counter()
+        # every query padded to the keypoint cap: one compiled shape whatever its keypoints
+        pad = self.config.max_keypoints
         if self.retrieval is not None or any(q.candidates is not None for q in queries):
             found, n_cand = [], []  # each query against its own candidates
             for q in queries:
                 candidates = (self._candidates(q.kps.descriptors) if q.candidates is None
                               else q.candidates)
-                found.append(self._match.match_descriptors(q.kps.descriptors, candidates))
+                found.append(self._match.match_descriptors(q.kps.descriptors, candidates,
+                                                           min_queries=pad))
                 n_cand.append(int(candidates.num_points))
         elif self.mesh is None or len(queries) == 1 and self.batch_size == 1:
-            found = [self._match.match_descriptors(q.kps.descriptors, self.match_map)
-                     for q in queries]
+            found = [self._match.match_descriptors(q.kps.descriptors, self.match_map,
+                                                   min_queries=pad) for q in queries]
             n_cand = [int(self.match_map.num_points)] * len(queries)
         else:
             rows = -(-self.config.max_keypoints // self._match.QUERY_BUCKET) * self._match.QUERY_BUCKET

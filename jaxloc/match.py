@@ -20,7 +20,9 @@ Static shapes, so that nothing recompiles per query or per map:
   ``n_chunks_padded`` taken from a coarse bucket sequence (1, 2, 3, 4, 6, 8, 12, 16, ...); the
   loop only runs over the chunks that hold real points (the trip count is a traced value), so
   padding costs memory, not time;
-* the queries are padded to a multiple of :data:`QUERY_BUCKET` rows.
+* the queries are padded to a multiple of :data:`QUERY_BUCKET` rows, and to at least
+  ``min_queries`` (:func:`match_descriptors`): a caller whose queries vary in size up to a
+  known bound (the extractor's keypoint cap) passes it, so that one shape serves them all.
 
 Prepare the map once with :func:`prepare_map` (host-side score filter, normalisation, padding,
 one transfer to the device) and pass the :class:`MatchMap` to :func:`match_descriptors` for
@@ -231,7 +233,7 @@ def _match_kernel(query: Float[Array, "m d"], query_valid: Bool[Array, "m"], mma
 def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *,
                       chunk: int = DEFAULT_CHUNK, mutual: bool = False,
                       ratio: float | None = None, map_mask: np.ndarray | None = None,
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      min_queries: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest map point by cosine similarity for each query descriptor (Eq. 7).
 
     Args:
@@ -242,6 +244,8 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
         mutual: keep only mutual nearest neighbours.
         ratio: Lowe ratio on descriptor distance (e.g. 0.8); None = no ratio test.
         map_mask: (P,) bool candidates, e.g. ``scores >= S_t`` (removed host-side).
+        min_queries: pad the queries to at least this many rows (one compile for all query
+            sizes up to it; padded rows cost compute).
     Returns:
         idx: (M,) int32 index into the original (unfiltered) map; -1 where there is no
             candidate at all.
@@ -260,7 +264,7 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     m = q.shape[0]
     if m == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
-    m_pad = -(-m // QUERY_BUCKET) * QUERY_BUCKET
+    m_pad = -(-max(m, int(min_queries)) // QUERY_BUCKET) * QUERY_BUCKET
     q_pad = np.zeros((m_pad, q.shape[1]), np.float32)
     q_pad[:m] = q
     qv_pad = np.zeros(m_pad, bool)
