@@ -162,6 +162,28 @@ def test_min_rows_pads_to_one_shape_with_the_same_matches():
     assert match._match_kernel._cache_size() == n
 
 
+def test_min_queries_pads_every_query_size_to_one_shape_with_the_same_matches(data):
+    """Queries of 40 to 600 rows padded to min_queries=600 share one compile (a query of 40
+    rows alone is bucketed to 256, of 600 to 768) and match as brute force does, with the
+    mutual and ratio tests."""
+    from jaxloc import match
+
+    q, m = data
+    q = np.concatenate([q, q])  # 600 rows
+    mm = prepare_map(m, chunk=256)
+    match_descriptors(q[:1], mm, mutual=True, ratio=0.8, min_queries=600)
+    n = match._match_kernel._cache_size()
+    for rows in (40, 257, 600):
+        idx, sim, valid = match_descriptors(q[:rows], mm, mutual=True, ratio=0.8,
+                                            min_queries=600)
+        want_idx, want_sim, want_valid, s = _brute(q[:rows], m, mutual=True, ratio=0.8)
+        clear = _clear_margin(s)
+        np.testing.assert_array_equal(idx[clear], want_idx[clear])
+        np.testing.assert_allclose(sim, want_sim, atol=_SIM_TOL)
+        np.testing.assert_array_equal(valid[clear], want_valid[clear])
+    assert match._match_kernel._cache_size() == n
+
+
 @pytest.mark.parametrize("p", [0, 1, 77, 300])
 def test_select_rows_equals_preparing_the_masked_map(p):
     """Rows gathered from the prepared full map (a zero and a non-finite row among them) are
