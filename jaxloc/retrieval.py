@@ -38,9 +38,10 @@ from jaxloc.errors import JaxlocError
 from jaxloc.match import normalise_rows
 
 INDEX_FILE = "retrieval.npz"
-DEFAULT_WORDS = 256
-"""Vocabulary size. A coarse vocabulary: the references are few and share one scene, so the
-words must be common enough to recur between views of the same place."""
+DEFAULT_WORDS = 1024
+"""Vocabulary size. Common enough words to recur between views of the same place, fine
+enough that a repeated texture elsewhere in the scene (a twin place) does not rank its
+references as high as the query's own: coarser vocabularies retrieve the twin."""
 DEFAULT_K_FRACTION = 0.25
 """Share of the map's references retrieved per query by default (:func:`default_k`)."""
 DEFAULT_K_MIN = 10
