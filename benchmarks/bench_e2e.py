@@ -6,9 +6,14 @@ after compilation, per stage; SIFT next to OpenCV's own; map points matched at t
   ``end_to_end_s_per_query_synthetic`` (the default scene and its cached map), each with
   ``..._<stage>_s`` for the stages of :data:`jaxloc.eval.STAGES` (their sum is the total) and
   the first query's time apart (``..._first_query_s``: compilation);
-* the same with retrieval (``EvalConfig(retrieval_k=RETRIEVAL_K)``), suffix ``_retrieval``;
+  at the default ``EvalConfig`` (S_t = 0, retrieval of :func:`jaxloc.retrieval.default_k`
+  references);
+* the same matching the whole map (``EvalConfig(retrieval_k=0)``, the behaviour before
+  retrieval was the default), suffix ``_whole_map``; each query is localised by both
+  configurations in turn, so a changing load falls on both alike;
 * ``match_points_at_default_st``: map points the matching sees per query at the default
-  ``EvalConfig`` (S_t, retrieval) on the synthetic scene; ``match_points_all`` without either;
+  ``EvalConfig`` (S_t, retrieval) on the synthetic scene (``..._vga`` on TUM);
+  ``match_points_all`` (``..._vga``): all keypoint points, what the whole map matches;
 * ``sift_opencv_s_vga``: ``cv2.SIFT_create().detectAndCompute`` on a TUM frame, and
   ``sift_ours_s_vga`` / ``sift_ours_octave0_s_vga``: :class:`SiftExtractor` ``detect`` (1024
   keypoints, oriented RootSIFT) with OpenCV's first octave and with ``first_octave=0``,
@@ -29,7 +34,6 @@ import numpy as np
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 TUM_DIR = SHARED / "data" / "tum-fr1-rpy"
 TUM_STEPS = 200
-RETRIEVAL_K = 5
 
 
 def _median_times(fns: dict, repeats: int) -> dict:
@@ -61,41 +65,52 @@ def sift_side_by_side(rgb: np.ndarray, repeats: int) -> dict:
             "sift_ours_octave0_keypoints": int(len(ours0.detect(rgb, 1024).uv))}
 
 
-def time_queries(loc, queries) -> dict:
-    """First query apart (compilation), then mean stage seconds, matched points, recall."""
+def time_queries(locs: dict, queries) -> dict:
+    """Per localiser (name -> Localiser): the first query apart (compilation), then the mean
+    stage seconds, matched points and recall over the others, each query localised by every
+    localiser in turn."""
     from jaxloc.eval import STAGES, _errors
 
-    t0 = time.perf_counter()
-    loc.localise(queries[0])
-    first = time.perf_counter() - t0
-    stages = {k: [] for k in STAGES}
-    cand, ok, ok_pnp = [], [], []
+    first = {}
+    for name, loc in locs.items():
+        t0 = time.perf_counter()
+        loc.localise(queries[0])
+        first[name] = time.perf_counter() - t0
+    stages = {name: {k: [] for k in STAGES} for name in locs}
+    cand = {name: [] for name in locs}
+    ok = {name: [] for name in locs}
+    ok_pnp = {name: [] for name in locs}
     for f in queries[1:]:
-        rec, T_pnp, T, times = loc.localise(f)
-        for k in STAGES:
-            stages[k].append(times.get(k, 0.0))
-        cand.append(rec.get("num_candidates", 0))
-        for T_est, acc in ((T, ok), (T_pnp, ok_pnp)):
-            e = _errors(f.T_world_cam, T_est)
-            acc.append(e[0] is not None and e[0] < 0.05 and e[1] < 5.0)
-    out = {f"{k}_s": float(np.mean(v)) for k, v in stages.items()}
-    out["s_per_query"] = float(sum(out[f"{k}_s"] for k in STAGES))
-    out.update(first_query_s=first, match_points=float(np.mean(cand)),
-               recall_5cm_5deg=float(np.mean(ok)), pnp_recall_5cm_5deg=float(np.mean(ok_pnp)),
-               num_timed_queries=len(queries) - 1)
+        for name, loc in locs.items():
+            rec, T_pnp, T, times = loc.localise(f)
+            for k in STAGES:
+                stages[name][k].append(times.get(k, 0.0))
+            cand[name].append(rec.get("num_candidates", 0))
+            for T_est, acc in ((T, ok[name]), (T_pnp, ok_pnp[name])):
+                e = _errors(f.T_world_cam, T_est)
+                acc.append(e[0] is not None and e[0] < 0.05 and e[1] < 5.0)
+    out = {}
+    for name in locs:
+        r = {f"{k}_s": float(np.mean(v)) for k, v in stages[name].items()}
+        r["s_per_query"] = float(sum(r[f"{k}_s"] for k in STAGES))
+        r.update(first_query_s=first[name], match_points=float(np.mean(cand[name])),
+                 recall_5cm_5deg=float(np.mean(ok[name])),
+                 pnp_recall_5cm_5deg=float(np.mean(ok_pnp[name])),
+                 num_timed_queries=len(queries) - 1,
+                 retrieval_k=int(locs[name].retrieval_k))
+        out[name] = r
     return out
 
 
 def _scene_rows(tag: str, nmap, ex, index, queries) -> dict:
     from jaxloc.eval import EvalConfig, Localiser
 
+    configs = {"": EvalConfig(), "_whole_map": EvalConfig(retrieval_k=0)}
+    timed = time_queries({suffix: Localiser(nmap, ex, cfg, retrieval_index=index)
+                          for suffix, cfg in configs.items()}, queries)
     out = {}
-    for suffix, cfg in (("", EvalConfig()), ("_retrieval", EvalConfig(retrieval_k=RETRIEVAL_K))):
-        if cfg.retrieval_k and index is None:
-            continue
-        r = time_queries(Localiser(nmap, ex, cfg, retrieval_index=index), queries)
-        total = r.pop("s_per_query")
-        out[f"end_to_end_s_per_query_{tag}{suffix}"] = total
+    for suffix, r in timed.items():
+        out[f"end_to_end_s_per_query_{tag}{suffix}"] = r.pop("s_per_query")
         out.update({f"end_to_end_{tag}{suffix}_{k}": v for k, v in r.items()})
     return out
 
@@ -133,13 +148,16 @@ def run(quick: bool) -> dict:
         scene, nmap, run_dir = tum_map(ex)
         queries = list(scene.queries)[:n]
         out.update(sift_side_by_side(queries[0].rgb(), 5 if quick else 15))
-        out.update(_scene_rows("vga", nmap, ex, _index(run_dir, nmap), queries))
+        rows = _scene_rows("vga", nmap, ex, _index(run_dir, nmap), queries)
+        out.update(rows)
+        out["match_points_at_default_st_vga"] = rows["end_to_end_vga_match_points"]
+        out["match_points_all_vga"] = rows["end_to_end_vga_whole_map_match_points"]
     scene = load_scene("synthetic")
     nmap, run_dir = cached_map("synthetic", scene, ex)
     rows = _scene_rows("synthetic", nmap, ex, _index(run_dir, nmap), list(scene.queries)[:n])
     out.update(rows)
     out["match_points_at_default_st"] = rows["end_to_end_synthetic_match_points"]
-    out["match_points_all"] = float(np.asarray(nmap.is_keypoint).sum())
+    out["match_points_all"] = rows["end_to_end_synthetic_whole_map_match_points"]
     return out
 
 
