@@ -808,8 +808,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retrieval-k", type=nonneg_int, default=EvalConfig.retrieval_k,
                    help="match only the keypoint points of the k references most similar to "
                         "the query (bag of words, the map's retrieval.npz); 0 = the whole map "
-                        "[default: a quarter of the map's references, at least 10 and at most "
-                        "50: jaxloc.retrieval.default_k]")
+                        "[default: 3/10 of the map's references, at least 10 and at most 60: "
+                        "jaxloc.retrieval.default_k]")
     p.add_argument("--ransac-iterations", type=positive_int, default=EvalConfig.ransac_iterations)
     p.add_argument("--ransac-threshold", type=positive_float,
                    default=EvalConfig.ransac_threshold_px)

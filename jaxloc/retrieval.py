@@ -42,11 +42,11 @@ DEFAULT_WORDS = 1024
 """Vocabulary size. Common enough words to recur between views of the same place, fine
 enough that a repeated texture elsewhere in the scene (a twin place) does not rank its
 references as high as the query's own: coarser vocabularies retrieve the twin."""
-DEFAULT_K_FRACTION = 0.25
+DEFAULT_K_FRACTION = 0.3
 """Share of the map's references retrieved per query by default (:func:`default_k`)."""
 DEFAULT_K_MIN = 10
 """Fewest references retrieved by default (all of them in a map of fewer)."""
-DEFAULT_K_MAX = 50
+DEFAULT_K_MAX = 60
 """Most references retrieved by default, however many the map holds (hloc retrieves 20-50)."""
 _KMEANS_SAMPLES = 50_000  # descriptors the vocabulary is fitted on (a random subset)
 _KMEANS_ITERATIONS = 15
@@ -162,7 +162,7 @@ def default_k(num_refs: int) -> int:
     if num_refs < 0:
         raise JaxlocError(f"retrieval.default_k: {num_refs} references; pass the index's "
                           "num_refs (>= 0)")
-    k = min(DEFAULT_K_MAX, math.ceil(DEFAULT_K_FRACTION * num_refs))
+    k = min(DEFAULT_K_MAX, math.ceil(round(DEFAULT_K_FRACTION * num_refs, 6)))  # 0.3*190 = 57
     return min(int(num_refs), max(DEFAULT_K_MIN, k))
 
 

@@ -105,13 +105,13 @@ def test_localiser_matches_only_the_retrieved_references_points(capsys):
     assert off._candidates(query) is off.match_map
 
 
-def test_default_k_is_a_quarter_of_the_references_within_its_floor_and_cap():
-    """k(R) = min(R, max(10, min(50, ceil(R / 4)))): every reference of a small map, a quarter
-    of a middling one (the 58-frame TUM map: 15; the 190-frame default scene: 48), 50 of a
-    large one."""
-    got = {r: default_k(r) for r in (0, 1, 7, 10, 39, 40, 41, 58, 190, 200, 201, 5000)}
-    assert got == {0: 0, 1: 1, 7: 7, 10: 10, 39: 10, 40: 10, 41: 11, 58: 15, 190: 48, 200: 50,
-                   201: 50, 5000: 50}
+def test_default_k_is_three_tenths_of_the_references_within_its_floor_and_cap():
+    """k(R) = min(R, max(10, min(60, ceil(0.3 R)))): every reference of a small map, 3/10 of a
+    middling one (the 55-frame TUM map: 17; the 190-frame default scene: 57), 60 of a large
+    one."""
+    got = {r: default_k(r) for r in (0, 1, 7, 10, 33, 34, 55, 58, 190, 200, 201, 5000)}
+    assert got == {0: 0, 1: 1, 7: 7, 10: 10, 33: 10, 34: 11, 55: 17, 58: 18, 190: 57, 200: 60,
+                   201: 60, 5000: 60}
     with pytest.raises(JaxlocError, match="num_refs"):
         default_k(-1)
 
@@ -143,12 +143,12 @@ def test_default_config_retrieves_and_retrieved_matching_is_brute_force_on_the_c
     from jaxloc.eval import EvalConfig
 
     loc, desc, src = _localiser(EvalConfig())
-    assert loc.retrieval_k == default_k(48) == 12
+    assert loc.retrieval_k == default_k(48) == 15
     rng = np.random.default_rng(3)
     query = _unit(desc[src == 20][::3] + 0.05 * rng.normal(size=(50, 64))).astype(np.float32)
     mm = loc._candidates(query)
     rows = np.asarray(mm.index)[:int(mm.num_points)]  # rows of loc.map_desc
-    want_rows = np.flatnonzero(np.isin(src, retrieve(loc.retrieval, query, 12)))
+    want_rows = np.flatnonzero(np.isin(src, retrieve(loc.retrieval, query, 15)))
     np.testing.assert_array_equal(rows, want_rows)  # score filter off: S_t = 0
     assert len(rows) < len(desc) / 3
     idx, sim, valid = match.match_descriptors(query, mm)
