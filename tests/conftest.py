@@ -1,8 +1,33 @@
-"""Shared pytest setup: x64 off by default (the package runs float32); shared/ locator."""
+"""Shared pytest setup: x64 off by default (the package runs float32); shared/ locator; one
+persistent XLA compilation cache for the session.
 
+The cache: many tests train or localise with the same tiny configurations, and every
+``train_map`` / ``Localiser`` jits fresh closures, so the same programs were compiled again in
+every test and in every CLI subprocess. A session-fresh folder (inherited by the subprocesses
+through ``JAX_COMPILATION_CACHE_DIR``) hands back the executable XLA built the first time: the
+same program, so the numbers are the same; nothing outlives the session. A user's own
+``JAX_COMPILATION_CACHE_DIR`` is respected. Tests that count compilations count the cache's hits
+too (``tests/test_compile.py``).
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _XLA_CACHE = tempfile.mkdtemp(prefix="jaxloc-tests-xla-")
+    atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+    # every program, not only those over a second: most of the suite's are small
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    import jax  # already imported by jaxtyping's hook, before this file: set its config too
+
+    jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

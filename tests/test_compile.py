@@ -18,19 +18,27 @@ from _map_fixtures import PatchExtractor, plane_frame, plane_scene
 from test_train import TINY
 
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"  # an executable from the persistent cache
 
 
 class CompileCounter:
-    """Names of the functions XLA compiles while ``active``; a module-wide listener, because
-    JAX offers no way to unregister one."""
+    """Names of the functions XLA compiles while ``active``, and one entry per executable read
+    from the persistent compilation cache (tests/conftest.py turns it on: a hit is a compile
+    that an earlier test happened to do first); a module-wide listener, because JAX offers no
+    way to unregister one."""
 
     def __init__(self):
         self.active, self.names = False, []
         jax.monitoring.register_event_duration_secs_listener(self._on_event)
+        jax.monitoring.register_event_listener(self._on_hit)
 
     def _on_event(self, event: str, duration: float, **kwargs) -> None:
         if self.active and event == _COMPILE_EVENT:
             self.names.append(kwargs.get("fun_name", "?"))
+
+    def _on_hit(self, event: str, **kwargs) -> None:
+        if self.active and event == _CACHE_HIT_EVENT:
+            self.names.append("(persistent cache hit)")
 
 
 @pytest.fixture(scope="module")
