@@ -16,8 +16,9 @@ after compilation, per stage; SIFT next to OpenCV's own; map points matched at t
   ``match_points_all`` (``..._vga``): all keypoint points, what the whole map matches;
 * ``sift_opencv_s_vga``: ``cv2.SIFT_create().detectAndCompute`` on a TUM frame, and
   ``sift_ours_s_vga`` / ``sift_ours_octave0_s_vga``: :class:`SiftExtractor` ``detect`` (1024
-  keypoints, oriented RootSIFT) with OpenCV's first octave and with ``first_octave=0``,
-  calls alternating so a changing load falls on all alike.
+  keypoints, oriented RootSIFT) with OpenCV's first octave and with ``first_octave=0``, and
+  ``sift_ours_descriptor_octave2_s_vga`` with the coarser descriptors of
+  ``descriptor_octave=2``, calls alternating so a changing load falls on all alike.
 
 Quick mode: 3 timed queries per scene (full: 10).
 """
@@ -55,12 +56,16 @@ def sift_side_by_side(rgb: np.ndarray, repeats: int) -> dict:
 
     opencv = cv2.SIFT_create()
     ours, ours0 = SiftExtractor(), SiftExtractor(SiftConfig(first_octave=0))
+    ours_d2 = SiftExtractor(SiftConfig(descriptor_octave=2))
     gray = to_gray_uint8(rgb)
     t = _median_times({"opencv": lambda: opencv.detectAndCompute(gray, None),
                        "ours": lambda: ours.detect(rgb, 1024),
-                       "ours0": lambda: ours0.detect(rgb, 1024)}, repeats)
+                       "ours0": lambda: ours0.detect(rgb, 1024),
+                       "ours_d2": lambda: ours_d2.detect(rgb, 1024)}, repeats)
     return {"sift_opencv_s_vga": t["opencv"], "sift_ours_s_vga": t["ours"],
-            "sift_ours_octave0_s_vga": t["ours0"], "sift_opencv_threads": cv2.getNumThreads(),
+            "sift_ours_octave0_s_vga": t["ours0"],
+            "sift_ours_descriptor_octave2_s_vga": t["ours_d2"],
+            "sift_opencv_threads": cv2.getNumThreads(),
             "sift_ours_keypoints": int(len(ours.detect(rgb, 1024).uv)),
             "sift_ours_octave0_keypoints": int(len(ours0.detect(rgb, 1024).uv))}
 

@@ -42,7 +42,7 @@ def pieces(ex: SiftExtractor, opencv, old, rgb: np.ndarray) -> dict:
     if old is not None:
         _timed(T, "orientation (old)", lambda: old_orient(small, uv / 2, 3.0))
     kl = _timed(T, "cv2.KeyPoint list", lambda: [
-        cv2.KeyPoint(float(u), float(v), 12.0, float(a), 0.0, 1)
+        cv2.KeyPoint(float(u), float(v), 12.0, float(a), 0.0, ex.descriptor_octave)
         for (u, v), a in zip(uv.tolist(), ang.tolist())])
     _timed(T, "compute: pyramid only (1 kp)", lambda: s.compute(gray, kl[:1]))
     d = _timed(T, "compute", lambda: s.compute(gray, kl)[1])

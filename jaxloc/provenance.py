@@ -102,7 +102,8 @@ def describe_references(identity: dict) -> str:
 def extractor_identity(extractor) -> dict:
     """``{"name": ..., "weights_sha256": ...}`` of a feature extractor; the weights digest
     (over its ``variables`` arrays, for learned extractors such as R2D2) is None without
-    weights."""
+    weights. An extractor with a ``descriptor_id`` (SIFT: how its descriptors are computed)
+    adds it as ``"descriptor"``, so a cache built with other descriptors is stale."""
     import jax
 
     weights = getattr(extractor, "variables", None)
@@ -114,8 +115,12 @@ def extractor_identity(extractor) -> dict:
             h.update(f"{a.dtype.str}{a.shape}".encode())
             h.update(a.tobytes())
         digest = h.hexdigest()
-    return {"name": str(getattr(extractor, "name", type(extractor).__name__)),
-            "weights_sha256": digest}
+    out = {"name": str(getattr(extractor, "name", type(extractor).__name__)),
+           "weights_sha256": digest}
+    descriptor = getattr(extractor, "descriptor_id", None)
+    if descriptor is not None:  # only where set: other extractors' caches still match
+        out["descriptor"] = str(descriptor)
+    return out
 
 
 def _flat(d, prefix: str = "") -> dict:

@@ -293,3 +293,53 @@ def test_detect_dedup_equals_the_reference(shared_dir):
         np.testing.assert_array_equal(kp.uv, uv[keep])
         np.testing.assert_array_equal(kp.scores, resp[keep])
         np.testing.assert_allclose(kp.descriptors, ex.describe(rgb, kp.uv), atol=1e-6)
+
+
+# --- the descriptor octave: the default against the implementation it replaced ----------------
+
+def _describe_gray_reference(sift, gray, uv, size=12.0):
+    """``_describe_gray`` before the descriptor octave was a setting (kept verbatim, minus the
+    empty/upright branches)."""
+    h, w = gray.shape
+    uv = np.stack([np.clip(uv[:, 0], 0, w - 1), np.clip(uv[:, 1], 0, h - 1)], 1)
+    octave = max(0, int(np.floor(np.log2(size / 4.0))))
+    small = gray
+    for _ in range(octave):
+        small = cv2.pyrDown(small)
+    angles = dominant_orientations(small, uv / 2 ** octave, size / 2.0 / 2 ** octave)
+    kps = [cv2.KeyPoint(float(u), float(v), size, float(a), 0.0, octave)
+           for (u, v), a in zip(uv.tolist(), angles.tolist())]
+    return root_sift(sift.compute(gray, kps)[1])
+
+
+def test_default_descriptors_equal_the_reference(shared_dir):
+    """The default (and descriptor_octave=1, the same at size 12) gives the former descriptors
+    bit for bit, so maps built before stay valid; descriptor_octave=2 samples the coarser
+    octave with the same orientation: a different but close descriptor of the same window."""
+    from jaxloc.features.sift import to_gray_uint8
+
+    ext, one, two = (SiftExtractor(), SiftExtractor(SiftConfig(descriptor_octave=1)),
+                     SiftExtractor(SiftConfig(descriptor_octave=2)))
+    assert ext.descriptor_octave == 1 and ext.descriptor_id is None
+    for rgb in _real_images(shared_dir, 2):
+        kp = ext.detect(rgb, 500)
+        ref = _describe_gray_reference(ext._sift, to_gray_uint8(rgb), kp.uv)
+        np.testing.assert_array_equal(kp.descriptors, ref)
+        np.testing.assert_array_equal(ext.describe(rgb, kp.uv), ref)
+        np.testing.assert_array_equal(one.detect(rgb, 500).descriptors, ref)
+        kp2 = two.detect(rgb, 500)
+        np.testing.assert_array_equal(kp2.uv, kp.uv)
+        dot = (kp2.descriptors * ref).sum(1)
+        assert 0.9 < np.median(dot) < 0.99 and np.all(dot > 0.5), (np.median(dot), dot.min())
+    with pytest.raises(JaxlocError, match="descriptor_octave"):
+        SiftExtractor(SiftConfig(descriptor_octave=-1))
+
+
+@pytest.mark.parametrize("rot_deg", [0, 30])
+def test_descriptor_octave_2_still_matches(rot_deg):
+    """Correct mutual matches under the known homography with the coarser octave-2
+    descriptors: most of the default's."""
+    a, b, H_b_a = _views(rot_deg)
+    _, ok_default = _correct_matches(SiftExtractor(), a, b, H_b_a)
+    _, ok_two = _correct_matches(SiftExtractor(SiftConfig(descriptor_octave=2)), a, b, H_b_a)
+    assert ok_two >= 0.8 * ok_default, (ok_two, ok_default)

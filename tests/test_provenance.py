@@ -118,6 +118,15 @@ def test_extractor_identity_digests_weights():
     a, b = extractor_identity(Learned(1.0)), extractor_identity(Learned(2.0))
     assert a["name"] == "r2d2" and a["weights_sha256"] != b["weights_sha256"]
     assert a == extractor_identity(Learned(1.0))
+    # SIFT records how it describes where it is not the default: caches of the default
+    # descriptors (all built before it was recorded) still match, others are stale
+    from jaxloc.features.sift import SiftConfig, SiftExtractor
+
+    assert extractor_identity(SiftExtractor()) == {"name": "sift", "weights_sha256": None}
+    two = extractor_identity(SiftExtractor(SiftConfig(descriptor_octave=2)))
+    assert two["descriptor"] != extractor_identity(SiftExtractor(SiftConfig(upright=True)))[
+        "descriptor"]
+    assert two == extractor_identity(SiftExtractor(SiftConfig(descriptor_octave=2)))
 
 
 # ---------------------------------------------------------------- points.npz

@@ -7,7 +7,7 @@
   (``cv2.KeyPoint`` size :attr:`SiftConfig.size` = 12 px, i.e. a 4x4-cell window of about 72 px),
   rotated to the dominant gradient orientation at that pixel (OpenCV's 36-bin orientation
   histogram at sigma = size / 2, computed here because OpenCV only orients its own detections),
-  then RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root; the rows then have unit
+  sampled on an OpenCV pyramid octave (:attr:`SiftConfig.descriptor_octave`), then RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root; the rows then have unit
   L2 norm.
 
 Why oriented: a camera rolls, and an upright descriptor stops matching past a small roll,
@@ -49,6 +49,14 @@ class SiftConfig:
     the input's resolution, as VLFeat's ``first_octave=0``, for about a quarter of the
     detection work, without the finest-scale keypoints. Descriptors are the same either way
     (``describe`` at a fixed size on the full image)."""
+    descriptor_octave: int | None = None
+    """OpenCV pyramid octave ``o`` whose first layer (the input blurred to 1.6 * 2^o pixels,
+    subsampled by 2^o) the descriptor samples; its window covers the same image area at any
+    octave, with 4^o fewer samples than at the input's resolution. None: the finest octave
+    where the scale sigma = size / 2 is still >= 2 of its pixels (1 at size 12). 2 at size 12
+    (the octave whose blur is nearest the scale, where OpenCV would describe its own keypoint
+    of that size): a quarter of the sampling work for a blurrier descriptor that finds
+    slightly fewer PnP inliers (the benchmark times it: ``sift_ours_descriptor_octave2``)."""
     num_threads: int | None = None
     """``cv2.setNumThreads`` for OpenCV's SIFT, set once by the extractor (None = leave
     OpenCV's setting; its pyramid is parallel, so with fewer cores than OpenCV assumes a
@@ -149,6 +157,12 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     return np.mod(360.0 - peak * (360.0 / n_bins), 360.0).astype(np.float32)
 
 
+def _orientation_octave(size: float) -> int:
+    """The finest pyramid octave (image / 2^o) where the scale sigma = size / 2 is still >= 2
+    of its pixels: the orientation's octave, and the default descriptor octave."""
+    return max(0, int(np.floor(np.log2(size / 4.0))))
+
+
 def root_sift(desc: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """RootSIFT: L1-normalise, element-wise sqrt, then L2-normalise (already ~unit)."""
     d = np.maximum(desc.astype(np.float32), 0.0)
@@ -168,9 +182,26 @@ class SiftExtractor:
         if config.first_octave not in (-1, 0):
             raise JaxlocError(f"sift: first_octave must be -1 or 0, got {config.first_octave}; "
                               "use -1 (OpenCV's) or 0 (faster)")
+        if config.descriptor_octave is not None and not 0 <= config.descriptor_octave <= 4:
+            raise JaxlocError(f"sift: descriptor_octave must be in [0, 4] or None, got "
+                              f"{config.descriptor_octave}; use None (the octave of the "
+                              "descriptor's scale)")
         if config.num_threads is not None:
             cv2.setNumThreads(int(config.num_threads))
         self.config = config
+        self.descriptor_octave = (_orientation_octave(config.size)
+                                  if config.descriptor_octave is None
+                                  else int(config.descriptor_octave))
+        """The pyramid octave the descriptors sample (:attr:`SiftConfig.descriptor_octave`)."""
+        default = SiftConfig()
+        self.descriptor_id = (None if (config.size, config.upright, self.descriptor_octave)
+                              == (default.size, default.upright, _orientation_octave(default.size))
+                              else f"rootsift size={config.size:g} "
+                              f"{'upright' if config.upright else 'oriented'} "
+                              f"octave={self.descriptor_octave}")
+        """How descriptors are computed where they are not the default ones (None): recorded in
+        a map's provenance (:func:`jaxloc.provenance.extractor_identity`), so a map of other
+        descriptors is stale while maps of the default descriptors stay valid."""
         self._sift = cv2.SIFT_create(0, config.n_octave_layers, config.contrast_threshold,
                                      config.edge_threshold)
 
@@ -220,9 +251,8 @@ class SiftExtractor:
         h, w = gray.shape
         uv = np.stack([np.clip(uv[:, 0], 0, w - 1), np.clip(uv[:, 1], 0, h - 1)], 1)
         size = float(self.config.size)
-        # Describe on OpenCV's pyramid octave o (image / 2^o) where the scale sigma = size / 2 is
-        # still >= 2 pixels: the same descriptor as at octave 0, 4^o times fewer samples.
-        octave = max(0, int(np.floor(np.log2(size / 4.0))))
+        octave = _orientation_octave(size)
+        desc_octave = self.descriptor_octave
         if self.config.upright:
             angles = np.zeros(uv.shape[0], np.float32)
         else:
@@ -231,7 +261,9 @@ class SiftExtractor:
                 small = cv2.pyrDown(small)  # output pixel i is centred on input pixel 2 i
             sigma = size / 2.0 / 2 ** octave
             angles = dominant_orientations(small, uv / 2 ** octave, sigma)
-        kps = [cv2.KeyPoint(float(u), float(v), size, float(a), 0.0, octave)
+        # KeyPoint.octave = the pyramid octave compute samples (layer 0): it builds the pyramid
+        # up to that octave only
+        kps = [cv2.KeyPoint(float(u), float(v), size, float(a), 0.0, desc_octave)
                for (u, v), a in zip(uv.tolist(), angles.tolist())]
         out_kps, desc = self._sift.compute(gray, kps)
         if desc is None or len(out_kps) != len(kps):
