@@ -205,8 +205,11 @@ def point_colours(offset: Float[Array, "r s k 3"], patch: UInt8[Array, "r s k n 
 
     The point's source-image patch (n = 2h + 1 texels a side, texel ``[row v, col u]``) is read
     (bilinear) at ``(u, v) = (h, h) + patch_A @ offset``, clamped to the patch, with weight
-    ``exp(-2 e^2)`` where e is how many pixels the read falls outside the patch (so the
-    neighbours whose patch covers it dominate). The caller passes as ``offset`` where the
+    ``exp(-2 (e^2 - min_k e_k^2))`` where e is how many pixels the read falls outside the
+    patch and the minimum is over the sample's K neighbours (so the neighbours whose patch
+    covers it dominate, and a read that no patch covers takes the nearest patches' colour
+    instead of none: ``exp(-2 e^2)`` alone underflows to 0 for every neighbour beyond ~7
+    pixels, and the blend then rendered black). The caller passes as ``offset`` where the
     sample's ray crosses the point's tangent plane (``x + d shift - p``, :func:`plane_shift`),
     so a sample reads the texel its ray actually meets whatever its depth along the ray: the
     colour does not depend on how sharp the learned density is.
@@ -240,7 +243,11 @@ def point_colours(offset: Float[Array, "r s k 3"], patch: UInt8[Array, "r s k n 
             jnp.float32)
 
     c = bilinear(texel, fu[..., None], fv[..., None]) / 255.0
-    weight = jnp.exp(-_PATCH_FALLOFF * e2)
+    # relative to the neighbour whose patch the read falls nearest: the blend is normalised
+    # over the neighbours, so this common factor changes nothing where some patch covers the
+    # read, and where none does (real depth: a point's patch covers less than the gap to the
+    # next point) the nearest patches still colour it instead of every weight underflowing
+    weight = jnp.exp(-_PATCH_FALLOFF * (e2 - jnp.min(e2, -1, keepdims=True)))
     own = jnp.ones_like(weight)
     if patch_mask is not None:
         def bit(j):

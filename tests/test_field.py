@@ -89,13 +89,13 @@ def test_point_colours_patch_closed_form():
     patch = np.repeat((10 * u + 20 * v)[..., None], 3, -1).astype(np.uint8)
     A = np.array([[100.0, 0, 0], [0, 100.0, 0]], np.float32)        # pixels per metre
     rel = np.array([[0.01, -0.005, 0.0], [0.05, 0.0, 0.0], [0.0, 0.0, 0.3]], np.float32)
-    shp = (3, 1, 1)
-    offset = jnp.asarray(rel[:, None, None, :])                      # (r=3, s=1, k=1, 3)
+    shp = (1, 1, 3)                                                  # one sample, 3 neighbours
+    offset = jnp.asarray(rel[None, None, :, :])                      # (r=1, s=1, k=3, 3)
     patches = jnp.broadcast_to(jnp.asarray(patch), shp + patch.shape)
     As = jnp.broadcast_to(jnp.asarray(A), shp + (2, 3))
     assert patch.shape[0] == 2 * half + 1
     c, w, own = point_colours(offset, patches, As)
-    c, w = np.asarray(c)[:, 0, 0, 0] * 255, np.asarray(w)[:, 0, 0]
+    c, w = np.asarray(c)[0, 0, :, 0] * 255, np.asarray(w)[0, 0]
     np.testing.assert_allclose(c[0], 10 * 3 + 20 * 1.5, atol=1e-3)  # q = (3, 1.5)
     np.testing.assert_allclose(c[1], 10 * 4 + 20 * 2, atol=1e-3)    # clamped to the border
     np.testing.assert_allclose(w, [1.0, np.exp(-2.0 * 9.0), 1.0], rtol=1e-5)
@@ -108,8 +108,22 @@ def test_point_colours_patch_closed_form():
     mask = jnp.asarray(pack_bits(keep))
     _, w2, own2 = point_colours(offset, patches, As,
                                 jnp.broadcast_to(mask, shp + mask.shape[1:]))
-    np.testing.assert_allclose(np.asarray(own2)[:, 0, 0], [0.0, 1.0, 1.0], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(w2)[:, 0, 0], [0.02, np.exp(-18.0), 1.0], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(own2)[0, 0], [0.0, 1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(w2)[0, 0], [0.02, np.exp(-18.0), 1.0], rtol=1e-5)
+
+
+def test_point_colours_weight_relative_to_the_nearest_patch():
+    """Reads that fall outside every neighbour's patch (real depth: a patch covers less than
+    the gap to the next point) keep the nearest patch's weight 1 instead of all underflowing
+    (exp(-2 e^2) is 0 in float32 beyond ~7 pixels), so the blend is not black."""
+    n = 5
+    patch = jnp.full((1, 1, 2, n, n, 3), 200, jnp.uint8)
+    A = jnp.broadcast_to(jnp.asarray([[100.0, 0, 0], [0, 100.0, 0]], jnp.float32), (1, 1, 2, 2, 3))
+    # q = 2 + 100 x: 10 and 10.5 pixels beyond the border
+    offset = jnp.asarray([[[[0.12, 0.0, 0.0], [0.125, 0.0, 0.0]]]], jnp.float32)
+    c, w, _ = point_colours(offset, patch, A)
+    np.testing.assert_allclose(np.asarray(w)[0, 0], [1.0, np.exp(-2.0 * (10.5 ** 2 - 100))], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(c)[0, 0] * 255, 200.0, atol=1e-3)
 
 
 def test_plane_shift_meets_the_tangent_plane():
