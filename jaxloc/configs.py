@@ -37,6 +37,17 @@ class PointCloudConfig:
     field's base colour reads where the ray meets the point's tangent plane (a point-local
     affine texture map, :func:`jaxloc.field.point_colours`); 0 = each point's constant
     colour ``rgb``."""
+    cover_rel_tol: float = 0.0
+    """> 0: the frames are back-projected in order and a frame keeps only the depth pixels that
+    no earlier frame's points cover within this fraction of the depth
+    (:func:`jaxloc.pointcloud.uncovered`): on a real recording, whose reference poses disagree
+    by centimetres, each surface then comes from one frame instead of several offset layers
+    (rendered as ghosts and blur). 0 (default) = every frame's pixels."""
+    patch_span_voxels: float = 1.0
+    """A patch spans at least this many voxels of surface (fronto-parallel): where one pixel a
+    texel would span less (a near point: on real RGB-D a 2 cm voxel is 10-20 pixels at
+    0.5-1 m), its texels are spread wider (:func:`jaxloc.pointcloud.extract_patches`), so
+    that the points' patches tile the surface. 0 = one pixel a texel."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -128,6 +128,44 @@ def backproject(camera: Camera, T_world_cam: np.ndarray, depth: np.ndarray, stri
     return _unproject_world(camera, T_world_cam, np.stack([u, v], -1), z), np.stack([u, v], -1)
 
 
+def uncovered(camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray, z: np.ndarray,
+              xyz_world: np.ndarray, rel_tol: float, cell_px: int = 8) -> np.ndarray:
+    """(M,) bool: which of a frame's depth pixels (``uv`` (M, 2), camera z ``z`` (M,)) no
+    earlier point ``xyz_world`` (N, 3) already covers: a point covers a pixel when it projects
+    into the same ``cell_px`` cell or one of its 8 neighbours, at a depth within ``rel_tol z``.
+
+    Real recordings' reference poses disagree by centimetres: the same surface back-projected
+    from two frames lands in two layers of voxels, which the field renders as ghosts and
+    blur. Keeping only the pixels no earlier frame covers takes each surface from one frame."""
+    if len(xyz_world) == 0 or len(uv) == 0:
+        return np.ones(len(uv), bool)
+    T_cw = np.linalg.inv(np.asarray(T_world_cam, np.float64))
+    pc = xyz_world.astype(np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    zc = pc[:, 2]
+    front = zc > 1e-3
+    pc, zc = pc[front], zc[front]
+    W, H = int(camera.width), int(camera.height)
+    cu = np.floor((float(camera.fx) * pc[:, 0] / zc + float(camera.cx)) / cell_px).astype(np.int64)
+    cv = np.floor((float(camera.fy) * pc[:, 1] / zc + float(camera.cy)) / cell_px).astype(np.int64)
+    gw, gh = -(-W // cell_px), -(-H // cell_px)
+    inside = (cu >= 0) & (cu < gw) & (cv >= 0) & (cv < gh)
+    covered = np.zeros(len(uv), bool)
+    pu = (uv[:, 0] // cell_px).astype(np.int64)
+    pv = (uv[:, 1] // cell_px).astype(np.int64)
+    # per cell the depth range of the earlier points (min and max: a pixel is covered when
+    # some earlier point in the 3x3 cells lies within the tolerance of its depth)
+    lo = np.full((gh + 2, gw + 2), np.inf)
+    hi = np.full((gh + 2, gw + 2), -np.inf)
+    np.minimum.at(lo, (cv[inside] + 1, cu[inside] + 1), zc[inside])
+    np.maximum.at(hi, (cv[inside] + 1, cu[inside] + 1), zc[inside])
+    tol = rel_tol * z
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            a, b = lo[pv + 1 + dv, pu + 1 + du], hi[pv + 1 + dv, pu + 1 + du]
+            covered |= (a <= z + tol) & (b >= z - tol)
+    return ~covered
+
+
 def _unproject_world(camera: Camera, T_world_cam, uv, z) -> np.ndarray:
     x = (uv[:, 0] - float(camera.cx)) / float(camera.fx) * z
     y = (uv[:, 1] - float(camera.cy)) / float(camera.fy) * z
@@ -281,25 +319,35 @@ def fit_normals(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: 
 
 def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv: np.ndarray,
                     xyz_world: np.ndarray, half: int, depth: np.ndarray | None = None,
-                    normal: np.ndarray | None = None
+                    normal: np.ndarray | None = None, span: float = 0.0
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(M, 2h+1, 2h+1, 3) uint8 pixels around ``uv`` (bilinear, clamped at the border), the
-    (M, 2, 3) Jacobian d(u, v)/d x_world of the pinhole projection at ``xyz_world``, and the
+    """(M, 2h+1, 2h+1, 3) uint8 texels around ``uv`` (bilinear, clamped at the border), the
+    (M, 2, 3) Jacobian d(patch texel)/d x_world of the pinhole projection at ``xyz_world``
+    (d(u, v)/d x_world divided by the texel spacing), and the
     (M, ceil(n^2 / 32)) uint32 bit mask of the texels on the point's own surface (bit
     ``row * n + col``: the depth at the texel's nearest pixel is valid and within 5 % of the
     point's tangent plane there (world ``normal``; of the point's own depth without one); all
     set when ``depth`` is None) -- where a patch crosses an object's edge, the texels beyond it
-    belong to another surface."""
-    offs = np.arange(-half, half + 1, dtype=np.float32)
-    dv, du = np.meshgrid(offs, offs, indexing="ij")
-    q = uv[:, None, None, :] + np.stack([du, dv], -1)[None]            # (M, n, n, 2)
-    n = 2 * half + 1
-    cols = sample_bilinear(rgb, q.reshape(-1, 2)).reshape(len(uv), n, n, 3)
-    patch = np.clip(np.rint(cols * 255), 0, 255).astype(np.uint8)
+    belong to another surface.
+
+    Texels are one pixel apart, or, where the patch would span less than ``span`` metres
+    (fronto-parallel, at the point's depth z), ``span f / (2h z)`` pixels apart (f the mean
+    focal length): a near point's patch then still covers the surface up to the next point
+    (``span`` = the voxel size), instead of leaving gaps that no patch colours."""
     T_cw = np.linalg.inv(np.asarray(T_world_cam, np.float64))
     pc = xyz_world.astype(np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
     z = np.maximum(pc[:, 2], 1e-6)
     fx, fy = float(camera.fx), float(camera.fy)
+    texel = np.ones(len(uv))
+    if span > 0 and half > 0:
+        texel = np.maximum(1.0, span * 0.5 * (fx + fy) / (2 * half * z))
+    offs = np.arange(-half, half + 1, dtype=np.float32)
+    dv, du = np.meshgrid(offs, offs, indexing="ij")
+    q = uv[:, None, None, :] + (texel[:, None, None, None] * np.stack([du, dv], -1)[None]
+                                ).astype(np.float32)                    # (M, n, n, 2)
+    n = 2 * half + 1
+    cols = sample_bilinear(rgb, q.reshape(-1, 2)).reshape(len(uv), n, n, 3)
+    patch = np.clip(np.rint(cols * 255), 0, 255).astype(np.uint8)
     J = np.zeros((len(uv), 2, 3))
     J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * pc[:, 0] / z**2
     J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * pc[:, 1] / z**2
@@ -318,7 +366,7 @@ def extract_patches(rgb: np.ndarray, camera: Camera, T_world_cam: np.ndarray, uv
             z_pl = np.sum(n_cam * pc, -1)[:, None] / np.where(np.abs(den) > 1e-6, den, 1e-6)
             z_ref = np.where((z_pl > 0) & (z_pl < 2 * z[:, None]), z_pl, z_ref)
         same = inside & (zt > 0) & (np.abs(zt - z_ref) <= _SAME_SURFACE * z[:, None])
-    return patch, (J @ T_cw[:3, :3]).astype(np.float32), pack_bits(same)
+    return patch, (J @ T_cw[:3, :3] / texel[:, None, None]).astype(np.float32), pack_bits(same)
 
 
 def pack_bits(bits: np.ndarray) -> np.ndarray:
@@ -346,9 +394,18 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     """
     n = len(rgbs)
     dense_xyz, dense_uv, dense_src = [], [], []
+    kept_voxels = np.zeros((0, 3), np.float32)  # one earlier point per voxel (coverage test)
     for k in range(n):
         xyz, uv = backproject(cameras[k], T_world_cams[k], depths[k], config.pixel_stride,
                               config.max_depth, config.depth_edge_rel, config.depth_edge_px)
+        if config.cover_rel_tol > 0:
+            zk = depths[k][uv[:, 1].astype(np.int64), uv[:, 0].astype(np.int64)]
+            new = uncovered(cameras[k], T_world_cams[k], uv, zk, kept_voxels,
+                            config.cover_rel_tol)
+            xyz, uv = xyz[new], uv[new]
+            if len(xyz):
+                both = np.concatenate([kept_voxels, xyz])
+                kept_voxels = both[voxel_downsample(both, float(config.voxel_size))]
         dense_xyz.append(xyz)
         dense_uv.append(uv)
         dense_src.append(np.full(len(xyz), k, np.int32))
@@ -381,7 +438,8 @@ def build_point_cloud(rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray],
             rgb[sel] = sample_bilinear(img, uv[sel])
             normal[sel] = fit_normals(depths[k], cameras[k], T_world_cams[k], uv[sel], voxel)
             patch[sel], patch_A[sel], patch_mask[sel] = extract_patches(
-                img, cameras[k], T_world_cams[k], uv[sel], xyz[sel], h, depths[k], normal[sel])
+                img, cameras[k], T_world_cams[k], uv[sel], xyz[sel], h, depths[k], normal[sel],
+                span=config.patch_span_voxels * voxel)
         if config.keypoints_per_frame > 0:
             kps = keypoints[k] if keypoints is not None else extractor.detect(
                 img, config.keypoints_per_frame)

@@ -243,3 +243,44 @@ def test_backproject_drops_flying_pixels_from_the_cloud():
     assert between(xyz_all).sum() == flying.sum()
     assert between(xyz).sum() == 0
     assert len(xyz) == int(((depth > 0) & ~depth_edges(depth, 0.05, 1)).sum())
+
+
+def test_extract_patches_span_spreads_texels():
+    """With ``span``, a near point's texels are ``span f / (2h z)`` pixels apart and its
+    Jacobian maps metres to those texels (closed form, fronto-parallel plane)."""
+    from jaxloc.pointcloud import extract_patches
+
+    cam = Camera.create(50.0, 50.0, 15.5, 11.5, 32, 24)
+    T = np.eye(4)
+    img = np.zeros((24, 32, 3), np.float32)
+    img[..., 0] = np.arange(32, dtype=np.float32)[None, :] / 40.0      # red = column / 40
+    z = 1.0
+    uv = np.array([[15.0, 11.0]], np.float32)
+    xyz = np.array([[(15.0 - 15.5) / 50.0 * z, (11.0 - 11.5) / 50.0 * z, z]], np.float32)
+    # h = 1, span 0.08 m at z = 1: 0.08 * 50 / 2 = 2 pixels a texel
+    patch, A, _ = extract_patches(img, cam, T, uv, xyz, half=1, span=0.08)
+    np.testing.assert_allclose(patch[0, 1, :, 0] / 255.0 * 40.0, [13.0, 15.0, 17.0], atol=0.2)
+    _, A1, _ = extract_patches(img, cam, T, uv, xyz, half=1)
+    np.testing.assert_allclose(A, A1 / 2.0, rtol=1e-5)
+    # a far point (1 pixel already spans more than span / 2h) keeps one pixel a texel
+    _, A_far, _ = extract_patches(img, cam, T, uv, xyz, half=1, span=0.01)
+    np.testing.assert_allclose(A_far, A1, rtol=1e-6)
+
+
+def test_uncovered_against_a_known_plane():
+    """Pixels behind an earlier frame's points within the tolerance are covered; pixels
+    where no earlier point projects, or far off its depth, are not."""
+    from jaxloc.pointcloud import uncovered
+
+    cam = Camera.create(50.0, 50.0, 15.5, 11.5, 32, 24)
+    T = np.eye(4)
+    # earlier points: the plane z = 1 seen in the left half of the image (columns < 12)
+    v, u = np.mgrid[0:24, 0:12]
+    uv_e = np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
+    z_e = np.ones(len(uv_e), np.float32)
+    xyz_e = np.stack([(uv_e[:, 0] - 15.5) / 50.0, (uv_e[:, 1] - 11.5) / 50.0, z_e], -1)
+    uv = np.array([[2.0, 5.0], [2.0, 5.0], [30.0, 5.0], [2.0, 5.0]], np.float32)
+    z = np.array([1.03, 1.5, 1.0, 0.5], np.float32)
+    keep = uncovered(cam, T, uv, z, xyz_e, rel_tol=0.08)
+    np.testing.assert_array_equal(keep, [False, True, True, True])
+    assert uncovered(cam, T, uv, z, np.zeros((0, 3), np.float32), 0.08).all()
