@@ -6,8 +6,6 @@ records, one-line CLI errors.
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -28,11 +26,13 @@ QUERY_KEYS = {"name", "t_err_m", "r_err_deg", "pnp_t_err_m", "pnp_r_err_deg", "i
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
-    generate(root / "scene", seed=3, width=320, height=180, num_references=64, num_queries=5,
+    # 224x128, 32 references, 50 steps: the same checks as at 320x180 / 64 / 80 (recall 0.8
+    # against the 0.6 floor, refined median 1.2 mm against PnP's 25 mm), a fifth less CPU
+    generate(root / "scene", seed=3, width=224, height=128, num_references=32, num_queries=5,
              progress=False)
     scene = load_scene("replica", data_dir=root / "scene")
     ex = get_extractor("sift")
-    cfg = dataclasses.replace(get_preset("cpu"), steps=80)
+    cfg = dataclasses.replace(get_preset("cpu"), steps=50)
     nmap = train_map(scene, cfg, root / "map", ex, progress=False)
     out = root / "eval"
     results = jeval.evaluate(scene, nmap, ex, out, jeval.EvalConfig(score_threshold=0.0),
@@ -91,19 +91,21 @@ def test_one_bad_query_does_not_end_the_run(tiny_run, tmp_path):
     assert "colour image is (3, 3, 3)" in res["queries"][1]["status_detail"]
 
 
-def test_cli_missing_data_dir_is_one_line(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "jaxloc.eval", "--dataset", "replica", "--data-dir",
-                        str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2
-    err = p.stderr.strip().splitlines()
+# The CLI's entry point in this process (``python -m jaxloc.eval`` runs ``main()``): a subprocess
+# would import jax again for each test; tests/test_resume.py runs the real command.
+def test_cli_missing_data_dir_is_one_line(tmp_path, capsys):
+    rc = jeval.main(["--dataset", "replica", "--data-dir", str(tmp_path / "nope"), "--out",
+                     str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "nope" in err[0]
 
 
-def test_cli_help_lists_the_dataset_flag():
-    p = subprocess.run([sys.executable, "-m", "jaxloc.eval", "--help"], capture_output=True,
-                       text=True, timeout=120)
-    assert p.returncode == 0 and "--dataset" in p.stdout and "--map" in p.stdout
+def test_cli_help_lists_the_dataset_flag(capsys):
+    with pytest.raises(SystemExit) as e:
+        jeval.main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "--dataset" in out and "--map" in out
 
 
 def test_covariance_calibration_is_the_mahalanobis_distance_of_a_known_offset():
