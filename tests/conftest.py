@@ -37,3 +37,27 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip(f"{SHARED} is absent (it holds research-licensed data that a user's clone lacks)")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def resumed_run(tmp_path_factory):
+    """(run folder, train.json after 0, 40 and 80 steps, the map): tests/test_train.py's TINY
+    run on the 9-frame plane, started with no steps, stopped at 40, resumed to the end. One per
+    session: tests/test_train.py checks the run and its resumption, tests/test_compile.py only
+    localises with its map (neither writes to the folder)."""
+    import json
+
+    from jaxloc.train import TRAIN_JSON, train_map
+
+    from _map_fixtures import PatchExtractor, plane_scene
+    from test_train import TINY
+
+    out = tmp_path_factory.mktemp("run")
+    scene = plane_scene(9)
+    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=0)
+    untrained = json.loads((out / TRAIN_JSON).read_text())
+    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=40)
+    first = json.loads((out / TRAIN_JSON).read_text())
+    nmap = train_map(scene, TINY, out, PatchExtractor(), progress=False)
+    second = json.loads((out / TRAIN_JSON).read_text())
+    return out, untrained, first, second, nmap

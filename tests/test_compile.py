@@ -1,21 +1,16 @@
 """Compile once: localising several queries of one image size compiles every stage during the
-first query only (counted by JAX's backend-compile events). Slow: it trains a tiny map."""
-
-import dataclasses
-from pathlib import Path
+first query only (counted by JAX's backend-compile events). Slow: it needs the session's tiny
+trained map (tests/conftest.py)."""
 
 import jax
 import numpy as np
 import pytest
 
-from jaxloc.data.types import Scene
 from jaxloc.eval import EvalConfig, Localiser
 from jaxloc.refine import RefineConfig
 from jaxloc.retrieval import load_index
-from jaxloc.train import train_map
 
-from _map_fixtures import PatchExtractor, plane_frame, plane_scene
-from test_train import TINY
+from _map_fixtures import PatchExtractor, plane_frame
 
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"  # an executable from the persistent cache
@@ -42,20 +37,18 @@ class CompileCounter:
 
 
 @pytest.fixture(scope="module")
-def localiser(tmp_path_factory):
-    root = tmp_path_factory.mktemp("compile")
-    refs = plane_scene(9, spacing=0.05)
+def localiser(resumed_run):
+    """Localisers on the session's trained plane map (tests/conftest.py: 9 references at 8 cm
+    spacing, 6 of them trained on) and three queries inside it."""
+    out, *_, nmap = resumed_run
     queries = tuple(plane_frame(90 + i, x, y) for i, (x, y) in
                     enumerate([(0.05, 0.03), (0.02, 0.06), (0.08, 0.01)]))
-    scene = Scene(name="plane", root=Path(root), references=refs.references, queries=queries)
-    nmap = train_map(scene, dataclasses.replace(TINY, steps=20), root / "map", PatchExtractor(),
-                     progress=False)
     rcfg = RefineConfig(num_pixels=256, margin_px=4)
     loc = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500), rcfg)
-    # 3 of the 9 references: each query's candidates are another subset of the map
+    # 3 of the 6 trained references: each query's candidates are another subset of the map
     retrieving = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500,
                                                               retrieval_k=3), rcfg,
-                           retrieval_index=load_index(root / "map"))
+                           retrieval_index=load_index(out))
     return loc, retrieving, queries
 
 

@@ -27,17 +27,7 @@ TINY = TrainConfig(
     holdout_pixels=400, checkpoint_every=40, label_points=1500, score_batch=128)
 
 
-@pytest.fixture(scope="module")
-def resumed_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    scene = plane_scene(9)
-    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=0)
-    untrained = json.loads((out / TRAIN_JSON).read_text())
-    train_map(scene, TINY, out, PatchExtractor(), progress=False, max_steps=40)
-    first = json.loads((out / TRAIN_JSON).read_text())
-    nmap = train_map(scene, TINY, out, PatchExtractor(), progress=False)
-    second = json.loads((out / TRAIN_JSON).read_text())
-    return out, untrained, first, second, nmap
+# resumed_run (tests/conftest.py, one per session): TINY trained 0, then 40, then 80 steps.
 
 
 def test_training_writes_map(resumed_run):
