@@ -152,11 +152,17 @@ class Localiser:
 
             refs = self.retrieval.num_refs
             self.retrieval_k = min(default_k(refs) if k is None else int(k), refs)
+            row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
+            row_of_point[self.keep] = np.arange(len(self.keep))
+            rows = row_of_point[self.retrieval.point_index]
+            ok = rows >= 0  # the score-filtered keypoint points of each reference
+            ref = self.retrieval.point_ref[ok]
+            order = np.lexsort((rows[ok], ref))
+            self._ref_rows = np.split(rows[ok][order],
+                                      np.cumsum(np.bincount(ref, minlength=refs))[:-1])
             # the most candidates k references can hold: one padded shape, one compile
-            per_ref = np.sort(np.bincount(self.retrieval.point_ref, minlength=refs))[::-1]
+            per_ref = np.sort([len(r) for r in self._ref_rows])[::-1]
             self._retrieved_rows = int(per_ref[:self.retrieval_k].sum())
-        self._row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
-        self._row_of_point[self.keep] = np.arange(len(self.keep))
         self.refine_config = refine_config or refine.RefineConfig()
         self.render_fn = jax.tree_util.Partial(render.render_pixels, nmap)
         self.key = jax.random.PRNGKey(0)
@@ -260,24 +266,22 @@ class Localiser:
         return q
 
     def _match_all(self, queries: list[_Query]) -> None:
-        """2D-3D matches of each query (one sharded kernel call with a mesh)."""
+        """2D-3D matches of each query: each against its own candidates (the whole map, its
+        retrieved references' points, or ``q.candidates``), or, with a mesh and several
+        queries against the whole map, all in one sharded kernel call. Either way the query
+        rows are padded to their bucket (:func:`jaxloc.match.query_bucket`, a batch to its
+        largest query's), so a few compiled shapes serve every keypoint count up to the cap
+        and a small query is not padded to the cap."""
         t0 = time.perf_counter()
-        # every query padded to the keypoint cap: one compiled shape whatever its keypoints
-        pad = self.config.max_keypoints
-        if self.retrieval is not None or any(q.candidates is not None for q in queries):
-            found, n_cand = [], []  # each query against its own candidates
-            for q in queries:
-                candidates = (self._candidates(q.kps.descriptors) if q.candidates is None
-                              else q.candidates)
-                found.append(self._match.match_descriptors(q.kps.descriptors, candidates,
-                                                           min_queries=pad))
-                n_cand.append(int(candidates.num_points))
-        elif self.mesh is None or len(queries) == 1 and self.batch_size == 1:
-            found = [self._match.match_descriptors(q.kps.descriptors, self.match_map,
-                                                   min_queries=pad) for q in queries]
-            n_cand = [int(self.match_map.num_points)] * len(queries)
+        own = self.retrieval is not None or any(q.candidates is not None for q in queries)
+        if own or self.mesh is None or len(queries) == 1 and self.batch_size == 1:
+            cands = [self._candidates(q.kps.descriptors) if q.candidates is None
+                     else q.candidates for q in queries]
+            found = [self._match.match_descriptors(q.kps.descriptors, c)
+                     for q, c in zip(queries, cands)]
+            n_cand = [int(c.num_points) for c in cands]
         else:
-            rows = -(-self.config.max_keypoints // self._match.QUERY_BUCKET) * self._match.QUERY_BUCKET
+            rows = self._match.query_bucket(max(len(q.kps.descriptors) for q in queries))
             found = self._match.match_batch([q.kps.descriptors for q in queries], self.match_map,
                                             rows, self.batch_size, self._match_sharded)
             n_cand = [int(self.match_map.num_points)] * len(queries)
@@ -419,19 +423,18 @@ class Localiser:
 
     def _candidates(self, query_desc: np.ndarray):
         """The prepared map to match against: all of it, or the keypoint points of the
-        query's top-k references (:mod:`jaxloc.retrieval`) among the score-filtered ones."""
+        query's top-k references (:mod:`jaxloc.retrieval`) among the score-filtered ones
+        (the references' rows of ``map_desc``, listed once per map in ``__init__``)."""
         if self.retrieval is None:
             return self.match_map
-        from jaxloc.retrieval import candidate_points, retrieve
+        from jaxloc.retrieval import retrieve
 
-        rows = self._row_of_point[candidate_points(
-            self.retrieval, retrieve(self.retrieval, query_desc, self.retrieval_k))]
-        mask = np.zeros(len(self.keep), bool)
-        mask[rows[rows >= 0]] = True
-        if mask.sum() < 4:  # nothing retrieved passes the score filter: the whole map
+        refs = retrieve(self.retrieval, query_desc, self.retrieval_k)
+        rows = np.sort(np.concatenate([self._ref_rows[r] for r in refs])) if len(refs) \
+            else np.zeros(0, np.int64)
+        if len(rows) < 4:  # nothing retrieved passes the score filter: the whole map
             return self.match_map
-        return self._match.select_rows(self.match_map, np.flatnonzero(mask),
-                                       min_rows=self._retrieved_rows)
+        return self._match.select_rows(self.match_map, rows, min_rows=self._retrieved_rows)
 
 
 def _finite_or_none(x) -> float | None:

@@ -20,9 +20,11 @@ Static shapes, so that nothing recompiles per query or per map:
   ``n_chunks_padded`` taken from a coarse bucket sequence (1, 2, 3, 4, 6, 8, 12, 16, ...); the
   loop only runs over the chunks that hold real points (the trip count is a traced value), so
   padding costs memory, not time;
-* the queries are padded to a multiple of :data:`QUERY_BUCKET` rows, and to at least
-  ``min_queries`` (:func:`match_descriptors`): a caller whose queries vary in size up to a
-  known bound (the extractor's keypoint cap) passes it, so that one shape serves them all.
+* the queries are padded to a power-of-two multiple of :data:`QUERY_BUCKET` rows
+  (:func:`query_bucket`: 256, 512, 1024, ...), and to at least ``min_queries``
+  (:func:`match_descriptors`): queries of up to the extractor's cap of 1024 keypoints compile
+  at most three shapes, and a small query does not pay for the cap's padded rows (padded
+  rows cost compute, unlike padded map chunks).
 
 Prepare the map once with :func:`prepare_map` (host-side score filter, normalisation, padding,
 one transfer to the device) and pass the :class:`MatchMap` to :func:`match_descriptors` for
@@ -52,7 +54,7 @@ stays in cache between the matmul and the reductions, where larger chunks spill
 (benchmarks/bench_structure.py compares chunk sizes)."""
 
 QUERY_BUCKET = 256
-"""Queries are padded to a multiple of this many rows (one compile per bucket)."""
+"""The smallest query bucket; larger ones double it (:func:`query_bucket`, one compile each)."""
 
 _NEG = -3.0  # below any cosine similarity: marks padded rows/columns
 _BIG_INDEX = np.int32(2**30)
@@ -83,6 +85,15 @@ def _chunk_bucket(n_chunks: int) -> int:
             if c >= n_chunks:
                 return max(c, 1)
         b *= 2
+
+
+def query_bucket(m: int) -> int:
+    """Rows a query of ``m`` descriptors is padded to: the smallest ``QUERY_BUCKET * 2^k >= m``
+    (256, 512, 1024, ...), so that queries of any size share a few compiled shapes."""
+    b = QUERY_BUCKET
+    while b < m:
+        b *= 2
+    return b
 
 
 @struct.dataclass
@@ -244,8 +255,9 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
         mutual: keep only mutual nearest neighbours.
         ratio: Lowe ratio on descriptor distance (e.g. 0.8); None = no ratio test.
         map_mask: (P,) bool candidates, e.g. ``scores >= S_t`` (removed host-side).
-        min_queries: pad the queries to at least this many rows (one compile for all query
-            sizes up to it; padded rows cost compute).
+        min_queries: pad the queries to at least this many rows before bucketing
+            (:func:`query_bucket`): one compile for all query sizes up to it, at the cost of
+            computing the padded rows.
     Returns:
         idx: (M,) int32 index into the original (unfiltered) map; -1 where there is no
             candidate at all.
@@ -264,7 +276,7 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     m = q.shape[0]
     if m == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, bool)
-    m_pad = -(-max(m, int(min_queries)) // QUERY_BUCKET) * QUERY_BUCKET
+    m_pad = query_bucket(max(m, int(min_queries)))
     q_pad = np.zeros((m_pad, q.shape[1]), np.float32)
     q_pad[:m] = q
     qv_pad = np.zeros(m_pad, bool)
@@ -360,5 +372,5 @@ def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_quer
     return out
 
 
-__all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "MatchMap", "filter_by_score", "prepare_map",
-           "select_rows", "normalise_rows", "match_descriptors", "match_batch", "batch_kernel"]
+__all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "query_bucket", "MatchMap", "filter_by_score",
+           "prepare_map", "select_rows", "normalise_rows", "match_descriptors", "match_batch", "batch_kernel"]

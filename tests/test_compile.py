@@ -1,5 +1,6 @@
 """Compile once: localising several queries of one image size compiles every stage during the
-first query only (counted by JAX's backend-compile events). Slow: it trains a tiny map."""
+first query only, and the matching once more for the first query of each other keypoint
+bucket (counted by JAX's backend-compile events). Slow: it trains a tiny map."""
 
 import dataclasses
 from pathlib import Path
@@ -41,6 +42,16 @@ class CompileCounter:
             self.names.append("(persistent cache hit)")
 
 
+class SizedExtractor(PatchExtractor):
+    """:class:`PatchExtractor` keeping at most ``n`` keypoints, set before each query: the
+    test picks each query's keypoint count, hence its matching bucket."""
+
+    n = 1024
+
+    def detect(self, rgb, max_keypoints):
+        return super().detect(rgb, min(max_keypoints, self.n))
+
+
 @pytest.fixture(scope="module")
 def localiser(tmp_path_factory):
     root = tmp_path_factory.mktemp("compile")
@@ -51,32 +62,46 @@ def localiser(tmp_path_factory):
     nmap = train_map(scene, dataclasses.replace(TINY, steps=20), root / "map", PatchExtractor(),
                      progress=False)
     rcfg = RefineConfig(num_pixels=256, margin_px=4)
-    loc = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500), rcfg)
+    ex = SizedExtractor()
+    loc = Localiser(nmap, ex, EvalConfig(ransac_iterations=500), rcfg)
     # 3 of the 9 references: each query's candidates are another subset of the map
-    retrieving = Localiser(nmap, PatchExtractor(), EvalConfig(ransac_iterations=500,
-                                                              retrieval_k=3), rcfg,
+    retrieving = Localiser(nmap, ex, EvalConfig(ransac_iterations=500, retrieval_k=3), rcfg,
                            retrieval_index=load_index(root / "map"))
-    return loc, retrieving, queries
+    return loc, retrieving, ex, queries
+
+
+# (query, keypoints): the first of each bucket (1024, 512, 256 rows) may compile the
+# matching and retrieval of that size; the second of each must compile nothing
+_SEQUENCE = [(0, 1024), (1, 1000), (2, 500), (0, 300), (1, 256), (2, 200)]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("retrieval", [False, True], ids=["whole-map", "retrieval"])
-def test_no_compile_after_the_first_query(localiser, retrieval):
-    """With retrieval too: each query's retrieved candidates are padded to one shape."""
-    loc, retrieving, queries = localiser
+def test_no_compile_after_the_first_query_of_each_bucket(localiser, retrieval):
+    """Queries of one keypoint bucket (:func:`jaxloc.match.query_bucket`) share every compiled
+    program: after the first query of a bucket, the next one compiles nothing. With retrieval
+    too: each query's retrieved candidates are padded to one shape."""
+    from jaxloc.match import query_bucket
+
+    loc, retrieving, ex, queries = localiser
     loc = retrieving if retrieval else loc
     counter = CompileCounter()
     counter.active = True
-    first = loc.localise(queries[0])
-    compiled_first = list(counter.names)
-    counter.names.clear()
-    later = [loc.localise(q) for q in queries[1:]]
+    compiled, seen, done = [], set(), []
+    for i, n in _SEQUENCE:
+        ex.n = n
+        counter.names.clear()
+        done.append(loc.localise(queries[i]))
+        bucket = query_bucket(done[-1][0]["num_keypoints"])
+        compiled.append((bucket, bucket in seen, list(counter.names)))
+        seen.add(bucket)
     counter.active = False
+    assert [b for b, *_ in compiled] == [1024, 1024, 512, 512, 256, 256]
     # the queries ran every stage, so the test covers the render and the refinement
-    for record, T_pnp, _, times in [first, *later]:
+    for record, T_pnp, _, times in done:
         assert T_pnp is not None and times["render"] > 0, record
     if retrieval:  # each query matched a subset of the map: the padding did its work
-        assert all(0 < r["num_candidates"] < int(loc.match_map.num_points)
-                   for r, *_ in [first, *later])
-    assert compiled_first, "the first query compiled nothing: the counter is not listening"
-    assert counter.names == [], f"recompiled after the first query: {counter.names}"
+        assert all(0 < r["num_candidates"] < int(loc.match_map.num_points) for r, *_ in done)
+    assert compiled[0][2], "the first query compiled nothing: the counter is not listening"
+    again = [(b, names) for b, repeat, names in compiled if repeat and names]
+    assert again == [], f"recompiled within a bucket: {again}"

@@ -128,6 +128,17 @@ def test_chunk_buckets_are_coarse():
                                                             enumerate(seq) if n > 1)
 
 
+def test_query_buckets_are_powers_of_two_from_256():
+    """A query of up to the keypoint cap (1024) compiles one of three shapes, and a small one
+    is padded to 256 rows, not to the cap."""
+    from jaxloc.match import QUERY_BUCKET, query_bucket
+
+    got = {m: query_bucket(m) for m in (0, 1, 256, 257, 512, 513, 1000, 1024, 1025)}
+    assert got == {0: 256, 1: 256, 256: 256, 257: 512, 512: 512, 513: 1024, 1000: 1024,
+                   1024: 1024, 1025: 2048}
+    assert QUERY_BUCKET == 256 and len({query_bucket(m) for m in range(1, 1025)}) == 3
+
+
 def test_no_recompile_within_buckets():
     """Map sizes in the same chunk bucket and query counts in the same bucket share a compile."""
     from jaxloc import match
@@ -164,7 +175,7 @@ def test_min_rows_pads_to_one_shape_with_the_same_matches():
 
 def test_min_queries_pads_every_query_size_to_one_shape_with_the_same_matches(data):
     """Queries of 40 to 600 rows padded to min_queries=600 share one compile (a query of 40
-    rows alone is bucketed to 256, of 600 to 768) and match as brute force does, with the
+    rows alone is bucketed to 256, of 600 to 1024) and match as brute force does, with the
     mutual and ratio tests."""
     from jaxloc import match
 
