@@ -31,8 +31,11 @@ import dataclasses
 import math
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Float, Int
+from jax.typing import ArrayLike
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
 from jaxloc.match import normalise_rows
@@ -145,14 +148,56 @@ def build_index(map_desc: Float[np.ndarray, "n d"], point_index: Int[np.ndarray,
                           np.asarray(point_index, np.int64), point_ref)
 
 
+@jax.jit
+def _query_scores(query: Float[ArrayLike, "m d"], valid: Bool[ArrayLike, "m"],
+                  words: Float[ArrayLike, "v d"], idf: Float[ArrayLike, "v"],
+                  ref_vectors: Float[ArrayLike, "r v"]
+                  ) -> tuple[Float[Array, "v"], Float[Array, "r"]]:
+    """(unit tf-idf vector of the valid query rows (V,), its similarity to each reference
+    (R,)): :func:`assign_words`, :func:`_tfidf` and the ranking's dot products in one
+    compiled call (numpy's matmul of the query against the vocabulary is the cost of a
+    retrieval, several times XLA's on a loaded CPU)."""
+    norm = jnp.linalg.norm(query, axis=1, keepdims=True)
+    q = query / jnp.where(norm > 0, norm, 1.0)
+    sim = q @ words.T  # (m, V)
+    best = jnp.max(sim, axis=1, keepdims=True)
+    v = words.shape[0]
+    word = jnp.min(jnp.where(sim == best, jnp.arange(v, dtype=jnp.int32), v), axis=1)  # argmax
+    counts = jnp.zeros(v, jnp.float32).at[word].add(valid.astype(jnp.float32))
+    vec = counts / jnp.maximum(jnp.sum(valid), 1) * idf
+    n = jnp.linalg.norm(vec)
+    vec = vec / jnp.where(n > 0, n, 1.0)
+    return vec, ref_vectors @ vec
+
+
+def _scores(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_query_scores` with the query rows padded to their bucket
+    (:func:`jaxloc.match.query_bucket`): a few compiled shapes for every query size."""
+    from jaxloc.match import query_bucket
+
+    q = np.asarray(query_desc, np.float32)
+    if q.ndim != 2 or q.shape[1] != index.words.shape[1]:
+        raise JaxlocError(f"retrieval: query descriptors have shape {q.shape} but the "
+                          f"vocabulary dimension {index.words.shape[1]}; use the map's extractor")
+    m = len(q)
+    valid = np.zeros(query_bucket(m), bool)
+    valid[:m] = np.isfinite(q).all(1)  # a non-finite descriptor has no word
+    pad = np.zeros((len(valid), q.shape[1]), np.float32)
+    pad[:m][valid[:m]] = q[valid[:m]]
+    vec, sim = jax.device_get(_query_scores(pad, valid, index.words, index.idf,
+                                            index.ref_vectors))
+    return vec, sim
+
+
 def query_vector(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]) -> np.ndarray:
-    """(V,) unit tf-idf vector of a query's descriptors."""
-    return _tfidf([assign_words(query_desc, index.words)], len(index.words), index.idf)[0]
+    """(V,) unit tf-idf vector of a query's descriptors (:func:`assign_words` + tf-idf)."""
+    return _scores(index, query_desc)[0]
 
 
 def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int) -> np.ndarray:
     """(min(k, R),) int64 references, most similar first (ties: lower index first)."""
-    sim = index.ref_vectors @ query_vector(index, query_desc)
+    sim = _scores(index, query_desc)[1]
     return np.argsort(-sim, kind="stable")[:max(int(k), 0)]
 
 

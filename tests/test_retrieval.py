@@ -58,6 +58,9 @@ def test_retrieval_ranks_the_overlapping_reference_first():
     tf = np.bincount(w, minlength=40) / len(w)
     v = tf * index.idf
     np.testing.assert_allclose(query_vector(index, q), v / np.linalg.norm(v), atol=1e-6)
+    for k in (3, 12):  # the compiled ranking is numpy's on the definition's vector
+        np.testing.assert_array_equal(retrieve(index, q, k), np.argsort(
+            -(index.ref_vectors @ (v / np.linalg.norm(v))), kind="stable")[:k])
     # candidates: exactly the points whose source is a retrieved reference, as map indices
     cand = candidate_points(index, top)
     np.testing.assert_array_equal(cand, np.flatnonzero(np.isin(src, top)) + 1000)
