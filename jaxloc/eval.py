@@ -190,6 +190,20 @@ class Localiser:
         """
         return self.localise_batch([frame])[0]
 
+    def compile_matching(self) -> None:
+        """Compile the matching (with the retrieval) of every query bucket up to the keypoint
+        cap (:func:`jaxloc.match.query_bucket`), on stand-in queries of map descriptors: a
+        run's first query compiles only its own bucket, and a later query of another bucket
+        would otherwise compile inside its timed matching."""
+        from types import SimpleNamespace
+
+        b, cap = self._match.QUERY_BUCKET, self._match.query_bucket(self.config.max_keypoints)
+        while b <= cap:
+            desc = np.resize(self.map_desc, (b, self.map_desc.shape[1]))
+            kps = SimpleNamespace(uv=np.zeros((b, 2), np.float32), descriptors=desc)
+            self._match_all([_Query(None, {}, {}, kps=kps) for _ in range(self.batch_size)])
+            b *= 2
+
     def localise_without(self, frame, rows: np.ndarray) -> tuple:
         """:meth:`localise` by PnP alone (no refinement, no retrieval) against the map without
         the matchable points ``rows`` (rows of ``map_desc``): a reference localised as if its
@@ -663,6 +677,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     if batches:  # warm-up: compile every stage once, so timings exclude compilation
         try:
             first_stages = loc.localise_batch([queries[i] for i in batches[0]])[0][3]
+            loc.compile_matching()  # the other keypoint buckets
         except Exception:  # noqa: BLE001 - the timed pass records the failure
             pass
     bar = tqdm(total=len(todo), desc="localising", unit="query", disable=not progress)

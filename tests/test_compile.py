@@ -105,3 +105,25 @@ def test_no_compile_after_the_first_query_of_each_bucket(localiser, retrieval):
     assert compiled[0][2], "the first query compiled nothing: the counter is not listening"
     again = [(b, names) for b, repeat, names in compiled if repeat and names]
     assert again == [], f"recompiled within a bucket: {again}"
+
+
+@pytest.mark.slow
+def test_compile_matching_compiles_every_bucket_before_the_timed_queries(localiser):
+    """``Localiser.compile_matching`` (the eval warm-up, after the first query) compiles the
+    other buckets' matching, so that no later query compiles, whatever its keypoints."""
+    _, loc, ex, queries = localiser
+    jax.clear_caches()  # as a fresh process: every program compiles (or is read) again
+    counter = CompileCounter()
+    ex.n = 1024
+    loc.localise(queries[0])
+    counter.active = True
+    loc.compile_matching()
+    warmed = list(counter.names)
+    counter.names.clear()
+    for i, n in _SEQUENCE[1:]:
+        ex.n = n
+        record, T_pnp, *_ = loc.localise(queries[i])
+        assert T_pnp is not None, record
+    counter.active = False
+    assert warmed, "compile_matching compiled nothing: the counter is not listening"
+    assert counter.names == [], f"a query compiled after the warm-up: {counter.names}"
