@@ -74,6 +74,9 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="small sizes, a few minutes in all (CI)")
     p.add_argument("--json", default=None, help="write the merged results here")
     p.add_argument("--only", nargs="*", choices=BENCHES, default=None, help="run only these")
+    p.add_argument("--e2e-queries", type=int, default=None,
+                   help="timed queries per scene of the e2e benchmark [default: 3 with --quick, "
+                        "else 10]")
     args = p.parse_args(argv)
     results: dict = {"machine": machine(), "quick": args.quick}
     failed = False
@@ -86,7 +89,8 @@ def main(argv=None) -> int:
             print(f"[{name}] not available: {e}", file=sys.stderr)
             continue
         try:
-            out = mod.run(quick=args.quick)
+            extra = {"queries": args.e2e_queries} if name == "e2e" and args.e2e_queries else {}
+            out = mod.run(quick=args.quick, **extra)
             results.update(out)
             print(f"[{name}] {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         except Exception as e:  # noqa: BLE001 - report and continue with the other benchmarks

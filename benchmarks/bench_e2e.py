@@ -19,7 +19,11 @@ after compilation, per stage; SIFT next to OpenCV's own; map points matched at t
   keypoints, oriented RootSIFT) with OpenCV's first octave and with ``first_octave=0``,
   calls alternating so a changing load falls on all alike.
 
-Quick mode: 3 timed queries per scene (full: 10).
+Quick mode: 3 timed queries per scene (full: 10); ``queries=N`` (``python -m benchmarks --only
+e2e --e2e-queries N``) times N per scene (at most the scene's, after the first). Each
+configuration also reports the median translation / rotation errors of its PnP and refined
+poses (``..._pnp_median_t_m`` etc.) and the share of queries whose PnP ran the tight second
+RANSAC (``..._pnp_second_ransac``).
 """
 
 from __future__ import annotations
@@ -71,35 +75,62 @@ def time_queries(locs: dict, queries) -> dict:
     localiser in turn."""
     from jaxloc.eval import STAGES, _errors
 
-    first = {}
+    first, buckets = {}, {}
     for name, loc in locs.items():
         t0 = time.perf_counter()
         loc.localise(queries[0])
         first[name] = time.perf_counter() - t0
+        loc.compile_matching()  # the other keypoint buckets, as the eval warm-up does
+        buckets[name] = time.perf_counter() - t0 - first[name]
     stages = {name: {k: [] for k in STAGES} for name in locs}
     cand = {name: [] for name in locs}
-    ok = {name: [] for name in locs}
-    ok_pnp = {name: [] for name in locs}
+    err = {name: {"": [], "pnp_": []} for name in locs}
+    second = {name: [] for name in locs}
+    ransacs = _count_ransacs()
     for f in queries[1:]:
         for name, loc in locs.items():
+            ransacs.clear()
             rec, T_pnp, T, times = loc.localise(f)
+            second[name].append(len(ransacs) > 1)
             for k in STAGES:
                 stages[name][k].append(times.get(k, 0.0))
             cand[name].append(rec.get("num_candidates", 0))
-            for T_est, acc in ((T, ok[name]), (T_pnp, ok_pnp[name])):
+            for T_est, kind in ((T, ""), (T_pnp, "pnp_")):
                 e = _errors(f.T_world_cam, T_est)
-                acc.append(e[0] is not None and e[0] < 0.05 and e[1] < 5.0)
+                err[name][kind].append((np.inf, np.inf) if e[0] is None else e)
     out = {}
     for name in locs:
         r = {f"{k}_s": float(np.mean(v)) for k, v in stages[name].items()}
         r["s_per_query"] = float(sum(r[f"{k}_s"] for k in STAGES))
-        r.update(first_query_s=first[name], match_points=float(np.mean(cand[name])),
-                 recall_5cm_5deg=float(np.mean(ok[name])),
-                 pnp_recall_5cm_5deg=float(np.mean(ok_pnp[name])),
+        r.update(first_query_s=first[name], compile_other_buckets_s=buckets[name],
+                 match_points=float(np.mean(cand[name])),
                  num_timed_queries=len(queries) - 1,
-                 retrieval_k=int(locs[name].retrieval_k))
+                 retrieval_k=int(locs[name].retrieval_k),
+                 pnp_second_ransac=float(np.mean(second[name])))
+        for kind, e in err[name].items():
+            t, deg = np.array(e).T
+            r[f"{kind}recall_5cm_5deg"] = float(np.mean((t < 0.05) & (deg < 5.0)))
+            r[f"{kind}median_t_m"], r[f"{kind}median_r_deg"] = (float(np.median(t)),
+                                                               float(np.median(deg)))
         out[name] = r
     return out
+
+
+def _count_ransacs() -> list:
+    """A list that gets one entry per RANSAC :func:`jaxloc.pnp.solve_pnp` runs (the module's
+    ``_run_ransac`` wrapped once per process)."""
+    from jaxloc import pnp
+
+    if not hasattr(pnp._run_ransac, "calls"):
+        inner = pnp._run_ransac
+
+        def counted(*args, **kwargs):
+            counted.calls.append(1)
+            return inner(*args, **kwargs)
+
+        counted.calls = []
+        pnp._run_ransac = counted
+    return pnp._run_ransac.calls
 
 
 def _scene_rows(tag: str, nmap, ex, index, queries) -> dict:
@@ -130,18 +161,13 @@ def tum_map(ex):
     return scene, train_map(scene, cfg, run, ex, progress=False, rebuild_stale=True), run
 
 
-def _index(run, nmap):
-    from jaxloc.retrieval import INDEX_FILE, index_for_run, load_index
-
-    return load_index(run) if (run / INDEX_FILE).is_file() else index_for_run(run, nmap)
-
-
-def run(quick: bool) -> dict:
+def run(quick: bool, queries: int | None = None) -> dict:
     from jaxloc.data import load_scene
     from jaxloc.eval import cached_map
     from jaxloc.features import get_extractor
+    from jaxloc.retrieval import load_or_build_index as _index
 
-    n = 4 if quick else 11
+    n = (4 if quick else 11) if queries is None else int(queries) + 1  # + the first
     ex = get_extractor("sift")
     out = {}
     if TUM_DIR.is_dir():
@@ -165,5 +191,5 @@ if __name__ == "__main__":
     import json
     import sys
 
-    print(json.dumps(run("--quick" in sys.argv), indent=1))
+    print(json.dumps(run("--quick" in sys.argv), indent=1))  # python -m benchmarks: --e2e-queries
     os._exit(0)

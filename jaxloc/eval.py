@@ -917,9 +917,9 @@ def _run(args: argparse.Namespace) -> int:
         args.dataset, scene.name, args.seed, args.features, args.preset)
     index = None
     if args.retrieval_k != 0:
-        from jaxloc.retrieval import load_index
+        from jaxloc.retrieval import load_or_build_index
 
-        index = load_index(map_dir)
+        index = load_or_build_index(map_dir, nmap)
     mesh = distributed.local_mesh(args.devices)
     batch = args.batch_size or mesh.devices.size
     results = evaluate(scene, nmap, extractor, process_out_dir(Path(args.out)), cfg,

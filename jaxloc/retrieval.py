@@ -258,6 +258,37 @@ def index_for_run(run_dir: Path, nmap, n_words: int = DEFAULT_WORDS,
     return index
 
 
+def index_is_current(index: RetrievalIndex, nmap, n_words: int = DEFAULT_WORDS) -> bool:
+    """Whether ``index`` indexes exactly ``nmap``'s keypoint points with a vocabulary of
+    ``n_words`` (fewer only when the map has fewer keypoint points): an index saved by an
+    older jaxloc (a coarser vocabulary) or for another map is not."""
+    kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
+    return (len(index.words) == min(int(n_words), len(kp))
+            and np.array_equal(np.asarray(index.point_index), kp))
+
+
+def load_or_build_index(run_dir: Path, nmap, n_words: int = DEFAULT_WORDS
+                        ) -> RetrievalIndex | None:
+    """The retrieval index of the map of ``run_dir``, as the CLI uses it: ``RUN/retrieval.npz``
+    when it is current (:func:`index_is_current`), else built from ``RUN/points.npz`` and
+    saved (:func:`index_for_run`; a stale one is replaced); without a point cloud cache to
+    build from, the stale index with a warning, or None when there is none (retrieval off,
+    :func:`load_index` warns)."""
+    run_dir = Path(run_dir)
+    index = load_index(run_dir) if (run_dir / INDEX_FILE).is_file() else None
+    if index is not None and index_is_current(index, nmap, n_words):
+        return index
+    if not (run_dir / "points.npz").is_file():
+        if index is None:
+            return load_index(run_dir)
+        print(f"warning: {run_dir / INDEX_FILE} is stale (another vocabulary size or map) and "
+              f"{run_dir / 'points.npz'} is absent to rebuild it from; using it as it is")
+        return index
+    if index is not None:
+        print(f"{run_dir / INDEX_FILE} is stale (another vocabulary size or map): rebuilding it")
+    return index_for_run(run_dir, nmap, n_words)
+
+
 def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
                    seed: int = 0) -> RetrievalIndex:
     """Index of a map's keypoint points, given each point's source reference."""
@@ -270,4 +301,5 @@ def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
 __all__ = ["INDEX_FILE", "DEFAULT_WORDS", "DEFAULT_K_FRACTION", "DEFAULT_K_MIN",
            "DEFAULT_K_MAX", "default_k", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
            "build_index", "query_vector", "retrieve", "candidate_points", "save_index",
-           "load_index", "index_for_run", "index_from_map"]
+           "load_index", "index_for_run", "index_is_current", "load_or_build_index",
+           "index_from_map"]

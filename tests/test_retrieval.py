@@ -161,3 +161,35 @@ def test_default_config_retrieves_and_retrieved_matching_is_brute_force_on_the_c
     assert valid.all()
     off, *_ = _localiser(EvalConfig(retrieval_k=0))
     assert off.retrieval is None and off._candidates(query) is off.match_map
+
+
+def test_load_or_build_index_rebuilds_a_stale_index(tmp_path, capsys):
+    """An index saved with another vocabulary size (an older jaxloc's 256 words) is rebuilt
+    from the run's points.npz and saved; a current one is read back as it is; without a
+    points.npz the stale one is used with a warning, and no index at all means None."""
+    from types import SimpleNamespace
+
+    from jaxloc.retrieval import index_from_map, index_is_current, load_or_build_index
+
+    _, _, desc, src = _scene(n_refs=6)
+    n = len(desc)
+    source = np.r_[np.zeros(50, np.int64), src]  # 50 field points first
+    nmap = SimpleNamespace(is_keypoint=np.r_[np.zeros(50, bool), np.ones(n, bool)],
+                           descriptors=desc, num_points=n + 50)
+    stale = index_from_map(nmap, source, n_words=16)
+    assert not index_is_current(stale, nmap, n_words=40)
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    save_index(stale, bare)
+    assert load_or_build_index(bare, nmap, n_words=40).words.shape == (16, 64)
+    assert "stale" in capsys.readouterr().out
+    assert load_or_build_index(tmp_path / "none", nmap) is None
+    save_index(stale, tmp_path)
+    np.savez(tmp_path / "points.npz", source=source)
+    got = load_or_build_index(tmp_path, nmap, n_words=40)
+    assert got.words.shape == (40, 64) and index_is_current(got, nmap, n_words=40)
+    assert "rebuilding" in capsys.readouterr().out
+    assert load_index(tmp_path).words.shape == (40, 64)  # saved in place of the stale one
+    again = load_or_build_index(tmp_path, nmap, n_words=40)
+    np.testing.assert_array_equal(again.ref_vectors, got.ref_vectors)
+    assert "rebuilding" not in capsys.readouterr().out
