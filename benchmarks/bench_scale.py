@@ -11,9 +11,11 @@ seconds, not PSNR).
 
 Each size runs in two subprocesses, so that each peak RSS (``ru_maxrss``) belongs to one
 stage: ``make`` tiles the map, builds its neighbour grid and writes it
-(:func:`jaxloc.neural_map.save_map`); ``use`` loads it (:func:`jaxloc.neural_map.load_map`,
+(:func:`jaxloc.neural_map.save_map`), and its retrieval index (:func:`tile_index`: each copy
+of a reference is a reference of its own); ``use`` loads it (:func:`jaxloc.neural_map.load_map`,
 which reads the stored grid), prepares
-the :class:`jaxloc.eval.Localiser` and localises the default scene's first queries (the first
+the :class:`jaxloc.eval.Localiser` with the index and the default retrieval, as the CLI
+does, and localises the default scene's first queries (the first
 compiles; the seconds are the median over the others); ``train`` tiles the map's training
 cloud the same way and runs a few training steps and the bake on it. ``base_rss_gb`` is the
 peak before the map is touched (the scene and the extractor), which small maps stay under.
@@ -49,13 +51,6 @@ def _scene():
     from jaxloc.features import get_extractor
 
     return load_scene("synthetic"), get_extractor("sift")
-
-
-def _base_map():
-    from jaxloc.eval import cached_map
-
-    scene, ex = _scene()
-    return cached_map("synthetic", scene, ex)[0]
 
 
 def _layout(n_f: int, n_all: int, n_points: int, xyz: np.ndarray):
@@ -113,6 +108,19 @@ def tile_map(nmap, n_points: int):
                                                "normal", "patch_mask", "confidence")})
 
 
+def tile_index(nmap, big, source: np.ndarray, n_points: int):
+    """The retrieval index of the tiled map ``big`` (:func:`tile_map` of ``nmap``), as the
+    CLI uses one: copy ``c`` of reference ``r`` (of ``R``) is reference ``c * R + r``, each
+    point's source follows its copy (``source``: the cached run's, one per point of ``nmap``)."""
+    from jaxloc.retrieval import index_from_map
+
+    n_f, p = nmap.num_field_points, nmap.num_points
+    want_f, want_k, copies, _ = _layout(n_f, p, n_points, np.asarray(nmap.xyz_world))
+    refs = int(source.max()) + 1
+    tiled = _tiled([source + c * refs for c in range(copies)], n_f, want_f, want_k)
+    return index_from_map(big, tiled)
+
+
 def _tiled_into(a: np.ndarray, n_f: int, want_f: int, want_k: int, copies: int,
                 transform=None) -> np.ndarray:
     """:func:`_tiled` of ``copies`` copies of ``a`` written into one preallocated array (no list
@@ -161,13 +169,22 @@ def tile_cloud(cloud, labels, n_points: int):
 
 
 def _make(n_points: int, out: Path) -> dict:
+    from jaxloc.eval import cached_map
     from jaxloc.neural_map import save_map
+    from jaxloc.retrieval import save_index
 
-    nmap = _base_map()
+    scene, ex = _scene()
+    nmap, run_dir = cached_map("synthetic", scene, ex)
     t0 = time.perf_counter()
     big = tile_map(nmap, n_points)
     path = save_map(big, out)
-    return {"make_s": time.perf_counter() - t0, "make_peak_rss_gb": _peak_rss_gb(),
+    make_s = time.perf_counter() - t0
+    with np.load(run_dir / "points.npz") as z:
+        source = z["source"]
+    t0 = time.perf_counter()
+    save_index(tile_index(nmap, big, source, n_points), out)
+    return {"make_s": make_s, "index_s": time.perf_counter() - t0,
+            "make_peak_rss_gb": _peak_rss_gb(),
             "map_file_gb": path.stat().st_size / 1e9, "field_points": big.num_field_points}
 
 
@@ -222,6 +239,7 @@ def _train(n_points: int, out: Path) -> dict:
 
 def _use(n_points: int, out: Path) -> dict:
     from jaxloc.eval import EvalConfig, Localiser
+    from jaxloc.retrieval import load_index
     from jaxloc.neural_map import load_map
 
     scene, ex = _scene()
@@ -231,18 +249,20 @@ def _use(n_points: int, out: Path) -> dict:
     load_s = time.perf_counter() - t0
     load_rss = _peak_rss_gb()
     t0 = time.perf_counter()
-    loc = Localiser(nmap, ex, EvalConfig())
+    loc = Localiser(nmap, ex, EvalConfig(), retrieval_index=load_index(out))  # as the CLI
     prepare_s = time.perf_counter() - t0
-    times, statuses = [], []
+    times, statuses, cand = [], [], []
     for frame in list(scene.queries)[:_QUERIES]:
         t0 = time.perf_counter()
         rec, _, _, stage = loc.localise(frame)
         times.append({**stage, "total": time.perf_counter() - t0})
         statuses.append(rec["status"])
+        cand.append(rec.get("num_candidates", 0))
     med = {k: float(np.median([t[k] for t in times[1:]])) for k in times[0]}
     return {"points": nmap.num_points, "base_rss_gb": base_rss, "load_s": load_s,
             "load_peak_rss_gb": load_rss, "localiser_prepare_s": prepare_s,
             "peak_rss_gb": _peak_rss_gb(), "matching_s": med["matching"],
+            "match_points": float(np.median(cand)),
             "render_s": med["render"], "refine_s": med["refine"], "pnp_s": med["pnp"],
             "s_per_query": med["total"], "statuses": statuses}
 

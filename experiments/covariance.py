@@ -42,8 +42,11 @@ def _localise(dataset, data_dir, map_dir, out, max_queries):
         nmap, map_dir = cached_map(dataset, scene, ex)
     else:
         nmap = neural_map.load_map(Path(map_dir))
+    from jaxloc.retrieval import load_or_build_index
+
     results = evaluate(scene, nmap, ex, out, EvalConfig(), max_queries=max_queries,
-                       progress=False, map_dir=map_dir)
+                       progress=False, map_dir=map_dir,
+                       retrieval_index=load_or_build_index(map_dir, nmap))  # as the CLI
     records = [json.loads(p.read_text()) for p in sorted((out / "queries").glob("[0-9]*.json"))]
     return records, PoseFloor.from_json(results["pose_floor"]), map_dir
 

@@ -78,10 +78,12 @@ def train_both(scene, extractor, steps: int, out: Path) -> dict:
     return runs
 
 
-def localise(scene, nmap, extractor, out: Path, max_queries: int) -> dict:
-    """``python -m jaxloc.eval``'s results on the first ``max_queries`` queries (read back when
-    this folder already has them)."""
+def localise(scene, nmap, extractor, out: Path, max_queries: int, run: Path) -> dict:
+    """``python -m jaxloc.eval``'s results on the first ``max_queries`` queries, with the
+    retrieval index of the map's run folder ``run`` as the CLI (read back when this folder
+    already has them)."""
     from jaxloc.eval import EvalConfig, evaluate
+    from jaxloc.retrieval import load_or_build_index
 
     path = out / "results.json"
     if path.is_file():
@@ -89,7 +91,7 @@ def localise(scene, nmap, extractor, out: Path, max_queries: int) -> dict:
         if res["num_queries"] == min(max_queries, len(scene.queries)):
             return res
     return evaluate(scene, nmap, extractor, out, EvalConfig(), max_queries=max_queries,
-                    progress=False)
+                    progress=False, retrieval_index=load_or_build_index(run, nmap))
 
 
 def kept_share(results: dict) -> float:
@@ -105,7 +107,7 @@ def scene_rows(label: str, scene, extractor, args, out: Path) -> list[str]:
     for kind, (nmap, rep) in train_both(scene, extractor, args.steps, out).items():
         frames = list(scene.queries)[:_PSNR_QUERIES]
         q_psnr, q_depth = holdout_metrics(nmap, frames, _PSNR_PIXELS)
-        res = localise(scene, nmap, extractor, out / kind / "eval", args.max_queries)
+        res = localise(scene, nmap, extractor, out / kind / "eval", args.max_queries, out / kind)
         rows.append(
             f"| {label} | {kind} | {rep['psnr_holdout']:.2f} | "
             f"{rep['depth_abs_err_holdout_median'] * 100:.2f} | {q_psnr:.2f} | "

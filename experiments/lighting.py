@@ -78,7 +78,9 @@ def main(argv=None):
     from jaxloc.data import load_scene
     from jaxloc.refine import RefineConfig
 
-    scene, ex, nmap, _ = scene_and_map(seed=args.seed)
+    from jaxloc.retrieval import load_or_build_index
+
+    scene, ex, nmap, run = scene_and_map(seed=args.seed)
     lit_dir = args.lit_dir or out / f"lit-seed{args.seed}"
     relit_queries(Path(scene.root), lit_dir, args.seed, args.exposure, args.temperature,
                   args.max_queries)
@@ -87,7 +89,7 @@ def main(argv=None):
     configs = {"pose (6)": RefineConfig(photometric=False),
                "pose + affine (6+6)": RefineConfig(photometric=True)}
     records = localise_interleaved(sets, configs, nmap, ex, out / "records.jsonl",
-                                   args.max_queries)
+                                   args.max_queries, load_or_build_index(run, nmap))
     rows = ["| queries | refinement | queries done | recall 5cm/5deg | PnP recall | "
             "PnP median t (cm) | refined median t (cm) | refined median r (deg) | "
             "refined pose kept |", "|---|---|---|---|---|---|---|---|---|"]
@@ -113,10 +115,10 @@ def main(argv=None):
 
 
 def localise_interleaved(sets: dict, configs: dict, nmap, extractor, path: Path,
-                         max_queries: int | None) -> dict:
+                         max_queries: int | None, retrieval_index=None) -> dict:
     """Each query index of each scene under each refinement config (``jaxloc.eval.Localiser``,
-    the eval's own pipeline and acceptance), appended to ``path`` (JSON lines; resumed) ->
-    {(set, config): [record]}."""
+    the eval's own pipeline and acceptance, with the map's ``retrieval_index`` as the CLI),
+    appended to ``path`` (JSON lines; resumed) -> {(set, config): [record]}."""
     import json
 
     from jaxloc.eval import EvalConfig, Localiser, _errors
@@ -126,7 +128,8 @@ def localise_interleaved(sets: dict, configs: dict, nmap, extractor, path: Path,
         for line in path.read_text().splitlines():
             rec = json.loads(line)
             done[(rec["set"], rec["config"], rec["index"])] = rec
-    locs = {name: Localiser(nmap, extractor, EvalConfig(), cfg) for name, cfg in configs.items()}
+    locs = {name: Localiser(nmap, extractor, EvalConfig(), cfg, retrieval_index=retrieval_index)
+            for name, cfg in configs.items()}
     n = min(len(sc.queries) for sc in sets.values())
     n = n if max_queries is None else min(n, max_queries)
     with path.open("a") as f:

@@ -27,7 +27,10 @@ def main(argv=None):
 
     from jaxloc.eval import EvalConfig, evaluate
 
-    scene, ex, nmap, _ = scene_and_map(seed=args.seed)
+    from jaxloc.retrieval import load_or_build_index
+
+    scene, ex, nmap, run = scene_and_map(seed=args.seed)
+    index = load_or_build_index(run, nmap)  # the CLI's default retrieval
     scores = np.asarray(nmap.scores)
     is_kp = np.asarray(nmap.is_keypoint)
     rows = ["| S_t | keypoint points matched | matching s / query | PnP recall 5cm/5deg | refined recall 5cm/5deg | refined median t (cm) |",
@@ -38,7 +41,7 @@ def main(argv=None):
             rows.append(f"| {st:.2f} | {kept} | - | - | - | - |")
             continue
         r = evaluate(scene, nmap, ex, out / f"st{st:.2f}", EvalConfig(score_threshold=st),
-                     max_queries=args.max_queries)
+                     max_queries=args.max_queries, retrieval_index=index)
         rows.append(f"| {st:.2f} | {kept} ({kept / is_kp.sum() * 100:.1f} %) | {r['s_per_query_stages']['matching']:.3f} "
                     f"| {r['pnp_recall_5cm_5deg'] * 100:.1f} % | {r['recall_5cm_5deg'] * 100:.1f} % "
                     f"| {fmt_cm(r['median_t_m'])} |")

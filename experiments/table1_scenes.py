@@ -27,10 +27,13 @@ def main(argv=None):
             "|---|---|---|---|---|---|"]
     import json
 
+    from jaxloc.retrieval import load_or_build_index
+
     for seed in args.seeds:
         scene, ex, nmap, run = scene_and_map(seed=seed)
         r = evaluate(scene, nmap, ex, out / f"seed{seed}", EvalConfig(),
-                     max_queries=args.max_queries)
+                     max_queries=args.max_queries,
+                     retrieval_index=load_or_build_index(run, nmap))  # as the CLI
         psnr = json.loads((run / "train.json").read_text())["psnr_holdout"]
         rows.append(f"| synthetic seed {seed} | {fmt_cm(r['pnp_median_t_m'])} / {fmt_deg(r['pnp_median_r_deg'])} "
                     f"| {fmt_cm(r['median_t_m'])} / {fmt_deg(r['median_r_deg'])} "

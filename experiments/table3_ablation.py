@@ -37,12 +37,16 @@ def main(argv=None):
     from jaxloc.eval import EvalConfig, evaluate
     from jaxloc.refine import RefineConfig
 
-    scene, ex, nmap, _ = scene_and_map(seed=args.seed)
+    from jaxloc.retrieval import load_or_build_index
+
+    scene, ex, nmap, run = scene_and_map(seed=args.seed)
+    index = load_or_build_index(run, nmap)  # the CLI's default retrieval
     rows = ["| variant | median t (cm) | median R (deg) | recall 5cm/5deg | s / image (refine stage) | s / image (all) |",
             "|---|---|---|---|---|---|"]
     for i, (label, ecfg, rcfg) in enumerate(VARIANTS):
         r = evaluate(scene, nmap, ex, out / f"v{i}", EvalConfig(**ecfg),
-                     refine_config=RefineConfig(**rcfg), max_queries=args.max_queries)
+                     refine_config=RefineConfig(**rcfg), max_queries=args.max_queries,
+                     retrieval_index=index)
         st = r["s_per_query_stages"]
         rows.append(f"| {label} | {fmt_cm(r['median_t_m'])} | {fmt_deg(r['median_r_deg'])} "
                     f"| {r['recall_5cm_5deg'] * 100:.1f} % | {st['render'] + st['refine']:.3f} "

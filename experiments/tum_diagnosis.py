@@ -245,11 +245,14 @@ def main(argv=None):
     scene = load_scene("tum", data_dir=args.data_dir, split=args.split)
     ex = get_extractor("sift")
     if args.map:
-        nmap = neural_map.load_map(Path(args.map))
+        run = Path(args.map)
+        nmap = neural_map.load_map(run)
         check_map_fits(nmap, scene, ex, f"map {args.map}")
     else:
-        nmap = cached_map("tum", scene, ex)[0]
-    loc = Localiser(nmap, ex, EvalConfig())
+        nmap, run = cached_map("tum", scene, ex)
+    from jaxloc.retrieval import load_or_build_index
+
+    loc = Localiser(nmap, ex, EvalConfig(), retrieval_index=load_or_build_index(run, nmap))
     queries = list(scene.queries)[:args.max_queries]
     rows = []
     for i, fr in enumerate(queries):
