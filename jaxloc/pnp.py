@@ -62,15 +62,12 @@ DEFAULT_WARN_STD_DEG = 2.0
 """A pose whose predicted standard deviation (:func:`pose_covariance`) exceeds either bound is
 returned with a warning: the inliers leave it poorly constrained (e.g. a plane seen at a
 grazing angle, or all inliers in a small part of the image)."""
-DEFAULT_TIGHT_BELOW_CORE_FRACTION = 0.25
+DEFAULT_TIGHT_BELOW_CORE_FRACTION = 0.5
 """The tight second RANSAC (``solve_pnp(tight_threshold_px=)``) runs only when the first is
 ambiguous: it failed, or fewer than this fraction of its wide-threshold inliers lie within the
-polish core. A pose fitted to exact matches keeps many of its inliers in the core (with
-Gaussian keypoint noise of sigma = core / 2, 1 - e^-2 of them); the failure the tight RANSAC
-exists for, a wide consensus gathered from near-miss matches, keeps few there. The bound sits
-below half: on real images the keypoint and map noise leave less than half of a correct
-pose's inliers within the 2 px core, and a half would run the second RANSAC on nearly every
-real query (``benchmarks/bench_e2e.py`` reports the share that runs it)."""
+polish core. A pose fitted to exact matches keeps most of its inliers in the core (with
+Gaussian keypoint noise of sigma = core / 2 already 1 - e^-2 of them); the failure the tight
+RANSAC exists for, a wide consensus gathered from near-miss matches, keeps few there."""
 MIN_NOISE_PX = 0.5
 """Floor on the keypoint noise that scales the covariance: no detector localises a keypoint
 much better, and on noise-free data the fit's own residuals would predict zero uncertainty

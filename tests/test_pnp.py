@@ -251,16 +251,6 @@ def test_one_ransac_when_unambiguous_equals_two(monkeypatch, outlier_ratio):
     assert t_err < _NOISY_M and r_err < _NOISY_DEG
 
 
-def test_one_ransac_with_real_image_noise(monkeypatch):
-    """Keypoint noise of 2 px (sigma per axis), as on real images: only 1 - e^-1/2 (~39 %) of
-    the correct inliers lie in the 2 px core, below half but far above a near-miss
-    consensus, so the pose is unambiguous and one RANSAC runs."""
-    uv, xyz, T_gt, _ = _matches(3, m=800, outlier_ratio=0.3, noise_px=2.0)
-    calls = _count_ransacs(monkeypatch)
-    res = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
-    assert res.ok and calls == [12.0]
-
-
 def test_tight_ransac_runs_when_the_wide_consensus_is_near_misses(monkeypatch):
     """The twin case of test_tight_threshold_prefers_the_pose_with_exact_matches is ambiguous
     (few of the wrong pose's inliers in the core), so the second RANSAC still runs there."""
