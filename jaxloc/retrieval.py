@@ -31,8 +31,11 @@ import dataclasses
 import math
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Float, Int
+from jax.typing import ArrayLike
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
 from jaxloc.match import normalise_rows
@@ -145,14 +148,56 @@ def build_index(map_desc: Float[np.ndarray, "n d"], point_index: Int[np.ndarray,
                           np.asarray(point_index, np.int64), point_ref)
 
 
+@jax.jit
+def _query_scores(query: Float[ArrayLike, "m d"], valid: Bool[ArrayLike, "m"],
+                  words: Float[ArrayLike, "v d"], idf: Float[ArrayLike, "v"],
+                  ref_vectors: Float[ArrayLike, "r v"]
+                  ) -> tuple[Float[Array, "v"], Float[Array, "r"]]:
+    """(unit tf-idf vector of the valid query rows (V,), its similarity to each reference
+    (R,)): :func:`assign_words`, :func:`_tfidf` and the ranking's dot products in one
+    compiled call (numpy's matmul of the query against the vocabulary is the cost of a
+    retrieval, several times XLA's on a loaded CPU)."""
+    norm = jnp.linalg.norm(query, axis=1, keepdims=True)
+    q = query / jnp.where(norm > 0, norm, 1.0)
+    sim = q @ words.T  # (m, V)
+    best = jnp.max(sim, axis=1, keepdims=True)
+    v = words.shape[0]
+    word = jnp.min(jnp.where(sim == best, jnp.arange(v, dtype=jnp.int32), v), axis=1)  # argmax
+    counts = jnp.zeros(v, jnp.float32).at[word].add(valid.astype(jnp.float32))
+    vec = counts / jnp.maximum(jnp.sum(valid), 1) * idf
+    n = jnp.linalg.norm(vec)
+    vec = vec / jnp.where(n > 0, n, 1.0)
+    return vec, ref_vectors @ vec
+
+
+def _scores(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_query_scores` with the query rows padded to their bucket
+    (:func:`jaxloc.match.query_bucket`): a few compiled shapes for every query size."""
+    from jaxloc.match import query_bucket
+
+    q = np.asarray(query_desc, np.float32)
+    if q.ndim != 2 or q.shape[1] != index.words.shape[1]:
+        raise JaxlocError(f"retrieval: query descriptors have shape {q.shape} but the "
+                          f"vocabulary dimension {index.words.shape[1]}; use the map's extractor")
+    m = len(q)
+    valid = np.zeros(query_bucket(m), bool)
+    valid[:m] = np.isfinite(q).all(1)  # a non-finite descriptor has no word
+    pad = np.zeros((len(valid), q.shape[1]), np.float32)
+    pad[:m][valid[:m]] = q[valid[:m]]
+    vec, sim = jax.device_get(_query_scores(pad, valid, index.words, index.idf,
+                                            index.ref_vectors))
+    return vec, sim
+
+
 def query_vector(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]) -> np.ndarray:
-    """(V,) unit tf-idf vector of a query's descriptors."""
-    return _tfidf([assign_words(query_desc, index.words)], len(index.words), index.idf)[0]
+    """(V,) unit tf-idf vector of a query's descriptors (:func:`assign_words` + tf-idf)."""
+    return _scores(index, query_desc)[0]
 
 
 def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int) -> np.ndarray:
     """(min(k, R),) int64 references, most similar first (ties: lower index first)."""
-    sim = index.ref_vectors @ query_vector(index, query_desc)
+    sim = _scores(index, query_desc)[1]
     return np.argsort(-sim, kind="stable")[:max(int(k), 0)]
 
 
@@ -213,6 +258,37 @@ def index_for_run(run_dir: Path, nmap, n_words: int = DEFAULT_WORDS,
     return index
 
 
+def index_is_current(index: RetrievalIndex, nmap, n_words: int = DEFAULT_WORDS) -> bool:
+    """Whether ``index`` indexes exactly ``nmap``'s keypoint points with a vocabulary of
+    ``n_words`` (fewer only when the map has fewer keypoint points): an index saved by an
+    older jaxloc (a coarser vocabulary) or for another map is not."""
+    kp = np.flatnonzero(np.asarray(nmap.is_keypoint))
+    return (len(index.words) == min(int(n_words), len(kp))
+            and np.array_equal(np.asarray(index.point_index), kp))
+
+
+def load_or_build_index(run_dir: Path, nmap, n_words: int = DEFAULT_WORDS
+                        ) -> RetrievalIndex | None:
+    """The retrieval index of the map of ``run_dir``, as the CLI uses it: ``RUN/retrieval.npz``
+    when it is current (:func:`index_is_current`), else built from ``RUN/points.npz`` and
+    saved (:func:`index_for_run`; a stale one is replaced); without a point cloud cache to
+    build from, the stale index with a warning, or None when there is none (retrieval off,
+    :func:`load_index` warns)."""
+    run_dir = Path(run_dir)
+    index = load_index(run_dir) if (run_dir / INDEX_FILE).is_file() else None
+    if index is not None and index_is_current(index, nmap, n_words):
+        return index
+    if not (run_dir / "points.npz").is_file():
+        if index is None:
+            return load_index(run_dir)
+        print(f"warning: {run_dir / INDEX_FILE} is stale (another vocabulary size or map) and "
+              f"{run_dir / 'points.npz'} is absent to rebuild it from; using it as it is")
+        return index
+    if index is not None:
+        print(f"{run_dir / INDEX_FILE} is stale (another vocabulary size or map): rebuilding it")
+    return index_for_run(run_dir, nmap, n_words)
+
+
 def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
                    seed: int = 0) -> RetrievalIndex:
     """Index of a map's keypoint points, given each point's source reference."""
@@ -225,4 +301,5 @@ def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
 __all__ = ["INDEX_FILE", "DEFAULT_WORDS", "DEFAULT_K_FRACTION", "DEFAULT_K_MIN",
            "DEFAULT_K_MAX", "default_k", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
            "build_index", "query_vector", "retrieve", "candidate_points", "save_index",
-           "load_index", "index_for_run", "index_from_map"]
+           "load_index", "index_for_run", "index_is_current", "load_or_build_index",
+           "index_from_map"]
