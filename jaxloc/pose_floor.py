@@ -176,7 +176,11 @@ def calibrate(localiser, run_dir: Path, scene,
     frames += held
     index = load_index(run_dir) if (Path(run_dir) / INDEX_FILE).is_file() else None
     if index is not None and index.num_refs == len(train):
-        rows_of = localiser._row_of_point[index.point_index]  # -1: not matchable
+        keep = np.asarray(localiser.keep)  # map indices of the prepared map's rows, in order
+        row_of_point = np.full(max(int(index.point_index.max(initial=-1)),
+                                   int(keep.max(initial=-1))) + 1, -1, np.int64)
+        row_of_point[keep] = np.arange(len(keep))
+        rows_of = row_of_point[index.point_index]  # -1: not matchable
         picks = np.unique(np.linspace(0, len(train) - 1, min(max_leave_one_out, len(train)))
                           .round().astype(int))
         for j in picks:

@@ -187,3 +187,44 @@ def test_localise_without_leaves_out_the_given_points_only_for_that_call():
     assert rec_all["inliers"] == len(desc)
     assert rec["status"] == Status.PNP_ONLY and T_ref is T_pnp
     assert loc.match_map is full and loc.config is config
+
+
+def test_calibrate_leaves_each_reference_own_matchable_rows_out(tmp_path):
+    """calibrate on a run with held-out frames and a retrieval index: every held-out frame is
+    localised by the whole pipeline, and each left-out training reference is matched without
+    exactly its own keypoint points' rows of the prepared map (points the score filter
+    dropped, row -1, are not rows); the floor counts every frame."""
+    from jaxloc.pose_floor import calibrate
+    from jaxloc.retrieval import RetrievalIndex, save_index
+
+    names = [f"f{i}" for i in range(6)]
+    frames = [types.SimpleNamespace(name=n, T_world_cam=np.eye(4)) for n in names]
+    scene = types.SimpleNamespace(references=frames)
+    (tmp_path / "train.json").write_text(json.dumps({"holdout_frames": ["f1", "f4"]}))
+    point_index = np.arange(40, dtype=np.int64)  # 10 keypoint points per training reference
+    point_ref = np.repeat(np.arange(4), 10).astype(np.int32)
+    save_index(RetrievalIndex(words=np.eye(4, 8, dtype=np.float32),
+                              idf=np.ones(4, np.float32),
+                              ref_vectors=np.eye(4, dtype=np.float32),
+                              point_index=point_index, point_ref=point_ref), tmp_path)
+    keep = np.setdiff1d(np.arange(45), np.arange(0, 45, 3))  # every third point filtered out
+    row_of_point = np.full(45, -1, np.int64)
+    row_of_point[keep] = np.arange(len(keep))
+
+    def rec():
+        return {"T_world_cam_pnp": np.eye(4), "covariance_pnp": np.eye(6) * 1e-6,
+                "status": "pnp_only"}
+
+    left_out = []
+    loc = types.SimpleNamespace(
+        batch_size=1, keep=keep,
+        localise_batch=lambda batch: [(rec(), np.eye(4), np.eye(4), None) for _ in batch],
+        localise_without=lambda frame, rows: (left_out.append((frame.name, np.asarray(rows)))
+                                              or (rec(), np.eye(4), np.eye(4), None)))
+    floor = calibrate(loc, tmp_path, scene, max_leave_one_out=4)
+    train = [n for n in names if n not in ("f1", "f4")]
+    assert [n for n, _ in left_out] == train
+    for j, (_, rows) in enumerate(left_out):
+        want = row_of_point[10 * j:10 * (j + 1)]
+        np.testing.assert_array_equal(np.sort(rows), np.sort(want[want >= 0]))
+    assert floor.num_pnp == 2 + 4 and floor.pnp == (0.0, 0.0)
