@@ -101,10 +101,13 @@ def test_training_killed_at_random_resumes_exactly(trained):
 
     tmp, scene, full_run, full = trained
     run = tmp / "run_killed"
-    # after the first checkpoint, somewhere in the rest of the loop (the uninterrupted run's
-    # loop time less its first step, which holds the compilation)
+    # after the first checkpoint, somewhere in the first 40 % of the rest of the loop (the
+    # uninterrupted run's loop time less its first step, which holds the compilation): the
+    # killed run can be over twice as fast as the uninterrupted one (the compile cache is
+    # warm, and under pytest-xdist the other worker may have gone idle), so a later kill
+    # point can come after the run has ended
     rest = full["seconds_steps"] - full["compile_s"] - _CHECKPOINT_SECONDS
-    delay = random.Random(_KILL_SEED).uniform(0.0, 0.8) * max(rest, 0.0)
+    delay = random.Random(_KILL_SEED).uniform(0.0, 0.4) * max(rest, 0.0)
     _kill_when(_train_cmd(scene, run), tmp, tmp / "train_killed.log",
                lambda: (run / CHECKPOINT_FILE).is_file(), delay)
     killed_at = _checkpoint_step(run)
