@@ -154,16 +154,13 @@ def _scene_rows(tag: str, nmap, ex, index, queries) -> dict:
 def tum_map(ex):
     """The TUM recording and its map from a short training, cached like the others."""
     from jaxloc.configs import get_preset
-    from jaxloc.data import load_scene, map_cache_dir
-    from jaxloc.neural_map import load_map
-    from jaxloc.train import train_map
+    from jaxloc.data import load_scene
+    from jaxloc.eval import cached_map
 
     scene = load_scene("tum", data_dir=TUM_DIR)
-    run = map_cache_dir("tum", scene.name, 0, "sift", f"cpu-steps{TUM_STEPS}")
-    if (run / "train.json").is_file():
-        return scene, load_map(run), run
     cfg = dataclasses.replace(get_preset("cpu"), steps=TUM_STEPS)
-    return scene, train_map(scene, cfg, run, ex, progress=False, rebuild_stale=True), run
+    nmap, run = cached_map("tum", scene, ex, 0, "sift", f"cpu-steps{TUM_STEPS}", config=cfg)
+    return scene, nmap, run
 
 
 def run(quick: bool, queries: int | None = None) -> dict:

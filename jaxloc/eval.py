@@ -509,26 +509,48 @@ def covariance_figures(records: Sequence[dict]) -> dict:
 
 
 def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "sift",
-               preset: str = "cpu"):
+               preset: str = "cpu", config=None):
     """(map, run folder): the cached map of this scene, trained into the cache on first use.
 
     The one place that names the cache entry, shared by the CLI, experiments and benchmarks.
+    ``config``: the training settings (default: ``preset``'s; with ``config`` given,
+    ``preset`` only names the entry). A cached map is reused only when its ``train.json``
+    records these settings (:func:`jaxloc.configs.config_differences`), its references and
+    its features; otherwise it is retrained, saying why.
     """
     from jaxloc import neural_map, train
     from jaxloc.configs import get_preset
+    from jaxloc.provenance import differences
 
+    config = get_preset(preset) if config is None else config
     run = map_cache_dir(dataset, scene.name, seed, features, preset)
     if (run / "train.json").is_file():
         try:
+            recorded = json.loads((run / "train.json").read_text()).get("config") or {}
+            changed = differences({"config": _map_settings(recorded)},
+                                  {"config": _map_settings(dataclasses.asdict(config))})
+            if changed:  # a setting the record lacks (an older jaxloc's) counts as changed
+                raise JaxlocError(f"trained with other settings: {changed[0]}")
             nmap = neural_map.load_map(run)
             check_map_fits(nmap, scene, extractor, f"the cached map {run}")
             print(f"reusing the cached map {run}")
             return nmap, run
-        except JaxlocError as e:  # a cache is disposable: an old, broken or other scene's
-            print(f"the cached map is unusable ({e}); retraining it")  # entry is retrained
-            shutil.rmtree(run)
+        except (JaxlocError, ValueError) as e:  # a cache is disposable: an old, broken or
+            print(f"the cached map is unusable ({e}); retraining it")  # other scene's entry
+            shutil.rmtree(run)                                         # is retrained
     print(f"no --map given: training one into {run} (reused next time)")
-    return train.train_map(scene, get_preset(preset), run, extractor, rebuild_stale=True), run
+    return train.train_map(scene, config, run, extractor, rebuild_stale=True), run
+
+
+MAP_NEUTRAL_SETTINGS = ("name", "checkpoint_every", "checkpoint_seconds")
+"""TrainConfig fields that do not change the map a run produces (:func:`cached_map`)."""
+
+
+def _map_settings(config: dict) -> dict:
+    """A TrainConfig as recorded in ``train.json`` (JSON types), less
+    :data:`MAP_NEUTRAL_SETTINGS`."""
+    return {k: v for k, v in json.loads(json.dumps(config)).items()
+            if k not in MAP_NEUTRAL_SETTINGS}
 
 
 def check_map_fits(nmap, scene, extractor, name: str = "the map") -> None:

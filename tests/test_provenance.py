@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from jaxloc import eval as jeval
+from jaxloc.configs import get_preset
 from jaxloc.data import load_scene
 from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import load_map, save_map
@@ -284,8 +285,25 @@ def test_cached_map_of_other_references_is_retrained(tmp_path, monkeypatch, caps
     assert jeval.cached_map("replica", a, _Named("sift")) == ("trained", run)
     assert calls == [{"rebuild_stale": True}] and not run.exists()
     assert "unusable" in capsys.readouterr().out
-    # its own map is reused
+    # its own map, trained with the preset's settings, is reused
     save_map(_map_of(a), run)
-    (run / "train.json").write_text("{}")
+    cpu = json.loads(json.dumps(dataclasses.asdict(get_preset("cpu"))))
+    (run / "train.json").write_text(json.dumps({"config": cpu}))
     nmap, _ = jeval.cached_map("replica", a, _Named("sift"))
     assert nmap != "trained" and len(calls) == 1
+    # the same map recorded with another point-build setting, or before a setting existed
+    for change in ({"patch_span_voxels": 0.5}, {"patch_span_voxels": None}):
+        save_map(_map_of(a), run)
+        points = {k: v for k, v in {**cpu["points"], **change}.items() if v is not None}
+        (run / "train.json").write_text(json.dumps({"config": {**cpu, "points": points}}))
+        capsys.readouterr()
+        assert jeval.cached_map("replica", a, _Named("sift")) == ("trained", run)
+        out = capsys.readouterr().out
+        assert "config (points.patch_span_voxels)" in out and "retraining" in out, out
+    # settings that do not change the map are not compared
+    save_map(_map_of(a), run)
+    neutral = {**cpu, **{k: "other" for k in jeval.MAP_NEUTRAL_SETTINGS}}
+    (run / "train.json").write_text(json.dumps({"config": neutral}))
+    nmap, _ = jeval.cached_map("replica", a, _Named("sift"))
+    assert nmap != "trained" and len(calls) == 3
+
