@@ -97,6 +97,45 @@ def _fmt(v, spec):
     return "n/a" if v is None else spec.format(v)
 
 
+def _error_predictors(records, scene) -> dict:
+    """Spearman rank correlation of each query's PnP camera-centre error with what might
+    predict it: PnP's own predicted std, its inlier count (fewer: larger), the image's
+    sharpness (variance of its Laplacian; blurrier: larger), the camera's speed at capture
+    (the recorded centres of the frames before and after it, in name order: ground truth, not
+    known to a query, a diagnosis only) and the errors of the 3 queries whose PnP centres are
+    nearest (a map error shared by nearby views would show here)."""
+    import cv2
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    rows = [r for r in records if r.get("T_world_cam_pnp") is not None]
+    if len(rows) < 5:
+        return {}
+    frames = {f.name: f for f in scene.queries}
+    order = sorted([*scene.references, *scene.queries], key=lambda f: f.name)
+    at = {f.name: i for i, f in enumerate(order)}
+    err = np.array([r["pnp_t_err_m"] for r in rows])
+    centre = np.array([np.asarray(r["T_world_cam_pnp"])[:3, 3] for r in rows])
+    near = np.linalg.norm(centre[:, None] - centre[None], axis=-1) + np.diag([np.inf] * len(rows))
+    nearest = np.argsort(near, axis=1)[:, :3]
+
+    def speed(name):
+        i = at[name]
+        a, b = order[max(i - 1, 0)], order[min(i + 1, len(order) - 1)]
+        return float(np.linalg.norm(np.asarray(a.T_world_cam)[:3, 3] - np.asarray(b.T_world_cam)[:3, 3]))
+
+    def blur(name):
+        grey = cv2.cvtColor(np.asarray(frames[name].rgb(), np.float32), cv2.COLOR_RGB2GRAY)
+        return -float(cv2.Laplacian(grey, cv2.CV_32F).var())
+
+    cues = {"PnP predicted std": [r["pnp_std_t_m"] for r in rows],
+            "fewer PnP inliers": [-r["inliers"] for r in rows],
+            "image blur (-var of Laplacian)": [blur(r["name"]) for r in rows],
+            "camera speed at capture (ground truth)": [speed(r["name"]) for r in rows],
+            "error of the 3 nearest queries": list(np.mean(err[nearest] ** 2, axis=1))}
+    return {k: float(spearmanr(v, err).statistic) for k, v in cues.items()}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -116,7 +155,7 @@ def main(argv=None):
     lines = ["| scene | covariance | queries (refined kept) | map floor, camera-centre std (mm) "
              "| median predicted std (mm) | median error (mm) | rank corr. | 95 % coverage |",
              "|---|---|---|---|---|---|---|---|"]
-    notes = []
+    notes, cues = [], {}
     for label, dataset, data_dir, map_dir in (("TUM fr1/rpy", "tum", args.data_dir, args.tum_map),
                                               ("synthetic", "synthetic", None, args.synthetic_map)):
         scene = load_scene(dataset, data_dir=data_dir)
@@ -124,6 +163,7 @@ def main(argv=None):
         records, floor, used = _localise(dataset, data_dir, map_dir, out / dataset,
                                                  args.max_queries)
         kept = sum(r.get("status") == Status.REFINED.value for r in records)
+        cues[label] = _error_predictors(records, scene)
         for name, cells in _scores(records, floor, gt).items():
             source = floor.refined if "returned" in name and kept else floor.pnp
             lines.append(f"| {label} | {name} | {len(records)} ({kept}) | "
@@ -140,6 +180,13 @@ def main(argv=None):
     notes.append("- 'returned' is the pose eval reports (the refined one where kept, else PnP's); "
                  "its floor column shows the refined floor where any refinement was kept (the PnP "
                  "floor applies to the queries that fell back).")
+    labels = [k for k in cues if cues[k]]
+    if labels:
+        notes += ["", "What each query's PnP camera-centre error follows (Spearman rank "
+                  "correlation; 0.5 is the issue's bar for the predicted std):", "",
+                  "| cue | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        for cue in cues[labels[0]]:
+            notes.append(f"| {cue} | " + " | ".join(f"{cues[k][cue]:.2f}" for k in labels) + " |")
     write_result("covariance", "Pose covariance as an error bar: the map's own error as a floor",
                  "\n".join(lines), "\n" + "\n".join(notes))
 
