@@ -76,15 +76,14 @@ _ORIENTATION_CHUNK = 64
 
 
 @functools.lru_cache(maxsize=8)
-def _window(r: int, padded_width: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """The (2r+1)^2 orientation window: float32 Gaussian weights (sigma_w = 1.5 sigma) and
-    int64 flat offsets in an image padded_width wide, row-major (read-only, cached)."""
+def _window_weight(r: int, sigma: float) -> np.ndarray:
+    """(2r+1, 2r+1) float32 Gaussian weights (sigma_w = 1.5 sigma) of the orientation window,
+    row-major offsets (read-only, cached)."""
     off = np.arange(-r, r + 1)
     oy, ox = np.meshgrid(off, off, indexing="ij")
-    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32).ravel()
-    offsets = (oy * padded_width + ox).ravel().astype(np.int64)
-    weight.flags.writeable = offsets.flags.writeable = False
-    return weight, offsets
+    weight = np.exp(-(ox ** 2 + oy ** 2) / (2.0 * (1.5 * sigma) ** 2)).astype(np.float32)
+    weight.flags.writeable = False
+    return weight
 
 
 def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float) -> np.ndarray:
@@ -107,14 +106,15 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     h, w = img.shape
     n_bins = 36
     r = int(round(4.5 * sigma))
-    # padded by r with magnitude 0 (the one-pixel border too: OpenCV skips it), so every window
-    # is a fixed set of flat-index offsets; gradients only on the interior, written in place
-    wp = w + 2 * r
-    weight, offsets = _window(r, wp, float(sigma))
+    n = 2 * r + 1
+    # padded by r with magnitude 0 (the one-pixel border too: OpenCV skips it), so the window of
+    # pixel (v, u) is the n x n block at (v, u) of the padded image; gradients only on the
+    # interior, written in place
+    weight = _window_weight(r, float(sigma))
     dx = img[1:-1, 2:] - img[1:-1, :-2]
     dy = img[:-2, 1:-1] - img[2:, 1:-1]  # up is positive, as in OpenCV's calcOrientationHist
-    mag = np.zeros((h + 2 * r, wp), np.float32)
-    bins = np.zeros((h + 2 * r, wp), np.int64)  # int64: bincount's index type, no cast later
+    mag = np.zeros((h + 2 * r, w + 2 * r), np.float32)
+    bins = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
     inner = (slice(r + 1, r + h - 1), slice(r + 1, r + w - 1))
     np.hypot(dx, dy, out=mag[inner])
     angle = np.arctan2(dy, dx)
@@ -125,25 +125,21 @@ def dominant_orientations(gray: np.ndarray, uv_pixels: np.ndarray, sigma: float)
     m = uv_pixels.shape[0]
     u = np.clip(np.rint(uv_pixels[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv_pixels[:, 1]).astype(np.int64), 0, h - 1)
-    centre_lin = (v + r) * wp + (u + r)
-    # histograms in chunks of keypoints through reused buffers: one (M, (2r+1)^2) gather at
-    # once is megabytes of fresh pages per call, whose page faults cost more than the gather;
-    # the per-keypoint sums are in the same order either way
+    # the windows as block copies from strided views (no index arrays), in chunks of keypoints:
+    # one (M, n, n) gather at once is megabytes of fresh pages per call, whose page faults cost
+    # more than the gather; the per-keypoint sums are in the same (row-major) order either way
+    mag_blocks = np.lib.stride_tricks.sliding_window_view(mag, (n, n))
+    bin_blocks = np.lib.stride_tricks.sliding_window_view(bins, (n, n))
     chunk = _ORIENTATION_CHUNK
-    lin = np.empty((min(m, chunk), offsets.size), np.int64)
-    vals = np.empty(lin.shape, np.float32)
-    flat = np.empty(lin.shape, np.int64)
-    bin_base = (np.arange(lin.shape[0], dtype=np.int64) * n_bins)[:, None]
+    flat = np.empty((min(m, chunk), n, n), np.int64)  # int64: bincount's index type
+    bin_base = (np.arange(flat.shape[0], dtype=np.int64) * n_bins)[:, None, None]
     hist = np.empty((m, n_bins), np.float64)
-    mag_flat, bins_flat = mag.ravel(), bins.ravel()
     for s in range(0, m, chunk):
         c = min(chunk, m - s)
-        np.add(centre_lin[s:s + c, None], offsets[None], out=lin[:c])
-        np.take(mag_flat, lin[:c], out=vals[:c])
-        vals[:c] *= weight
-        np.take(bins_flat, lin[:c], out=flat[:c])
-        flat[:c] += bin_base[:c]
-        hist[s:s + c] = np.bincount(flat[:c].ravel(), weights=vals[:c].ravel(),
+        vals = mag_blocks[v[s:s + c], u[s:s + c]]
+        vals *= weight
+        np.add(bin_blocks[v[s:s + c], u[s:s + c]], bin_base[:c], out=flat[:c])
+        hist[s:s + c] = np.bincount(flat[:c].ravel(), weights=vals.ravel(),
                                     minlength=c * n_bins).reshape(c, n_bins)
     hist = ((np.roll(hist, 2, 1) + np.roll(hist, -2, 1)) / 16.0
             + (np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) * (4.0 / 16.0) + hist * (6.0 / 16.0))
