@@ -335,7 +335,8 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
                         point_attrs: Callable, origins: Float[Array, "r 3"],
                         dirs: Float[Array, "r 3"], near: float, far: float, n_samples: int,
                         n_candidates: int, patch_half: int = 0,
-                        pass_samples: tuple[float, ...] = PASS_SAMPLES
+                        pass_samples: tuple[float, ...] = PASS_SAMPLES,
+                        left_out_transmittance: float = LEFT_OUT_TRANSMITTANCE
                         ) -> tuple[Float[Array, "r 3"], Float[Array, "r"], Float[Array, "r"],
                                    Bool[Array, "r"]]:
     """:func:`render_rays` (no jitter, default ``step_len``) at a cost that does not grow with
@@ -345,7 +346,8 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
     Passes (:func:`pass_bounds` of ``pass_samples``): the first shades samples ``[0, e_1)``
     of every ray; pass ``i`` shades samples ``[e_{i-1}, e_i)`` of the rays that pass
     ``i - 1`` shaded, that have a sample at ``e_{i-1}`` and whose transmittance after the
-    samples shaded so far exceeds ``LEFT_OUT_TRANSMITTANCE``; then all of it is composited as
+    samples shaded so far exceeds ``left_out_transmittance`` (static, default
+    :data:`LEFT_OUT_TRANSMITTANCE`); then all of it is composited as
     :func:`render_rays` does. A later pass takes those rays most transparent first,
     ``1 / PASS_CHUNKS`` of the rays at a time (static shapes, one compiled body, a loop that
     stops at the first chunk with no ray left), so its cost follows the rays that need it.
@@ -380,7 +382,7 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
         sig0 = jax.lax.stop_gradient(jnp.where(svalid[:, :e0], sigma[:, :e0], 0.0))
         delta0 = sample_deltas(t[:, :e0], svalid[:, :e0], step, step)
         trans0 = jnp.exp(-jnp.sum(jnp.minimum(sig0 * delta0, _MAX_OPTICAL_DEPTH), -1))
-        need = shaded & svalid[:, e0] & (trans0 > LEFT_OUT_TRANSMITTANCE)
+        need = shaded & svalid[:, e0] & (trans0 > left_out_transmittance)
         order = jnp.argsort(jnp.where(need, -trans0, 1.0))       # needing rays first
         order = jnp.pad(order, (0, n_chunks * chunk - n_rays), constant_values=order[-1])
         need_sorted = need[order]
@@ -410,19 +412,21 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
 
 
 def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
-                  uv_pixels: Float[Array, "n 2"], pass_samples: tuple[float, ...] = PASS_SAMPLES
+                  uv_pixels: Float[Array, "n 2"], pass_samples: tuple[float, ...] = PASS_SAMPLES,
+                  left_out_transmittance: float = LEFT_OUT_TRANSMITTANCE
                   ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     """Render colour and camera-z depth at pixels (Eq. 1-2); pure, jit-able, differentiable
     w.r.t. ``T_world_cam`` (sample placement is held fixed, positions move with the pose).
 
     By :func:`render_rays_marched` where the grid has its dense box, else (and in
-    :func:`render_pixels_reference`) by :func:`render_rays`; ``pass_samples`` (static) as
-    there.
+    :func:`render_pixels_reference`) by :func:`render_rays`; ``pass_samples`` and
+    ``left_out_transmittance`` (static) as there.
 
     Returns rgb (N, 3) in [0, 1] (0 on blank rays) and depth_z (N,) camera z, 0 = blank.
     """
     return _render_pixels(nmap, camera, T_world_cam, uv_pixels,
-                          marched=nmap.grid.dense_dims is not None, pass_samples=pass_samples)
+                          marched=nmap.grid.dense_dims is not None, pass_samples=pass_samples,
+                          left_out_transmittance=left_out_transmittance)
 
 
 def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
@@ -439,7 +443,8 @@ def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[
 
 def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
                    uv_pixels: Float[Array, "n 2"], marched: bool,
-                   pass_samples: tuple[float, ...] = PASS_SAMPLES
+                   pass_samples: tuple[float, ...] = PASS_SAMPLES,
+                   left_out_transmittance: float = LEFT_OUT_TRANSMITTANCE
                    ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     T = jnp.asarray(T_world_cam, jnp.float32)
     o, d, z_per_t = pixel_rays(camera, T, jnp.asarray(uv_pixels, jnp.float32))
@@ -451,8 +456,9 @@ def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4
     args = (make_field(nmap.field_config, nmap.voxel_size), nmap.field_params, nmap.grid, attrs,
             o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
     if marched:
-        rgb, depth_t, _, _ = render_rays_marched(*args, patch_half=nmap.patch_half,
-                                                 pass_samples=pass_samples)
+        rgb, depth_t, _, _ = render_rays_marched(
+            *args, patch_half=nmap.patch_half, pass_samples=pass_samples,
+            left_out_transmittance=left_out_transmittance)
     else:
         rgb, depth_t, _ = render_rays(*args, patch_half=nmap.patch_half)
     return rgb, depth_t * z_per_t

@@ -2,6 +2,8 @@
 finiteness; occupancy ray sampling against a numpy reference; the map rendered at pixels
 (closed-form plane depth, blank rays, pose gradient against finite differences)."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -313,11 +315,14 @@ def _two_layer_map():
                                         cell_size=nmap.grid.cell_size))
 
 
-@pytest.mark.parametrize("pass_samples", [PASS_SAMPLES, (1 / 8, 1.0), (1 / 8, 2 / 8, 5 / 8)])
-def test_marched_rendering_equals_the_reference(pass_samples):
+@pytest.mark.parametrize("pass_samples,left_out", [
+    (PASS_SAMPLES, LEFT_OUT_TRANSMITTANCE), ((1 / 8, 1.0), LEFT_OUT_TRANSMITTANCE),
+    ((1 / 8, 2 / 8, 5 / 8), LEFT_OUT_TRANSMITTANCE), (PASS_SAMPLES, 1e-2)])
+def test_marched_rendering_equals_the_reference(pass_samples, left_out):
     """render_rays_marched against render_rays on a two-layer map: colour within
-    _MARCHED_RGB_ATOL, depth within that times far; a first pass of one sample puts nearly
-    every ray through the second; the last case runs four passes."""
+    ``left_out`` (the transmittance at which a ray is left out) plus float32 noise, depth
+    within that times far; a first pass of one sample puts nearly every ray through the
+    second; the third case runs four passes; the last leaves rays out 100 times earlier."""
     from jaxloc.field import make_field
 
     nmap = _two_layer_map()
@@ -336,16 +341,19 @@ def test_marched_rendering_equals_the_reference(pass_samples):
             o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
     rgb, depth, acc = (np.asarray(a) for a in render_rays(*args))
     rgb_m, depth_m, acc_m, done = (np.asarray(a) for a in jax.jit(
-        lambda o, d: render_rays_marched(*args[:4], o, d, *args[6:],
-                                         pass_samples=pass_samples))(o, d))
+        lambda o, d: render_rays_marched(*args[:4], o, d, *args[6:], pass_samples=pass_samples,
+                                         left_out_transmittance=left_out))(o, d))
     assert done.all()
     assert (acc > 0.5).mean() > 0.3 and (depth == 0).any()  # surfaces and blank rays
-    np.testing.assert_allclose(rgb_m, rgb, atol=_MARCHED_RGB_ATOL)
-    np.testing.assert_allclose(acc_m, acc, atol=_MARCHED_RGB_ATOL)
-    np.testing.assert_allclose(depth_m, depth, atol=_MARCHED_RGB_ATOL * nmap.far)
+    atol = _MARCHED_RGB_ATOL - LEFT_OUT_TRANSMITTANCE + left_out
+    np.testing.assert_allclose(rgb_m, rgb, atol=atol)
+    np.testing.assert_allclose(acc_m, acc, atol=atol)
+    np.testing.assert_allclose(depth_m, depth, atol=atol * nmap.far)
+    if left_out > LEFT_OUT_TRANSMITTANCE:  # the looser threshold does leave rays out
+        assert np.abs(acc_m - acc).max() > LEFT_OUT_TRANSMITTANCE
     # render_pixels takes the marched path on this (dense-box) grid
-    rgb_p, depth_p = jax.jit(render_pixels)(nmap, cam, _pose(0.013, -0.021), uv)
+    rgb_p, depth_p = jax.jit(partial(render_pixels, left_out_transmittance=left_out))(
+        nmap, cam, _pose(0.013, -0.021), uv)
     rgb_r, depth_r = jax.jit(render_pixels_reference)(nmap, cam, _pose(0.013, -0.021), uv)
-    np.testing.assert_allclose(np.asarray(rgb_p), np.asarray(rgb_r), atol=_MARCHED_RGB_ATOL)
-    np.testing.assert_allclose(np.asarray(depth_p), np.asarray(depth_r),
-                               atol=_MARCHED_RGB_ATOL * nmap.far)
+    np.testing.assert_allclose(np.asarray(rgb_p), np.asarray(rgb_r), atol=atol)
+    np.testing.assert_allclose(np.asarray(depth_p), np.asarray(depth_r), atol=atol * nmap.far)
