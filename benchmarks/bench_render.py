@@ -14,7 +14,12 @@
   side with the old path (:func:`jaxloc.render.render_pixels_reference`,
   ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and with the marched
   rendering in the two passes (half the samples, then the rest) it used before three
-  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), and the largest colour
+  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), with rays left out of the later
+  passes from a transmittance of :data:`EARLY_LEFT_OUT` instead of
+  :data:`jaxloc.render.LEFT_OUT_TRANSMITTANCE` (``render_once_early_*``), and compiled
+  without XLA's YNNPACK fusions (``render_once_no_ynn_*``, :data:`NO_YNN`): each with its
+  ``..._speedup`` over the default, CPU time and largest colour and depth differences from
+  it; and the largest colour
   and depth differences between the two (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
   ``render_once_cpu_s_vga`` is the process CPU time of one render (less sensitive than the wall
   time to other load on a shared machine). ``render_once_s_vga_map_1_4`` / ``_1_2`` / ``_1_1``
@@ -41,6 +46,10 @@ from jaxloc import neighbours as nb
 from jaxloc.render import composite, render_pixels, render_pixels_reference, sample_rays
 
 TWO_PASSES = (0.5, 1.0)  # render_pixels' pass_samples before the three-pass default
+EARLY_LEFT_OUT = 1e-2  # render_pixels' left_out_transmittance of the early_ variant
+# the no_ynn_ variant: render_pixels compiled without XLA:CPU's YNNPACK fusions (dots,
+# reductions and element-wise ops otherwise handed to YNNPACK's thread pool)
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -103,7 +112,11 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
     out = {}
     fast, ref = jax.jit(render_pixels), jax.jit(render_pixels_reference)
     two = jax.jit(partial(render_pixels, pass_samples=TWO_PASSES))
-    for name, fn in (("", fast), ("reference_", ref), ("two_pass_", two)):
+    early = jax.jit(partial(render_pixels, left_out_transmittance=EARLY_LEFT_OUT))
+    no_ynn = jax.jit(render_pixels, compiler_options=NO_YNN)
+    variants = (("", fast), ("reference_", ref), ("two_pass_", two), ("early_", early),
+                ("no_ynn_", no_ynn))
+    for name, fn in variants:
         compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
         out[f"{prefix}render_once_{name}s_vga"] = run_s
         out[f"{prefix}render_once_{name}compile_s"] = compile_s
@@ -112,6 +125,14 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
                                                                    repeats=repeats)
     out[f"{prefix}render_once_speedup"] = (out[f"{prefix}render_once_reference_s_vga"]
                                            / out[f"{prefix}render_once_s_vga"])
+    for name, fn in variants[3:]:
+        out[f"{prefix}render_once_{name}speedup"] = (out[f"{prefix}render_once_s_vga"]
+                                                     / out[f"{prefix}render_once_{name}s_vga"])
+        out[f"{prefix}render_once_{name}cpu_s_vga"] = _cpu_seconds(fn, nmap, cam, T, uv,
+                                                                   repeats=repeats)
+        (rgb_v, dep_v), (rgb_f, dep_f) = fn(nmap, cam, T, uv), fast(nmap, cam, T, uv)
+        out[f"{prefix}render_once_{name}max_rgb_diff"] = float(jnp.max(jnp.abs(rgb_v - rgb_f)))
+        out[f"{prefix}render_once_{name}max_depth_diff_m"] = float(jnp.max(jnp.abs(dep_v - dep_f)))
     (rgb_f, dep_f), (rgb_r, dep_r) = fast(nmap, cam, T, uv), ref(nmap, cam, T, uv)
     out[f"{prefix}render_once_max_rgb_diff"] = float(jnp.max(jnp.abs(rgb_f - rgb_r)))
     out[f"{prefix}render_once_max_depth_diff_m"] = float(jnp.max(jnp.abs(dep_f - dep_r)))
