@@ -148,18 +148,12 @@ class Localiser:
             print("warning: --retrieval-k given but the map has no retrieval index; matching "
                   "the whole map")
         if self.retrieval is not None:
-            from jaxloc.retrieval import default_k
+            from jaxloc.retrieval import default_k, reference_rows
 
             refs = self.retrieval.num_refs
             self.retrieval_k = min(default_k(refs) if k is None else int(k), refs)
-            row_of_point = np.full(len(scores), -1, np.int64)  # map index -> row of map_desc
-            row_of_point[self.keep] = np.arange(len(self.keep))
-            rows = row_of_point[self.retrieval.point_index]
-            ok = rows >= 0  # the score-filtered keypoint points of each reference
-            ref = self.retrieval.point_ref[ok]
-            order = np.lexsort((rows[ok], ref))
-            self._ref_rows = np.split(rows[ok][order],
-                                      np.cumsum(np.bincount(ref, minlength=refs))[:-1])
+            # the score-filtered keypoint points of each reference, as rows of map_desc
+            self._ref_rows = reference_rows(self.retrieval, self.keep)
             # the most candidates k references can hold: one padded shape, one compile
             per_ref = np.sort([len(r) for r in self._ref_rows])[::-1]
             self._retrieved_rows = int(per_ref[:self.retrieval_k].sum())

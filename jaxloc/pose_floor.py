@@ -163,7 +163,7 @@ def calibrate(localiser, run_dir: Path, scene,
     (``RUN/retrieval.npz`` names each point's source reference): they are in the field, so
     they calibrate the PnP floor only, with many more frames than are held out."""
     from jaxloc.distributed import chunks
-    from jaxloc.retrieval import INDEX_FILE, load_index
+    from jaxloc.retrieval import INDEX_FILE, load_index, reference_rows
 
     train, held = split_frames(run_dir, scene)
     if not held:
@@ -176,16 +176,11 @@ def calibrate(localiser, run_dir: Path, scene,
     frames += held
     index = load_index(run_dir) if (Path(run_dir) / INDEX_FILE).is_file() else None
     if index is not None and index.num_refs == len(train):
-        keep = np.asarray(localiser.keep)  # map indices of the prepared map's rows, in order
-        row_of_point = np.full(max(int(index.point_index.max(initial=-1)),
-                                   int(keep.max(initial=-1))) + 1, -1, np.int64)
-        row_of_point[keep] = np.arange(len(keep))
-        rows_of = row_of_point[index.point_index]  # -1: not matchable
+        ref_rows = reference_rows(index, localiser.keep)  # each one's matchable rows
         picks = np.unique(np.linspace(0, len(train) - 1, min(max_leave_one_out, len(train)))
                           .round().astype(int))
         for j in picks:
-            rec, T_pnp, _, _ = localiser.localise_without(
-                train[j], rows_of[(index.point_ref == j) & (rows_of >= 0)])
+            rec, T_pnp, _, _ = localiser.localise_without(train[j], ref_rows[j])
             rec["T_world_cam_pnp"] = T_pnp
             records.append(rec)
             frames.append(train[j])

@@ -38,7 +38,7 @@ from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
-from jaxloc.match import normalise_rows
+from jaxloc.match import _first_argmax, normalise_rows
 
 INDEX_FILE = "retrieval.npz"
 DEFAULT_WORDS = 1024
@@ -160,9 +160,9 @@ def _query_scores(query: Float[ArrayLike, "m d"], valid: Bool[ArrayLike, "m"],
     norm = jnp.linalg.norm(query, axis=1, keepdims=True)
     q = query / jnp.where(norm > 0, norm, 1.0)
     sim = q @ words.T  # (m, V)
-    best = jnp.max(sim, axis=1, keepdims=True)
     v = words.shape[0]
-    word = jnp.min(jnp.where(sim == best, jnp.arange(v, dtype=jnp.int32), v), axis=1)  # argmax
+    # = jnp.argmax(sim, axis=1), at the cost of a plain reduce (match._first_argmax)
+    word = _first_argmax(sim, jnp.max(sim, axis=1), 1, jnp.arange(v, dtype=jnp.int32))
     counts = jnp.zeros(v, jnp.float32).at[word].add(valid.astype(jnp.float32))
     vec = counts / jnp.maximum(jnp.sum(valid), 1) * idf
     n = jnp.linalg.norm(vec)
@@ -211,9 +211,20 @@ def default_k(num_refs: int) -> int:
     return min(int(num_refs), max(DEFAULT_K_MIN, k))
 
 
-def candidate_points(index: RetrievalIndex, refs: np.ndarray) -> np.ndarray:
-    """Ascending map indices of the keypoint points of references ``refs``."""
-    return np.sort(index.point_index[np.isin(index.point_ref, refs)])
+def reference_rows(index: RetrievalIndex, keep: Int[np.ndarray, "p"]) -> list[np.ndarray]:
+    """For each of the R references, the rows of its keypoint points in a prepared map whose
+    row ``i`` holds map point ``keep[i]`` (:class:`jaxloc.eval.Localiser`'s ``keep``),
+    ascending; a point not in ``keep`` (score-filtered out) is in none. The Localiser's
+    candidates per reference and the leave-one-out of :func:`jaxloc.pose_floor.calibrate`."""
+    keep = np.asarray(keep, np.int64).reshape(-1)
+    size = max(int(index.point_index.max(initial=-1)), int(keep.max(initial=-1))) + 1
+    row_of_point = np.full(size, -1, np.int64)  # map index -> row of the prepared map
+    row_of_point[keep] = np.arange(len(keep))
+    rows = row_of_point[index.point_index]
+    ok = rows >= 0
+    ref = index.point_ref[ok]
+    order = np.lexsort((rows[ok], ref))
+    return np.split(rows[ok][order], np.cumsum(np.bincount(ref, minlength=index.num_refs))[:-1])
 
 
 def save_index(index: RetrievalIndex, run_dir: Path) -> Path:
@@ -300,6 +311,6 @@ def index_from_map(nmap, source: np.ndarray, n_words: int = DEFAULT_WORDS,
 
 __all__ = ["INDEX_FILE", "DEFAULT_WORDS", "DEFAULT_K_FRACTION", "DEFAULT_K_MIN",
            "DEFAULT_K_MAX", "default_k", "RetrievalIndex", "assign_words", "kmeans_vocabulary",
-           "build_index", "query_vector", "retrieve", "candidate_points", "save_index",
+           "build_index", "query_vector", "retrieve", "reference_rows", "save_index",
            "load_index", "index_for_run", "index_is_current", "load_or_build_index",
            "index_from_map"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.retrieval import (assign_words, build_index, candidate_points, default_k,
+from jaxloc.retrieval import (assign_words, build_index, default_k,
                               kmeans_vocabulary, load_index, query_vector, retrieve, save_index)
 
 
@@ -61,9 +61,6 @@ def test_retrieval_ranks_the_overlapping_reference_first():
     for k in (3, 12):  # the compiled ranking is numpy's on the definition's vector
         np.testing.assert_array_equal(retrieve(index, q, k), np.argsort(
             -(index.ref_vectors @ (v / np.linalg.norm(v))), kind="stable")[:k])
-    # candidates: exactly the points whose source is a retrieved reference, as map indices
-    cand = candidate_points(index, top)
-    np.testing.assert_array_equal(cand, np.flatnonzero(np.isin(src, top)) + 1000)
 
 
 def test_index_round_trip_and_missing_index(tmp_path, capsys):
@@ -103,6 +100,12 @@ def test_localiser_matches_only_the_retrieved_references_points(capsys):
     want = np.flatnonzero(np.isin(np.r_[np.full(50, -1), src], top) & (scores >= 0.3))
     got = loc.keep[np.asarray(mm.index)[:int(mm.num_points)]]
     np.testing.assert_array_equal(got, want)
+    # each reference's rows: its score-passing keypoint points, ascending, and no other
+    src_of_point = np.r_[np.full(50, -1), src]
+    assert len(loc._ref_rows) == 12
+    for r, rows in enumerate(loc._ref_rows):
+        np.testing.assert_array_equal(
+            loc.keep[rows], np.flatnonzero((src_of_point == r) & (scores >= 0.3)))
     off = Localiser(nmap, None, EvalConfig(retrieval_k=2), None, retrieval_index=None)
     assert "no retrieval index" in capsys.readouterr().out
     assert off._candidates(query) is off.match_map
