@@ -185,16 +185,26 @@ class Localiser:
         return self.localise_batch([frame])[0]
 
     def compile_matching(self) -> None:
-        """Compile the matching (with the retrieval) of every query bucket up to the keypoint
-        cap (:func:`jaxloc.match.query_bucket`), on stand-in queries of map descriptors: a
-        run's first query compiles only its own bucket, and a later query of another bucket
-        would otherwise compile inside its timed matching."""
+        """Compile the matching of every query bucket up to the keypoint cap
+        (:func:`jaxloc.match.query_bucket`): a run's first query compiles only its own
+        bucket, and a later query of another bucket would otherwise compile inside its timed
+        matching. Without a mesh the kernels are lowered and compiled, not run
+        (:func:`jaxloc.match.compile_kernel`), against the candidates' shape (the whole map,
+        or one query's retrieved points, padded to one shape); the retrieval is padded to
+        the cap and has one shape already. With a mesh, stand-in queries of map descriptors
+        run through the batched path."""
         from types import SimpleNamespace
 
         b, cap = self._match.QUERY_BUCKET, self._match.query_bucket(self.config.max_keypoints)
+        stand_in = np.resize(self.map_desc, (cap, self.map_desc.shape[1]))
+        if self.mesh is None:
+            candidates = self._candidates(stand_in)  # runs once: its shape, not its rows
+            while b <= cap:
+                self._match.compile_kernel(candidates, b)
+                b *= 2
+            return
         while b <= cap:
-            desc = np.resize(self.map_desc, (b, self.map_desc.shape[1]))
-            kps = SimpleNamespace(uv=np.zeros((b, 2), np.float32), descriptors=desc)
+            kps = SimpleNamespace(uv=np.zeros((b, 2), np.float32), descriptors=stand_in[:b])
             self._match_all([_Query(None, {}, {}, kps=kps) for _ in range(self.batch_size)])
             b *= 2
 
@@ -437,7 +447,10 @@ class Localiser:
             return self.match_map
         from jaxloc.retrieval import retrieve
 
-        refs = retrieve(self.retrieval, query_desc, self.retrieval_k)
+        # padded to the keypoint cap: one compiled retrieval for every query size (its cost
+        # is small next to the matching's, which is bucketed)
+        refs = retrieve(self.retrieval, query_desc, self.retrieval_k,
+                        min_rows=self.config.max_keypoints)
         rows = np.sort(np.concatenate([self._ref_rows[r] for r in refs])) if len(refs) \
             else np.zeros(0, np.int64)
         if len(rows) < 4:  # nothing retrieved passes the score filter: the whole map

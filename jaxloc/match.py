@@ -281,9 +281,22 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     q_pad[:m] = q
     qv_pad = np.zeros(m_pad, bool)
     qv_pad[:m] = q_ok
+    # numpy in: the call transfers it (jnp.asarray would compile a transfer per bucket)
     best, row, second, colbest = jax.device_get(
-        _match_kernel(jnp.asarray(q_pad), jnp.asarray(qv_pad), mmap, mutual, ratio is not None))
+        _match_kernel(q_pad, qv_pad, mmap, mutual, ratio is not None))
     return _matches(best[:m], row[:m], second[:m], colbest, q_ok, mmap, mutual, ratio)
+
+
+def compile_kernel(mmap: MatchMap, rows: int, *, mutual: bool = False,
+                   ratio: float | None = None) -> None:
+    """Compile, without running it, :func:`match_descriptors`' kernel for queries padded to
+    ``rows`` rows (a :func:`query_bucket`) against maps of ``mmap``'s shape: a lowered and
+    compiled program lands in the same cache as the calls, so the first such query compiles
+    nothing."""
+    d = mmap.desc.shape[2]
+    _match_kernel.lower(jax.ShapeDtypeStruct((int(rows), d), jnp.float32),
+                        jax.ShapeDtypeStruct((int(rows),), jnp.bool_), mmap, mutual,
+                        ratio is not None).compile()
 
 
 def _prepare_queries(query_desc: np.ndarray, mmap: MatchMap) -> tuple[np.ndarray, np.ndarray]:
@@ -373,4 +386,5 @@ def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_quer
 
 
 __all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "query_bucket", "MatchMap", "filter_by_score",
-           "prepare_map", "select_rows", "normalise_rows", "match_descriptors", "match_batch", "batch_kernel"]
+           "prepare_map", "select_rows", "normalise_rows", "match_descriptors", "match_batch",
+           "batch_kernel", "compile_kernel"]

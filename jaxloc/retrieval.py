@@ -170,10 +170,11 @@ def _query_scores(query: Float[ArrayLike, "m d"], valid: Bool[ArrayLike, "m"],
     return vec, ref_vectors @ vec
 
 
-def _scores(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]
+def _scores(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], min_rows: int = 0
             ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_query_scores` with the query rows padded to their bucket
-    (:func:`jaxloc.match.query_bucket`): a few compiled shapes for every query size."""
+    (:func:`jaxloc.match.query_bucket`) of at least ``min_rows``: a few compiled shapes for
+    every query size, one for all sizes up to ``min_rows``."""
     from jaxloc.match import query_bucket
 
     q = np.asarray(query_desc, np.float32)
@@ -181,7 +182,7 @@ def _scores(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]
         raise JaxlocError(f"retrieval: query descriptors have shape {q.shape} but the "
                           f"vocabulary dimension {index.words.shape[1]}; use the map's extractor")
     m = len(q)
-    valid = np.zeros(query_bucket(m), bool)
+    valid = np.zeros(query_bucket(max(m, int(min_rows))), bool)
     valid[:m] = np.isfinite(q).all(1)  # a non-finite descriptor has no word
     pad = np.zeros((len(valid), q.shape[1]), np.float32)
     pad[:m][valid[:m]] = q[valid[:m]]
@@ -195,9 +196,12 @@ def query_vector(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"]) ->
     return _scores(index, query_desc)[0]
 
 
-def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int) -> np.ndarray:
-    """(min(k, R),) int64 references, most similar first (ties: lower index first)."""
-    sim = _scores(index, query_desc)[1]
+def retrieve(index: RetrievalIndex, query_desc: Float[np.ndarray, "m d"], k: int,
+             min_rows: int = 0) -> np.ndarray:
+    """(min(k, R),) int64 references, most similar first (ties: lower index first).
+    ``min_rows``: pad the query to at least this many rows (one compile for every query of
+    up to that many descriptors; the padded rows cost a little compute)."""
+    sim = _scores(index, query_desc, min_rows)[1]
     return np.argsort(-sim, kind="stable")[:max(int(k), 0)]
 
 

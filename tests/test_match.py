@@ -152,6 +152,32 @@ def test_no_recompile_within_buckets():
     assert match._match_kernel._cache_size() == n
 
 
+def test_compile_kernel_compiles_what_the_matching_then_runs():
+    """:func:`compile_kernel` of a bucket and a map shape, then a query of that bucket against
+    another map of that shape: the call compiles nothing, neither the kernel (the lowered
+    program is reused) nor a transfer of the padded queries (counted by JAX's
+    backend-compile events, as tests/test_compile.py does)."""
+    import jax
+
+    from jaxloc import match
+
+    compiled = []
+    jax.monitoring.register_event_duration_secs_listener(  # cannot be unregistered: a flag
+        lambda event, _, **kw: compiled.append(kw.get("fun_name")) if compiled is not None
+        and event == "/jax/core/compile/backend_compile_duration" else None)
+    rng = np.random.default_rng(4)
+    m = rng.standard_normal((900, 24)).astype(np.float32)
+    mm, mm2 = prepare_map(m[:700], chunk=128), prepare_map(m[:650], chunk=128)  # 6 chunks
+    compiled.clear()
+    match.compile_kernel(mm, 512)
+    assert "jit(_match_kernel)" in compiled
+    compiled.clear()
+    idx, _, _ = match_descriptors(m[:300], mm2)  # 512 query rows
+    assert compiled == []
+    compiled = None
+    np.testing.assert_array_equal(idx, np.arange(300))
+
+
 def test_min_rows_pads_to_one_shape_with_the_same_matches():
     """Maps of 100 to 700 rows padded to min_rows=700 share one compile and match as the
     unpadded ones (brute force)."""

@@ -61,6 +61,8 @@ def test_retrieval_ranks_the_overlapping_reference_first():
     for k in (3, 12):  # the compiled ranking is numpy's on the definition's vector
         np.testing.assert_array_equal(retrieve(index, q, k), np.argsort(
             -(index.ref_vectors @ (v / np.linalg.norm(v))), kind="stable")[:k])
+    # padded to the keypoint cap (the Localiser's one retrieval shape): the same ranking
+    np.testing.assert_array_equal(retrieve(index, q, 12, min_rows=1024), retrieve(index, q, 12))
 
 
 def test_index_round_trip_and_missing_index(tmp_path, capsys):
