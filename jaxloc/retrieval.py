@@ -23,6 +23,13 @@ with a floor (a small map's few references each see little of the query's view) 
 large map's matching cost stays bounded as it grows):
 
     k(R) = min(R, max(K_MIN, min(K_MAX, ceil(K_FRACTION * R))))
+
+``experiments/retrieval_k.py`` measures recall and matching time against this rule's
+alternatives on every query of a scene: a lower cap, and an adaptive k (the references
+scoring at least a fraction of the best, between a floor and a cap). On the default synthetic
+scene, whose repeated textures make a twin place rank above a query's own references, every
+cheaper rule tried there lost queries; on TUM recall is flat from k = 10. So the fraction stays
+the rule, and what bounds the cost on large maps is the cap.
 """
 
 from __future__ import annotations
