@@ -17,7 +17,9 @@
   (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), with rays left out of the later
   passes from a transmittance of :data:`EARLY_LEFT_OUT` instead of
   :data:`jaxloc.render.LEFT_OUT_TRANSMITTANCE` (``render_once_early_*``), and compiled
-  without XLA's YNNPACK fusions (``render_once_no_ynn_*``, :data:`NO_YNN`): each with its
+  with XLA's default options (``render_once_ynn_*``: on CPU, YNNPACK fusions on; every
+  other variant is compiled as the pipeline does, :func:`jaxloc.render.compiler_options`):
+  each with its
   ``..._speedup`` over the default, CPU time and largest colour and depth differences from
   it; and the largest colour
   and depth differences between the two (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
@@ -43,13 +45,11 @@ from pathlib import Path
 from benchmarks.bench_neighbours import room_points
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
-from jaxloc.render import composite, render_pixels, render_pixels_reference, sample_rays
+from jaxloc.render import (compiler_options, composite, render_pixels, render_pixels_reference,
+                           sample_rays)
 
 TWO_PASSES = (0.5, 1.0)  # render_pixels' pass_samples before the three-pass default
 EARLY_LEFT_OUT = 1e-2  # render_pixels' left_out_transmittance of the early_ variant
-# the no_ynn_ variant: render_pixels compiled without XLA:CPU's YNNPACK fusions (dots,
-# reductions and element-wise ops otherwise handed to YNNPACK's thread pool)
-NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -110,12 +110,15 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
                      jnp.float32)
     T = jnp.asarray(T_world_cam, jnp.float32)
     out = {}
-    fast, ref = jax.jit(render_pixels), jax.jit(render_pixels_reference)
-    two = jax.jit(partial(render_pixels, pass_samples=TWO_PASSES))
-    early = jax.jit(partial(render_pixels, left_out_transmittance=EARLY_LEFT_OUT))
-    no_ynn = jax.jit(render_pixels, compiler_options=NO_YNN)
+    opts = compiler_options()  # as the pipeline's render-once step compiles it
+    fast = jax.jit(render_pixels, compiler_options=opts)
+    ref = jax.jit(render_pixels_reference, compiler_options=opts)
+    two = jax.jit(partial(render_pixels, pass_samples=TWO_PASSES), compiler_options=opts)
+    early = jax.jit(partial(render_pixels, left_out_transmittance=EARLY_LEFT_OUT),
+                    compiler_options=opts)
+    ynn = jax.jit(render_pixels)  # XLA's default options (on CPU: YNNPACK fusions on)
     variants = (("", fast), ("reference_", ref), ("two_pass_", two), ("early_", early),
-                ("no_ynn_", no_ynn))
+                ("ynn_", ynn))
     for name, fn in variants:
         compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
         out[f"{prefix}render_once_{name}s_vga"] = run_s

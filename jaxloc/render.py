@@ -46,6 +46,16 @@ from jaxloc.neural_map import NeuralMap
 
 _MAX_DENSITY = 1e30  # densities are clipped here so that sigma * delta stays finite
 _MAX_OPTICAL_DEPTH = 1e4  # sigma * delta is clipped here: exp(-1e4) == 0 in float32 anyway
+_CPU_NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def compiler_options() -> dict | None:
+    """XLA options for a jitted render on this process's default backend: on CPU, XLA's
+    YNNPACK fusions off. The field's work is many small gather-heavy fusions, which those
+    fusions hand to a thread pool that costs more than it saves there (the outputs agree to
+    float32 rounding; ``benchmarks/bench_render.py`` times both, ``render_once_ynn_*``).
+    None (the backend's defaults) elsewhere."""
+    return dict(_CPU_NO_YNN) if jax.default_backend() == "cpu" else None
 
 
 def sample_deltas(t: Float[Array, "r s"], valid: Bool[Array, "r s"],

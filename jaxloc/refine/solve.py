@@ -338,9 +338,14 @@ def _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, confi
     return uv, rgb, depth
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _render_reference_jit(render_fn, query_rgb, camera, T_world_cam_init, key, config):
-    return _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, config)
+@functools.cache
+def _render_reference_jit():
+    """The jitted render-once step, with the render's compiler options
+    (:func:`jaxloc.render.compiler_options`; made on first use, when the backend is known)."""
+    from jaxloc.render import compiler_options
+
+    return jax.jit(_render_reference, static_argnames=("config",),
+                   compiler_options=compiler_options())
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -391,7 +396,8 @@ def render_reference(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam
     T = jnp.asarray(T_world_cam_init, _float_dtype())
     _check_inputs(query_rgb, camera, T, False, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _render_reference_jit(_as_pytree_fn(render_fn), query_rgb, camera, T, key, config)
+    return _render_reference_jit()(_as_pytree_fn(render_fn), query_rgb, camera, T, key,
+                                   config=config)
 
 
 def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
