@@ -522,7 +522,8 @@ def cached_map(dataset: str, scene, extractor, seed: int = 0, features: str = "s
     The one place that names the cache entry, shared by the CLI, experiments and benchmarks.
     ``config``: the training settings (default: ``preset``'s; with ``config`` given,
     ``preset`` only names the entry). A cached map is reused only when its ``train.json``
-    records these settings (:func:`jaxloc.configs.config_differences`), its references and
+    records these settings (:func:`jaxloc.provenance.differences`, less
+    :data:`MAP_NEUTRAL_SETTINGS`), its references and
     its features; otherwise it is retrained, saying why.
     """
     from jaxloc import neural_map, train
