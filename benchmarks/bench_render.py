@@ -14,11 +14,9 @@
   side with the old path (:func:`jaxloc.render.render_pixels_reference`,
   ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and with the marched
   rendering in the two passes (half the samples, then the rest) it used before three
-  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), with rays left out of the later
-  passes from a transmittance of :data:`EARLY_LEFT_OUT` instead of
-  :data:`jaxloc.render.LEFT_OUT_TRANSMITTANCE` (``render_once_early_*``), and compiled
+  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), and compiled
   with XLA's default options (``render_once_ynn_*``: on CPU, YNNPACK fusions on; every
-  other variant is compiled as the pipeline does, :func:`jaxloc.render.compiler_options`):
+  other variant is compiled as the pipeline does, :func:`jaxloc.render.jit_render`):
   each with its
   ``..._speedup`` over the default, CPU time and largest colour and depth differences from
   it; and the largest colour
@@ -45,11 +43,10 @@ from pathlib import Path
 from benchmarks.bench_neighbours import room_points
 from benchmarks.common import compile_and_time
 from jaxloc import neighbours as nb
-from jaxloc.render import (compiler_options, composite, render_pixels, render_pixels_reference,
+from jaxloc.render import (composite, jit_render, render_pixels, render_pixels_reference,
                            sample_rays)
 
 TWO_PASSES = (0.5, 1.0)  # render_pixels' pass_samples before the three-pass default
-EARLY_LEFT_OUT = 1e-2  # render_pixels' left_out_transmittance of the early_ variant
 
 N_SAMPLES = 24
 N_CANDIDATES = 400
@@ -110,15 +107,11 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
                      jnp.float32)
     T = jnp.asarray(T_world_cam, jnp.float32)
     out = {}
-    opts = compiler_options()  # as the pipeline's render-once step compiles it
-    fast = jax.jit(render_pixels, compiler_options=opts)
-    ref = jax.jit(render_pixels_reference, compiler_options=opts)
-    two = jax.jit(partial(render_pixels, pass_samples=TWO_PASSES), compiler_options=opts)
-    early = jax.jit(partial(render_pixels, left_out_transmittance=EARLY_LEFT_OUT),
-                    compiler_options=opts)
+    fast = jit_render(render_pixels)  # as the pipeline's render-once step compiles it
+    ref = jit_render(render_pixels_reference)
+    two = jit_render(partial(render_pixels, pass_samples=TWO_PASSES))
     ynn = jax.jit(render_pixels)  # XLA's default options (on CPU: YNNPACK fusions on)
-    variants = (("", fast), ("reference_", ref), ("two_pass_", two), ("early_", early),
-                ("ynn_", ynn))
+    variants = (("", fast), ("reference_", ref), ("two_pass_", two), ("ynn_", ynn))
     for name, fn in variants:
         compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
         out[f"{prefix}render_once_{name}s_vga"] = run_s

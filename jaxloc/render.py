@@ -58,6 +58,14 @@ def compiler_options() -> dict | None:
     return dict(_CPU_NO_YNN) if jax.default_backend() == "cpu" else None
 
 
+def jit_render(fn: Callable, **jit_kwargs) -> Callable:
+    """``jax.jit(fn, **jit_kwargs)`` with the render's :func:`compiler_options`: how the
+    pipeline's render-once step (:func:`jaxloc.refine.solve.render_reference`) and the
+    benchmark of it compile a function that renders. Call it once the backend is chosen
+    (the options depend on it)."""
+    return jax.jit(fn, compiler_options=compiler_options(), **jit_kwargs)
+
+
 def sample_deltas(t: Float[Array, "r s"], valid: Bool[Array, "r s"],
                   last_delta: float | None = None, max_delta: float | None = None
                   ) -> Float[Array, "r s"]:
@@ -422,21 +430,19 @@ def render_rays_marched(field: PointField, field_params: dict, grid: HashGrid,
 
 
 def render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
-                  uv_pixels: Float[Array, "n 2"], pass_samples: tuple[float, ...] = PASS_SAMPLES,
-                  left_out_transmittance: float = LEFT_OUT_TRANSMITTANCE
+                  uv_pixels: Float[Array, "n 2"], pass_samples: tuple[float, ...] = PASS_SAMPLES
                   ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     """Render colour and camera-z depth at pixels (Eq. 1-2); pure, jit-able, differentiable
     w.r.t. ``T_world_cam`` (sample placement is held fixed, positions move with the pose).
 
     By :func:`render_rays_marched` where the grid has its dense box, else (and in
-    :func:`render_pixels_reference`) by :func:`render_rays`; ``pass_samples`` and
-    ``left_out_transmittance`` (static) as there.
+    :func:`render_pixels_reference`) by :func:`render_rays`; ``pass_samples`` (static) as
+    there, rays left out of a later pass from :data:`LEFT_OUT_TRANSMITTANCE`.
 
     Returns rgb (N, 3) in [0, 1] (0 on blank rays) and depth_z (N,) camera z, 0 = blank.
     """
     return _render_pixels(nmap, camera, T_world_cam, uv_pixels,
-                          marched=nmap.grid.dense_dims is not None, pass_samples=pass_samples,
-                          left_out_transmittance=left_out_transmittance)
+                          marched=nmap.grid.dense_dims is not None, pass_samples=pass_samples)
 
 
 def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
@@ -453,8 +459,7 @@ def render_pixels_reference(nmap: NeuralMap, camera: Camera, T_world_cam: Float[
 
 def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4 4"],
                    uv_pixels: Float[Array, "n 2"], marched: bool,
-                   pass_samples: tuple[float, ...] = PASS_SAMPLES,
-                   left_out_transmittance: float = LEFT_OUT_TRANSMITTANCE
+                   pass_samples: tuple[float, ...] = PASS_SAMPLES
                    ) -> tuple[Float[Array, "n 3"], Float[Array, "n"]]:
     T = jnp.asarray(T_world_cam, jnp.float32)
     o, d, z_per_t = pixel_rays(camera, T, jnp.asarray(uv_pixels, jnp.float32))
@@ -467,8 +472,7 @@ def _render_pixels(nmap: NeuralMap, camera: Camera, T_world_cam: Float[Array, "4
             o, d, nmap.near, nmap.far, nmap.field_config.n_samples, nmap.n_candidates)
     if marched:
         rgb, depth_t, _, _ = render_rays_marched(
-            *args, patch_half=nmap.patch_half, pass_samples=pass_samples,
-            left_out_transmittance=left_out_transmittance)
+            *args, patch_half=nmap.patch_half, pass_samples=pass_samples)
     else:
         rgb, depth_t, _ = render_rays(*args, patch_half=nmap.patch_half)
     return rgb, depth_t * z_per_t

@@ -322,7 +322,8 @@ def test_marched_rendering_equals_the_reference(pass_samples, left_out):
     """render_rays_marched against render_rays on a two-layer map: colour within
     ``left_out`` (the transmittance at which a ray is left out) plus float32 noise, depth
     within that times far; a first pass of one sample puts nearly every ray through the
-    second; the third case runs four passes; the last leaves rays out 100 times earlier."""
+    second; the third case runs four passes; the last leaves rays out 100 times earlier.
+    With the default threshold, render_pixels (marched) against render_pixels_reference."""
     from jaxloc.field import make_field
 
     nmap = _two_layer_map()
@@ -351,9 +352,11 @@ def test_marched_rendering_equals_the_reference(pass_samples, left_out):
     np.testing.assert_allclose(depth_m, depth, atol=atol * nmap.far)
     if left_out > LEFT_OUT_TRANSMITTANCE:  # the looser threshold does leave rays out
         assert np.abs(acc_m - acc).max() > LEFT_OUT_TRANSMITTANCE
-    # render_pixels takes the marched path on this (dense-box) grid
-    rgb_p, depth_p = jax.jit(partial(render_pixels, left_out_transmittance=left_out))(
-        nmap, cam, _pose(0.013, -0.021), uv)
-    rgb_r, depth_r = jax.jit(render_pixels_reference)(nmap, cam, _pose(0.013, -0.021), uv)
-    np.testing.assert_allclose(np.asarray(rgb_p), np.asarray(rgb_r), atol=atol)
-    np.testing.assert_allclose(np.asarray(depth_p), np.asarray(depth_r), atol=atol * nmap.far)
+    if left_out == LEFT_OUT_TRANSMITTANCE:  # render_pixels' (it has no threshold argument)
+        # render_pixels takes the marched path on this (dense-box) grid
+        rgb_p, depth_p = jax.jit(partial(render_pixels, pass_samples=pass_samples))(
+            nmap, cam, _pose(0.013, -0.021), uv)
+        rgb_r, depth_r = jax.jit(render_pixels_reference)(nmap, cam, _pose(0.013, -0.021), uv)
+        np.testing.assert_allclose(np.asarray(rgb_p), np.asarray(rgb_r), atol=atol)
+        np.testing.assert_allclose(np.asarray(depth_p), np.asarray(depth_r),
+                                   atol=atol * nmap.far)

@@ -340,12 +340,11 @@ def _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, confi
 
 @functools.cache
 def _render_reference_jit():
-    """The jitted render-once step, with the render's compiler options
-    (:func:`jaxloc.render.compiler_options`; made on first use, when the backend is known)."""
-    from jaxloc.render import compiler_options
+    """The jitted render-once step, compiled as renders are (:func:`jaxloc.render.jit_render`;
+    made on first use, when the backend is known)."""
+    from jaxloc.render import jit_render
 
-    return jax.jit(_render_reference, static_argnames=("config",),
-                   compiler_options=compiler_options())
+    return jit_render(_render_reference, static_argnames=("config",))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
