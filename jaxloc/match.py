@@ -192,8 +192,19 @@ def select_rows(mmap: MatchMap, rows: np.ndarray, *, min_rows: int = 0) -> Match
                                jnp.asarray(rows_pad), jnp.asarray(p, jnp.int32), n_pad, chunk)
     return MatchMap(desc, index, jnp.asarray(p, jnp.int32), chunk)
 
-def _first_argmax(sim, best, axis: int, positions):
-    """First index along ``axis`` where ``sim`` equals its maximum ``best`` (= np.argmax).
+def first_argmax(sim: Float[Array, "a b"], best: Float[Array, "n"], axis: int,
+                 positions: Int[Array, "n2"]) -> Int[Array, "n"]:
+    """First position along ``axis`` where ``sim`` reaches its maximum: ``np.argmax(sim,
+    axis)`` given that maximum.
+
+    Args:
+        sim: (A, B) values.
+        best: ``sim.max(axis)``, (B,) for ``axis=0`` or (A,) for ``axis=1``.
+        axis: 0 or 1, the axis reduced.
+        positions: (A,) or (B,) int32, the label of each position along ``axis`` (usually
+            ``arange``); the smallest label among the maxima is returned.
+    Returns:
+        int32 labels, ``best``'s shape; ``2**30`` where no entry equals ``best`` (a NaN row).
 
     Written as a min over an int32 mask: XLA's CPU variadic (value, index) reduce behind
     jnp.argmax is several times slower than a plain reduce (benchmarks/bench_structure.py).
@@ -223,14 +234,14 @@ def _match_kernel(query: Float[Array, "m d"], query_valid: Bool[Array, "m"], mma
         sim = query @ block.T  # (m, chunk)
         sim = jnp.where((c * chunk + col < mmap.num_points)[None, :], sim, _NEG)
         cbest = jnp.max(sim, axis=1)
-        carg = _first_argmax(sim, cbest, 1, col)
+        carg = first_argmax(sim, cbest, 1, col)
         better = cbest > best  # strict: an earlier chunk wins ties, as np.argmax does
         if second:
             csec = jnp.max(jnp.where(col[None, :] == carg[:, None], _NEG, sim), axis=1)
             sec = jnp.maximum(jnp.maximum(sec, csec), jnp.minimum(best, cbest))
         if mutual:
             simq = jnp.where(query_valid[:, None], sim, _NEG)
-            qbest = _first_argmax(simq, jnp.max(simq, axis=0), 0, rows)
+            qbest = first_argmax(simq, jnp.max(simq, axis=0), 0, rows)
             colbest = jax.lax.dynamic_update_index_in_dim(colbest, qbest, c, 0)
         return (jnp.where(better, cbest, best), jnp.where(better, c * chunk + carg, arg),
                 sec, colbest)
@@ -387,4 +398,4 @@ def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_quer
 
 __all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "query_bucket", "MatchMap", "filter_by_score",
            "prepare_map", "select_rows", "normalise_rows", "match_descriptors", "match_batch",
-           "batch_kernel", "compile_kernel"]
+           "batch_kernel", "compile_kernel", "first_argmax"]

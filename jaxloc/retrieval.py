@@ -45,7 +45,7 @@ from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
-from jaxloc.match import _first_argmax, normalise_rows
+from jaxloc.match import first_argmax, normalise_rows
 
 INDEX_FILE = "retrieval.npz"
 DEFAULT_WORDS = 1024
@@ -168,8 +168,8 @@ def _query_scores(query: Float[ArrayLike, "m d"], valid: Bool[ArrayLike, "m"],
     q = query / jnp.where(norm > 0, norm, 1.0)
     sim = q @ words.T  # (m, V)
     v = words.shape[0]
-    # = jnp.argmax(sim, axis=1), at the cost of a plain reduce (match._first_argmax)
-    word = _first_argmax(sim, jnp.max(sim, axis=1), 1, jnp.arange(v, dtype=jnp.int32))
+    # = jnp.argmax(sim, axis=1), at the cost of a plain reduce (match.first_argmax)
+    word = first_argmax(sim, jnp.max(sim, axis=1), 1, jnp.arange(v, dtype=jnp.int32))
     counts = jnp.zeros(v, jnp.float32).at[word].add(valid.astype(jnp.float32))
     vec = counts / jnp.maximum(jnp.sum(valid), 1) * idf
     n = jnp.linalg.norm(vec)

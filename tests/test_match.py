@@ -1,11 +1,12 @@
 """Chunked matching vs brute-force numpy (argmax, mutual and ratio tests, score filter)."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.match import (_chunk_bucket, filter_by_score, match_descriptors, prepare_map,
-                          select_rows)
+from jaxloc.match import (_chunk_bucket, filter_by_score, first_argmax, match_descriptors,
+                          prepare_map, select_rows)
 
 _SIM_TOL = 1e-5  # float32 dot products of unit 32-d vectors, different summation orders
 
@@ -55,6 +56,22 @@ def test_argmax_matches_brute_force(data, chunk):
     np.testing.assert_array_equal(idx[ok], idx_ref[ok])
     np.testing.assert_allclose(sim, best_ref, atol=_SIM_TOL)
     assert valid.all() and idx.dtype == np.int32 and sim.dtype == np.float32
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_first_argmax_is_numpy_argmax_with_ties(axis):
+    rng = np.random.default_rng(3)
+    sim = rng.integers(0, 4, (37, 53)).astype(np.float32)  # many exact ties per row/column
+    positions = np.arange(sim.shape[axis], dtype=np.int32)
+    got = np.asarray(first_argmax(jnp.asarray(sim), jnp.asarray(sim.max(axis)), axis,
+                                  jnp.asarray(positions)))
+    np.testing.assert_array_equal(got, sim.argmax(axis))
+    labels = positions[::-1].copy()  # the smallest label among the maxima, not the first
+    got = np.asarray(first_argmax(jnp.asarray(sim), jnp.asarray(sim.max(axis)), axis,
+                                  jnp.asarray(labels)))
+    ref = np.where(sim == sim.max(axis, keepdims=True), np.expand_dims(labels, 1 - axis),
+                   2**30).min(axis)
+    np.testing.assert_array_equal(got, ref)
 
 
 def test_exact_ties_pick_first_index():
