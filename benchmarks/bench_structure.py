@@ -16,8 +16,10 @@ Keys (seconds, median of repeats after a warm-up; compile time apart):
 * ``match_s_per_query`` (``match_descriptors`` against the prepared, filtered map),
   ``match_compile_s``, ``match_matmul_only_s`` (the same chunked matmul with only a running
   max, no argmax: what the matmul alone costs), ``match_vs_matmul_ratio``, ``match_gflops``
-* full mode only: ``match_chunk8192_s`` and ``match_chunk_default_vs_8192_speedup`` (the
-  default 1024-row chunk vs 8192), ``match_mutual_ratio_s`` (mutual + ratio tests on)
+* full mode only: ``match_chunk8192_s``, ``match_chunk1024_s`` and
+  ``match_chunk_default_vs_8192_speedup``, ``match_chunk_default_vs_1024_speedup`` (the
+  default chunk, :data:`jaxloc.match.DEFAULT_CHUNK` rows, vs 8192 and vs 1024, the default
+  before it), ``match_mutual_ratio_s`` (mutual + ratio tests on)
 * ``pnp_s_per_query`` (``solve_pnp`` with the paper's 20k iterations / 12 px, default solver)
 * ``structure_s_per_query`` = features + match + pnp
 * ``match_prepare_s`` (once per map: filter, normalise, pad, upload), ``structure_map_points``,
@@ -151,14 +153,17 @@ def run(quick: bool) -> dict[str, float]:
     if not quick:  # the chunk-size choice and the optional tests, side by side in one run
         mmap_big = prepare_map(desc, chunk=8192, map_mask=scores >= SCORE_THRESHOLD)
         variants["match_chunk8192_s"] = lambda: match_descriptors(q_desc, mmap_big)
+        mmap_1024 = prepare_map(desc, chunk=1024, map_mask=scores >= SCORE_THRESHOLD)
+        variants["match_chunk1024_s"] = lambda: match_descriptors(q_desc, mmap_1024)
         variants["match_mutual_ratio_s"] = lambda: match_descriptors(q_desc, mmap, mutual=True,
                                                                      ratio=0.9)
     out.update(_interleaved_medians(variants, repeats))
     out["match_vs_matmul_ratio"] = out["match_s_per_query"] / out["match_matmul_only_s"]
     out["match_gflops"] = 2e-9 * 1024 * 128 * float(mmap.num_points) / out["match_s_per_query"]
     if not quick:
-        out["match_chunk_default_vs_8192_speedup"] = (out["match_chunk8192_s"]
-                                                      / out["match_s_per_query"])
+        for rows in (8192, 1024):
+            out[f"match_chunk_default_vs_{rows}_speedup"] = (out[f"match_chunk{rows}_s"]
+                                                             / out["match_s_per_query"])
 
     out["pnp_s_per_query"], res = _median_time(
         lambda: solve_pnp(uv[valid], xyz[idx[valid]], CAMERA), repeats)

@@ -48,10 +48,11 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxloc.errors import JaxlocError
 
-DEFAULT_CHUNK = 1024
-"""Map rows per loop step. 1024 queries x 1024 x float32 is a 4 MB similarity block, which
-stays in cache between the matmul and the reductions, where larger chunks spill
-(benchmarks/bench_structure.py compares chunk sizes)."""
+DEFAULT_CHUNK = 512
+"""Map rows per loop step. 1024 queries x 512 x float32 is a 2 MB similarity block, which
+stays in cache between the matmul and the reductions, where larger chunks spill; smaller
+ones add loop steps (benchmarks/bench_structure.py compares chunk sizes, and
+``match_chunk_default_vs_1024_speedup`` this one against the previous 1024)."""
 
 QUERY_BUCKET = 256
 """The smallest query bucket; larger ones double it (:func:`query_bucket`, one compile each)."""

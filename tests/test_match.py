@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from jaxloc.errors import JaxlocError
-from jaxloc.match import (_chunk_bucket, filter_by_score, first_argmax, match_descriptors,
-                          prepare_map, select_rows)
+from jaxloc.match import (DEFAULT_CHUNK, _chunk_bucket, filter_by_score, first_argmax,
+                          match_descriptors, prepare_map, select_rows)
 
 _SIM_TOL = 1e-5  # float32 dot products of unit 32-d vectors, different summation orders
 
@@ -46,7 +46,7 @@ def data():
     return q, m
 
 
-@pytest.mark.parametrize("chunk", [7, 256, 1000, 2345, 5000])
+@pytest.mark.parametrize("chunk", [7, 256, DEFAULT_CHUNK, 1000, 2345, 5000])
 def test_argmax_matches_brute_force(data, chunk):
     q, m = data
     idx_ref, best_ref, _, s = _brute(q, m)
