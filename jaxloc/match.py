@@ -193,6 +193,7 @@ def select_rows(mmap: MatchMap, rows: np.ndarray, *, min_rows: int = 0) -> Match
                                jnp.asarray(rows_pad), jnp.asarray(p, jnp.int32), n_pad, chunk)
     return MatchMap(desc, index, jnp.asarray(p, jnp.int32), chunk)
 
+
 def first_argmax(sim: Float[Array, "a b"], best: Float[Array, "n"], axis: int,
                  positions: Int[Array, "n2"]) -> Int[Array, "n"]:
     """First position along ``axis`` where ``sim`` reaches its maximum: ``np.argmax(sim,
