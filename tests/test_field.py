@@ -247,8 +247,9 @@ def test_pointnerf_map_round_trip_keeps_the_field(pointnerf_run):
     uv = jnp.asarray(np.stack(np.meshgrid(np.arange(8.0, 40.0, 4), np.arange(8.0, 28.0, 4)),
                               -1).reshape(-1, 2), jnp.float32)
     T = jnp.asarray(f.T_world_cam, jnp.float32)
-    rgb_a, dep_a = render_pixels(nmap, f.camera, T, uv)
-    rgb_b, dep_b = render_pixels(back, f.camera, T, uv)
+    render = jax.jit(render_pixels)  # one compile, not one per primitive (eager dispatch)
+    rgb_a, dep_a = render(nmap, f.camera, T, uv)
+    rgb_b, dep_b = render(back, f.camera, T, uv)
     # the map stores features, colours and confidences as float16
     np.testing.assert_allclose(np.asarray(rgb_b), np.asarray(rgb_a), atol=1e-2)
     np.testing.assert_allclose(np.asarray(dep_b), np.asarray(dep_a), atol=2e-3)

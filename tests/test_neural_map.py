@@ -3,6 +3,7 @@ quantisation."""
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ import pytest
 from jaxloc.errors import JaxlocError
 from jaxloc.neural_map import dequantise_descriptors, load_map, quantise_descriptors, save_map
 from jaxloc.render import render_pixels
+
+_render = jax.jit(render_pixels)  # one compile, not one per primitive as eager dispatch has
 
 from _map_fixtures import camera, plane_map, with_keypoints
 
@@ -27,8 +30,8 @@ def test_save_load_roundtrip_and_corrupt(tmp_path):
     np.testing.assert_allclose(np.asarray(back.descriptors), np.asarray(nmap.descriptors),
                                atol=1e-2)
     uv = jnp.asarray([[23.5, 17.5], [21.0, 16.0]], jnp.float32)
-    a = render_pixels(nmap, camera(), jnp.eye(4), uv)
-    b = render_pixels(back, camera(), jnp.eye(4), uv)
+    a = _render(nmap, camera(), jnp.eye(4), uv)
+    b = _render(back, camera(), jnp.eye(4), uv)
     np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-2)  # float16 storage
     np.testing.assert_allclose(np.asarray(back.scores), np.asarray(nmap.scores), atol=1e-3)
     # a map of an older format version names the cause, not "corrupt"
@@ -73,8 +76,8 @@ def test_version_3_maps_still_load(tmp_path):
                   rgb_grad=np.zeros((0, 3, 3), np.float16))
     back, back3 = load_map(path), load_map(v3)
     uv = jnp.asarray([[23.5, 17.5], [21.0, 16.0]], jnp.float32)
-    a = render_pixels(back, camera(), jnp.eye(4), uv)
-    b = render_pixels(back3, camera(), jnp.eye(4), uv)
+    a = _render(back, camera(), jnp.eye(4), uv)
+    b = _render(back3, camera(), jnp.eye(4), uv)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # one with real colour gradients (the dropped first-order model) is refused, by name
