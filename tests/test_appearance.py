@@ -131,7 +131,8 @@ def test_lm_recovers_a_known_gain_and_bias_with_the_pose(plane):
     start = start_of(problem)
     assert start.shape == (12,)
     off = jnp.asarray([0.0] * 6 + [0.15, -0.1, 0.1, -0.05, 0.04, 0.03])  # LM has to move theta
-    delta, ok, _ = solve(problem, start + off, cfg, 30)
+    # jitted: eagerly, optimistix's loop dispatches (and compiles) op by op
+    delta, ok, _ = jax.jit(solve, static_argnums=(2, 3))(problem, start + off, cfg, 30)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(delta[6:]), THETA_TRUE, atol=_THETA_TOL)
     T_new = T_init @ np.linalg.inv(np.asarray(se3_exp(delta[:6]), np.float64))
