@@ -47,6 +47,7 @@ def _variant_kwargs(cfg) -> dict:
 
 
 def run_scene(scene, nmap, run_dir, max_queries) -> list[dict]:
+    from benchmarks import bench_e2e
     from jaxloc import pnp
     from jaxloc.eval import EvalConfig, Localiser, _errors
     from jaxloc.features import get_extractor
@@ -55,37 +56,27 @@ def run_scene(scene, nmap, run_dir, max_queries) -> list[dict]:
     loc = Localiser(nmap, get_extractor("sift"), EvalConfig(),
                     retrieval_index=load_or_build_index(run_dir, nmap))
     kwargs = _variant_kwargs(loc.config)
-    calls = []
-    inner = pnp._run_ransac
-
-    def counted(*a, **k):  # RANSACs per solve
-        calls.append(1)
-        return inner(*a, **k)
-
-    pnp._run_ransac = counted
+    calls = bench_e2e._count_ransacs()  # one entry per RANSAC solve_pnp runs
     rows = []
-    try:
-        for f in list(scene.queries)[:max_queries]:
-            q = loc._detect(f)
-            loc._match_all([q])
-            row = {"name": f.name}
-            for name in VARIANTS:
-                calls.clear()
-                t0 = time.perf_counter()
-                res = pnp.solve_pnp(q.uv_m, q.xyz_m, f.camera, **kwargs[name])
-                seconds = time.perf_counter() - t0
-                t, r = _errors(f.T_world_cam, res.T_world_cam) if res.ok else (None, None)
-                row[name] = {"t": np.inf if t is None else t, "r": np.inf if r is None else r,
-                             "s": seconds, "ransacs": len(calls)}
-                if name == "wide only" and res.ok:
-                    err, _ = pnp.reprojection_errors(np.linalg.inv(res.T_world_cam), q.uv_m,
-                                                     q.xyz_m, f.camera.K())
-                    wide = loc.config.ransac_threshold_px
-                    row["core_fraction"] = float((err < wide / 6).sum() / max(1, (err < wide).sum()))
-            rows.append(row)
-            print(row, flush=True)
-    finally:
-        pnp._run_ransac = inner
+    for f in list(scene.queries)[:max_queries]:
+        q = loc._detect(f)
+        loc._match_all([q])
+        row = {"name": f.name}
+        for name in VARIANTS:
+            calls.clear()
+            t0 = time.perf_counter()
+            res = pnp.solve_pnp(q.uv_m, q.xyz_m, f.camera, **kwargs[name])
+            seconds = time.perf_counter() - t0
+            t, r = _errors(f.T_world_cam, res.T_world_cam) if res.ok else (None, None)
+            row[name] = {"t": np.inf if t is None else t, "r": np.inf if r is None else r,
+                         "s": seconds, "ransacs": len(calls)}
+            if name == "wide only" and res.ok:
+                err, _ = pnp.reprojection_errors(np.linalg.inv(res.T_world_cam), q.uv_m,
+                                                 q.xyz_m, f.camera.K())
+                wide = loc.config.ransac_threshold_px
+                row["core_fraction"] = float((err < wide / 6).sum() / max(1, (err < wide).sum()))
+        rows.append(row)
+        print(row, flush=True)
     return rows
 
 
