@@ -23,8 +23,9 @@ after compilation, per stage; SIFT next to OpenCV's own; map points matched at t
 Quick mode: 3 timed queries per scene (full: 10); ``queries=N`` (``python -m benchmarks --only
 e2e --e2e-queries N``) times N per scene (at most the scene's, after the first). Each
 configuration also reports the median translation / rotation errors of its PnP and refined
-poses (``..._pnp_median_t_m`` etc.) and the share of queries whose PnP ran the tight second
-RANSAC (``..._pnp_second_ransac``).
+poses (``..._pnp_median_t_m`` etc.) and the share of queries whose wide RANSAC was ambiguous,
+so that the tight one's pose was weighed (``..._pnp_ambiguous``; the tight RANSAC runs beside
+the wide one on every query).
 """
 
 from __future__ import annotations
@@ -91,12 +92,12 @@ def time_queries(locs: dict, queries) -> dict:
     cand = {name: [] for name in locs}
     err = {name: {"": [], "pnp_": []} for name in locs}
     second = {name: [] for name in locs}
-    ransacs = _count_ransacs()
+    ambiguous = _count_ambiguous()
     for f in queries[1:]:
         for name, loc in locs.items():
-            ransacs.clear()
+            ambiguous.clear()
             rec, T_pnp, T, times = loc.localise(f)
-            second[name].append(len(ransacs) > 1)
+            second[name].append(any(ambiguous))
             for k in STAGES:
                 stages[name][k].append(times.get(k, 0.0))
             cand[name].append(rec.get("num_candidates", 0))
@@ -111,7 +112,7 @@ def time_queries(locs: dict, queries) -> dict:
                  match_points=float(np.mean(cand[name])),
                  num_timed_queries=len(queries) - 1,
                  retrieval_k=int(locs[name].retrieval_k),
-                 pnp_second_ransac=float(np.mean(second[name])))
+                 pnp_ambiguous=float(np.mean(second[name])))
         for kind, e in err[name].items():
             t, deg = np.array(e).T
             r[f"{kind}recall_5cm_5deg"] = float(np.mean((t < 0.05) & (deg < 5.0)))
@@ -121,21 +122,23 @@ def time_queries(locs: dict, queries) -> dict:
     return out
 
 
-def _count_ransacs() -> list:
-    """A list that gets one entry per RANSAC :func:`jaxloc.pnp.solve_pnp` runs (the module's
-    ``_run_ransac`` wrapped once per process)."""
+def _count_ambiguous() -> list:
+    """A list that gets one entry per :func:`jaxloc.pnp.solve_pnp` call, its
+    ``PnPResult.ambiguous`` (the module's ``solve_pnp`` wrapped once per process; the
+    :class:`jaxloc.eval.Localiser` looks it up on the module at each call)."""
     from jaxloc import pnp
 
-    if not hasattr(pnp._run_ransac, "calls"):
-        inner = pnp._run_ransac
+    if not hasattr(pnp.solve_pnp, "calls"):
+        inner = pnp.solve_pnp
 
         def counted(*args, **kwargs):
-            counted.calls.append(1)
-            return inner(*args, **kwargs)
+            res = inner(*args, **kwargs)
+            counted.calls.append(bool(res.ambiguous))
+            return res
 
         counted.calls = []
-        pnp._run_ransac = counted
-    return pnp._run_ransac.calls
+        pnp.solve_pnp = counted
+    return pnp.solve_pnp.calls
 
 
 def _scene_rows(tag: str, nmap, ex, index, queries) -> dict:

@@ -4,13 +4,15 @@ On every query of the default synthetic scene and of the TUM fr1/rpy recording (
 200-step map), the features are detected and matched once (the default ``EvalConfig``:
 retrieval on, S_t = 0), then PnP is solved from the same matches by three variants in turn:
 
-* ``default``: the wide (12 px) RANSAC, and the tight (4 px) one only when the first is
-  ambiguous (:data:`jaxloc.pnp.DEFAULT_TIGHT_BELOW_CORE_FRACTION` of its inliers within the
-  2 px polish core);
+* ``default``: the wide (12 px) RANSAC and, beside it on another thread, the tight (4 px)
+  one, whose pose is weighed only when the first is ambiguous
+  (:data:`jaxloc.pnp.DEFAULT_TIGHT_BELOW_CORE_FRACTION` of its inliers within the 2 px polish
+  core);
 * ``wide only``: the paper's single 12 px RANSAC;
 * ``tight only``: a single RANSAC at 4 px (inliers and polish core at 4 and 2 px).
 
-The table gives the RANSACs run per query, PnP seconds per query (wall, variants interleaved),
+The table gives the RANSACs whose pose is weighed per query (1, or 2 where the first is
+ambiguous: what a run that starts the tight RANSAC only then would run), PnP seconds per query (wall, variants interleaved),
 recall and median error against the ground truth; the notes give the core fraction (inliers
 within 2 px over inliers within 12 px, at the wide-only pose) of the queries the second RANSAC
 rescued and of the others: a rule on it could only skip the second RANSAC where these
@@ -47,7 +49,6 @@ def _variant_kwargs(cfg) -> dict:
 
 
 def run_scene(scene, nmap, run_dir, max_queries) -> list[dict]:
-    from benchmarks import bench_e2e
     from jaxloc import pnp
     from jaxloc.eval import EvalConfig, Localiser, _errors
     from jaxloc.features import get_extractor
@@ -56,20 +57,18 @@ def run_scene(scene, nmap, run_dir, max_queries) -> list[dict]:
     loc = Localiser(nmap, get_extractor("sift"), EvalConfig(),
                     retrieval_index=load_or_build_index(run_dir, nmap))
     kwargs = _variant_kwargs(loc.config)
-    calls = bench_e2e._count_ransacs()  # one entry per RANSAC solve_pnp runs
     rows = []
     for f in list(scene.queries)[:max_queries]:
         q = loc._detect(f)
         loc._match_all([q])
         row = {"name": f.name}
         for name in VARIANTS:
-            calls.clear()
             t0 = time.perf_counter()
             res = pnp.solve_pnp(q.uv_m, q.xyz_m, f.camera, **kwargs[name])
             seconds = time.perf_counter() - t0
             t, r = _errors(f.T_world_cam, res.T_world_cam) if res.ok else (None, None)
             row[name] = {"t": np.inf if t is None else t, "r": np.inf if r is None else r,
-                         "s": seconds, "ransacs": len(calls)}
+                         "s": seconds, "ransacs": 1 + int(res.ambiguous)}
             if name == "wide only" and res.ok:
                 err, _ = pnp.reprojection_errors(np.linalg.inv(res.T_world_cam), q.uv_m,
                                                  q.xyz_m, f.camera.K())
@@ -97,7 +96,8 @@ def summarise(label: str, rows: list[dict]) -> tuple[str, str]:
                               sorted(rs, key=lambda r: r["core_fraction"]))
     low = [r for r in others if r["core_fraction"] < max((r2["core_fraction"] for r2 in rescued),
                                                           default=0.0)]
-    note = (f"- {label}: the second RANSAC ran on {sum(r['default']['ransacs'] > 1 for r in rows)} "
+    note = (f"- {label}: the second RANSAC was weighed on "
+            f"{sum(r['default']['ransacs'] > 1 for r in rows)} "
             f"of {len(rows)} queries and rescued {len(rescued)} (wide-only error -> default: "
             + ", ".join(f"{r['wide only']['t'] * 100:.1f} -> {r['default']['t'] * 100:.1f} cm"
                         for r in rescued)
@@ -138,7 +138,7 @@ def main(argv=None):
         table, note = summarise(label, rows)
         tables.append(table)
         notes.append(note)
-    header = ("| scene | PnP | RANSACs / query | PnP s / query | recall 5 cm, 5° | recall 2 cm, 2° "
+    header = ("| scene | PnP | RANSACs weighed / query | PnP s / query | recall 5 cm, 5° | recall 2 cm, 2° "
               "| median cm / deg |\n|---|---|---|---|---|---|---|\n")
     write_result("second_ransac", "PnP: the tight second RANSAC against one RANSAC (every query)",
                  header + "\n".join(tables), "\n".join(notes))

@@ -46,6 +46,7 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxloc import threads
 from jaxloc.errors import JaxlocError
 
 DEFAULT_CHUNK = 512
@@ -295,9 +296,25 @@ def match_descriptors(query_desc: np.ndarray, map_desc: np.ndarray | MatchMap, *
     qv_pad = np.zeros(m_pad, bool)
     qv_pad[:m] = q_ok
     # numpy in: the call transfers it (jnp.asarray would compile a transfer per bucket)
-    best, row, second, colbest = jax.device_get(
-        _match_kernel(q_pad, qv_pad, mmap, mutual, ratio is not None))
-    return _matches(best[:m], row[:m], second[:m], colbest, q_ok, mmap, mutual, ratio)
+    parts = 1 if mutual else row_parts(m_pad)
+    size = m_pad // parts
+    outs = threads.run_parts(lambda i: jax.device_get(_match_kernel(
+        q_pad[i * size:(i + 1) * size], qv_pad[i * size:(i + 1) * size], mmap, mutual,
+        ratio is not None)), [(i,) for i in range(parts)])
+    best, row, second = (np.concatenate([o[k] for o in outs]) for k in range(3))
+    return _matches(best[:m], row[:m], second[:m], outs[0][3], q_ok, mmap, mutual, ratio)
+
+
+def row_parts(rows: int) -> int:
+    """How many parts :func:`match_descriptors` splits ``rows`` padded query rows into (each
+    matched on a thread of its own, :mod:`jaxloc.threads`; only without the mutual test,
+    which compares every query of a map point): on CPU, :func:`jaxloc.threads.even_parts` of
+    at least :data:`QUERY_BUCKET` rows, so a part is a bucket too; 1 on other backends. Each
+    query row is matched alone, so the parts give the matches one kernel call gives, and XLA
+    runs one call on fewer than two cores."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return threads.even_parts(int(rows), QUERY_BUCKET)
 
 
 def compile_kernel(mmap: MatchMap, rows: int, *, mutual: bool = False,
@@ -305,8 +322,10 @@ def compile_kernel(mmap: MatchMap, rows: int, *, mutual: bool = False,
     """Compile, without running it, :func:`match_descriptors`' kernel for queries padded to
     ``rows`` rows (a :func:`query_bucket`) against maps of ``mmap``'s shape: a lowered and
     compiled program lands in the same cache as the calls, so the first such query compiles
-    nothing."""
+    nothing. The kernel compiled is the one for a part of the rows (:func:`row_parts`)."""
     d = mmap.desc.shape[2]
+    if not mutual:
+        rows = int(rows) // row_parts(rows)
     _match_kernel.lower(jax.ShapeDtypeStruct((int(rows), d), jnp.float32),
                         jax.ShapeDtypeStruct((int(rows),), jnp.bool_), mmap, mutual,
                         ratio is not None).compile()
@@ -400,4 +419,4 @@ def match_batch(query_descs: Sequence[np.ndarray], mmap: MatchMap, rows_per_quer
 
 __all__ = ["DEFAULT_CHUNK", "QUERY_BUCKET", "query_bucket", "MatchMap", "filter_by_score",
            "prepare_map", "select_rows", "normalise_rows", "match_descriptors", "match_batch",
-           "batch_kernel", "compile_kernel", "first_argmax"]
+           "batch_kernel", "compile_kernel", "first_argmax", "row_parts"]

@@ -31,6 +31,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from jaxloc import threads
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, is_rigid, orthonormalize
 from jaxloc.status import Status
@@ -63,11 +64,12 @@ DEFAULT_WARN_STD_DEG = 2.0
 returned with a warning: the inliers leave it poorly constrained (e.g. a plane seen at a
 grazing angle, or all inliers in a small part of the image)."""
 DEFAULT_TIGHT_BELOW_CORE_FRACTION = 0.5
-"""The tight second RANSAC (``solve_pnp(tight_threshold_px=)``) runs only when the first is
-ambiguous: it failed, or fewer than this fraction of its wide-threshold inliers lie within the
-polish core. A pose fitted to exact matches keeps most of its inliers in the core (with
-Gaussian keypoint noise of sigma = core / 2 already 1 - e^-2 of them); the failure the tight
-RANSAC exists for, a wide consensus gathered from near-miss matches, keeps few there."""
+"""The tight second RANSAC's pose (``solve_pnp(tight_threshold_px=)``) is weighed only when
+the first is ambiguous: it failed, or fewer than this fraction of its wide-threshold inliers
+lie within the polish core. A pose fitted to exact matches keeps most of its inliers in the
+core (with Gaussian keypoint noise of sigma = core / 2 already 1 - e^-2 of them); the failure
+the tight RANSAC exists for, a wide consensus gathered from near-miss matches, keeps few
+there."""
 MIN_NOISE_PX = 0.5
 """Floor on the keypoint noise that scales the covariance: no detector localises a keypoint
 much better, and on noise-free data the fit's own residuals would predict zero uncertainty
@@ -96,6 +98,9 @@ class PnPResult:
         covariance: (6, 6) float64 of the pose (:func:`pose_covariance`) when ok, else None.
         warnings: why an ok pose may still be wrong (few inliers, poorly constrained); empty
             when there is no reason to doubt it.
+        ambiguous: the wide RANSAC failed or kept few of its inliers in the polish core, so
+            the tight RANSAC's pose was weighed against it (``solve_pnp(tight_threshold_px=)``);
+            False without a tight RANSAC.
     """
 
     T_world_cam: np.ndarray
@@ -105,6 +110,7 @@ class PnPResult:
     detail: str = ""
     covariance: np.ndarray | None = None
     warnings: tuple[str, ...] = ()
+    ambiguous: bool = False
 
     @property
     def ok(self) -> bool:
@@ -463,10 +469,11 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
             really exact; on clean data both agree, and
             where correct matches are noisier than the tight threshold its RANSAC finds the
             smaller core and the wide one is kept. None = one RANSAC (the paper's).
-        tight_below_core_fraction: the tight RANSAC runs only when the first failed or
-            keeps fewer than this fraction of its inliers within the polish core
-            (:data:`DEFAULT_TIGHT_BELOW_CORE_FRACTION`); > 1 = always when
-            ``tight_threshold_px`` is given.
+        tight_below_core_fraction: the tight RANSAC's pose is weighed only when the first
+            failed or keeps fewer than this fraction of its inliers within the polish core
+            (:data:`DEFAULT_TIGHT_BELOW_CORE_FRACTION`, ``PnPResult.ambiguous``); > 1 = always
+            when ``tight_threshold_px`` is given. The tight RANSAC runs on a thread beside
+            the wide one either way, so that it costs no time where it is needed.
         warn_std_m, warn_std_deg: an ok pose whose predicted standard deviation
             (:func:`pose_covariance` of its inliers) exceeds either gets a warning.
     Returns:
@@ -518,17 +525,23 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
                 T = _polish(T, uv_f, xyz_f, K, reselected, max_core_px=core_px)
         return T, None
 
+    two = tight_threshold_px is not None and tight_threshold_px < threshold_px
+    ambiguous = False
+    # the tight RANSAC starts beside the wide one, on another core, and is used only if the
+    # wide one turns out ambiguous: the same result as running it after, in less time
+    tight = threads.submit(hypothesis, float(tight_threshold_px)) if two else None
     T_cam_world, why = hypothesis(threshold_px)
-    if tight_threshold_px is not None and tight_threshold_px < threshold_px:
+    if two:
         n_core = 0 if T_cam_world is None else int(select(T_cam_world, core_px).sum())
         n_wide = 0 if T_cam_world is None else int(select(T_cam_world, threshold_px).sum())
-        if T_cam_world is None or n_core < tight_below_core_fraction * n_wide:
-            T_tight, _ = hypothesis(float(tight_threshold_px))
+        T_tight, _ = tight.result()
+        ambiguous = T_cam_world is None or n_core < tight_below_core_fraction * n_wide
+        if ambiguous:
             if T_tight is not None and (T_cam_world is None
                                         or select(T_tight, core_px).sum() > n_core):
                 T_cam_world = T_tight
     if T_cam_world is None:
-        return _failed(m, *why)
+        return dataclasses.replace(_failed(m, *why), ambiguous=ambiguous)
     mask = select(T_cam_world, threshold_px)
     n_in = int(mask.sum())
     inliers = np.zeros(m, bool)
@@ -537,15 +550,17 @@ def solve_pnp(uv_pixels: np.ndarray, xyz_world: np.ndarray, camera: Camera,
     need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * m)), 4)
     if n_in < need:
         return PnPResult(T_world_cam, inliers, n_in, Status.PNP_NO_CONSENSUS,
-                         f"{n_in} inliers of {m} < {need} needed")
+                         f"{n_in} inliers of {m} < {need} needed", ambiguous=ambiguous)
     why = _degenerate(xyz_f[mask])
     if why is None and not is_rigid(T_world_cam):
         why = "pose is not rigid"
     if why is not None:
-        return PnPResult(T_world_cam, inliers, n_in, Status.PNP_DEGENERATE, why)
+        return PnPResult(T_world_cam, inliers, n_in, Status.PNP_DEGENERATE, why,
+                         ambiguous=ambiguous)
     cov = pose_covariance(T_cam_world, uv_f[mask], xyz_f[mask], K)
     return PnPResult(T_world_cam, inliers, n_in, Status.OK, covariance=cov,
-                     warnings=_warnings(n_in, m, need, cov, warn_std_m, warn_std_deg))
+                     warnings=_warnings(n_in, m, need, cov, warn_std_m, warn_std_deg),
+                     ambiguous=ambiguous)
 
 
 def _warnings(n_in: int, m: int, need: int, cov: np.ndarray, warn_std_m: float,

@@ -256,3 +256,24 @@ def test_select_rows_equals_preparing_the_masked_map(p):
     np.testing.assert_array_equal(np.asarray(got.index), np.asarray(want.index))
     with pytest.raises(JaxlocError, match="select_rows"):
         select_rows(prepare_map(m[:10], chunk=64), np.array([10]))
+
+
+@pytest.mark.parametrize("cores", [2, 4])
+def test_rows_matched_in_parts_equal_one_call(monkeypatch, cores):
+    """The query rows split over threads (:func:`jaxloc.match.row_parts`) give exactly the
+    matches, similarities and ratio tests of one kernel call: each row is matched alone."""
+    from jaxloc import match, threads
+
+    rng = np.random.default_rng(5)
+    m = rng.standard_normal((3000, 32)).astype(np.float32)
+    q = m[rng.choice(3000, 900, replace=False)] + 0.5 * rng.standard_normal((900, 32))
+    mm = prepare_map(m)
+    monkeypatch.setattr(threads, "cores", lambda: 1)
+    assert match.row_parts(1024) == 1
+    one = match_descriptors(q, mm, ratio=0.9)
+    monkeypatch.setattr(threads, "cores", lambda: cores)
+    assert match.row_parts(1024) == cores
+    split = match_descriptors(q, mm, ratio=0.9)
+    assert 0 < one[2].sum() < len(q)
+    for a, b in zip(one, split):
+        np.testing.assert_array_equal(a, b)

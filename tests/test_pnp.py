@@ -215,7 +215,7 @@ def test_tight_threshold_prefers_the_pose_with_exact_matches():
     wide = solve_pnp(uv, xyz, CAMERA)
     assert float(pose_error(T_gt, wide.T_world_cam)[0]) > 0.1  # the failure mode
     res = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
-    assert res.ok
+    assert res.ok and res.ambiguous    # few of the wrong pose's inliers in the core
     t_err, r_err = (float(x) for x in pose_error(T_gt, res.T_world_cam))
     assert t_err < _NOISY_M and r_err < _NOISY_DEG
     # on clean data the tight RANSAC changes nothing
@@ -234,29 +234,24 @@ def _count_ransacs(monkeypatch):
 
 
 @pytest.mark.parametrize("outlier_ratio", [0.0, 0.7])
-def test_one_ransac_when_unambiguous_equals_two(monkeypatch, outlier_ratio):
+def test_unambiguous_pose_equals_the_wide_ransacs(monkeypatch, outlier_ratio):
     """Clean matches (1 px noise), with or without outliers: the first pose keeps most of its
-    inliers in the 2 px core, so the tight RANSAC is skipped, and the pose is the one the
-    always-two-RANSACs path returns (same inliers, same pose to float precision)."""
+    inliers in the 2 px core, so it is not ambiguous and the tight RANSAC's pose is not
+    weighed: the pose is the wide RANSAC's alone (same inliers, same pose to float precision),
+    and the one the always-weigh path returns too."""
     uv, xyz, T_gt, _ = _matches(2, m=800, outlier_ratio=outlier_ratio, noise_px=1.0)
     calls = _count_ransacs(monkeypatch)
     one = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0)
-    assert calls == [12.0]
+    assert sorted(calls) == [4.0, 12.0] and not one.ambiguous   # both ran, side by side
+    wide = solve_pnp(uv, xyz, CAMERA)
     two = solve_pnp(uv, xyz, CAMERA, tight_threshold_px=4.0, tight_below_core_fraction=np.inf)
-    assert calls == [12.0, 12.0, 4.0]
-    assert one.ok and two.ok
-    np.testing.assert_array_equal(one.inliers, two.inliers)
-    np.testing.assert_allclose(one.T_world_cam, two.T_world_cam, atol=1e-9)
+    assert two.ambiguous and wide.ok and one.ok and two.ok
+    for other in (wide, two):
+        np.testing.assert_array_equal(one.inliers, other.inliers)
+        np.testing.assert_allclose(one.T_world_cam, other.T_world_cam, atol=1e-9)
     t_err, r_err = (float(x) for x in pose_error(T_gt, one.T_world_cam))
     assert t_err < _NOISY_M and r_err < _NOISY_DEG
 
-
-def test_tight_ransac_runs_when_the_wide_consensus_is_near_misses(monkeypatch):
-    """The twin case of test_tight_threshold_prefers_the_pose_with_exact_matches is ambiguous
-    (few of the wrong pose's inliers in the core), so the second RANSAC still runs there."""
-    calls = _count_ransacs(monkeypatch)
-    test_tight_threshold_prefers_the_pose_with_exact_matches()
-    assert 4.0 in calls
 
 def test_projection_jacobian_matches_finite_differences():
     """d pi(exp(delta) T_cam_world M) / d delta at 0 (translation first) against central

@@ -234,3 +234,37 @@ def test_failed_statuses_are_the_ones_without_a_pose():
     assert not ({Status.OK, Status.REFINED, Status.PNP_ONLY, Status.FALLBACK_INCONSISTENT,
                  *REFINE_CODES} & no_pose)
     assert all(s.value.startswith("pnp failed:") for s in no_pose - {Status.ERROR})
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_render_reference_in_parts_equals_one_render(monkeypatch, parts):
+    """The render-once step split over threads renders exactly what one render does: every
+    ray is rendered alone (a neural map, so the marched rendering's passes are exercised)."""
+    from jaxloc.refine import solve
+    from jaxloc.render import render_pixels
+    from _map_fixtures import camera, plane_map, render_plane
+
+    nmap, cam = plane_map(voxel=0.02, half=1.2), camera()   # the plane fills the image
+    render_fn = jax.tree_util.Partial(render_pixels, nmap)
+    T = np.eye(4)
+    query, _ = render_plane(T, cam)
+    config = dataclasses.replace(LIGHT, num_pixels=256, margin_px=2)
+    monkeypatch.setattr(solve, "render_parts", lambda n: 1)
+    one = render_reference(render_fn, query, cam, T, config)
+    monkeypatch.setattr(solve, "render_parts", lambda n: parts)
+    split = render_reference(render_fn, query, cam, T, config)
+    assert np.asarray(one[2] > 0).sum() > 200   # the pixels see the plane
+    for a, b in zip(one, split):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_render_parts_are_equal_and_bounded(monkeypatch):
+    from jaxloc import threads
+    from jaxloc.refine import solve
+
+    monkeypatch.setattr(threads, "cores", lambda: 3)
+    assert solve.render_parts(4096) == 2          # 3 cores, but 3 does not divide 4096
+    assert solve.render_parts(3072) == 3
+    assert solve.render_parts(1500) == 1          # parts of at least RENDER_PART_MIN_PIXELS
+    monkeypatch.setattr(threads, "cores", lambda: 16)
+    assert solve.render_parts(4096) == 4

@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Float, Int
 
+from jaxloc import threads
 from jaxloc.appearance import affine_fit, apply_affine, moment_start
 from jaxloc.errors import JaxlocError
 from jaxloc.geometry import Camera, invert_pose, se3_exp, se3_log
@@ -338,13 +339,30 @@ def _render_reference(render_fn, query_rgb, camera, T_world_cam_init, key, confi
     return uv, rgb, depth
 
 
+RENDER_PART_MIN_PIXELS = 1024
+""":func:`render_reference` renders its pixels in parts of at least this many."""
+
+
+def render_parts(num_pixels: int) -> int:
+    """How many parts :func:`render_reference` splits ``num_pixels`` into, each rendered on a
+    thread of its own (:mod:`jaxloc.threads`): on CPU, :func:`jaxloc.threads.even_parts` of
+    at least :data:`RENDER_PART_MIN_PIXELS` pixels; 1 on other backends. XLA runs one CPU
+    render on little more than one core, and each ray is rendered alone."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return threads.even_parts(num_pixels, RENDER_PART_MIN_PIXELS)
+
+
 @functools.cache
-def _render_reference_jit():
-    """The jitted render-once step, compiled as renders are (:func:`jaxloc.render.jit_render`;
-    made on first use, when the backend is known)."""
+def _render_jits():
+    """The jitted render-once steps, compiled as renders are (:func:`jaxloc.render.jit_render`;
+    made on first use, when the backend is known): the pixel sampling, and the render of one
+    part of the pixels."""
     from jaxloc.render import jit_render
 
-    return jit_render(_render_reference, static_argnames=("config",))
+    sample = jax.jit(sample_pixels, static_argnames=("config",))
+    render = jit_render(lambda render_fn, camera, T, uv: render_fn(camera, T, uv))
+    return sample, render
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -390,13 +408,25 @@ def _float_dtype():
 def render_reference(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
                      config: RefineConfig = RefineConfig(), key=None):
     """The render-once step alone: ``(uv (N, 2), rgb (N, 3), depth_z (N,))`` at the initial
-    pose; pass it to :func:`refine_pose` as ``rendered`` to time rendering and solving apart."""
+    pose; pass it to :func:`refine_pose` as ``rendered`` to time rendering and solving apart.
+    The pixels are rendered in :func:`render_parts` parts at once (each ray is rendered alone,
+    so the result is the same in any number of parts)."""
     query_rgb = jnp.asarray(query_rgb, _float_dtype())
     T = jnp.asarray(T_world_cam_init, _float_dtype())
     _check_inputs(query_rgb, camera, T, False, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _render_reference_jit()(_as_pytree_fn(render_fn), query_rgb, camera, T, key,
-                                   config=config)
+    sample, render = _render_jits()
+    render_fn = _as_pytree_fn(render_fn)
+    uv = sample(query_rgb, config, key)
+    parts = render_parts(uv.shape[0])
+    if parts == 1:
+        rgb, depth = render(render_fn, camera, T, uv)
+        return uv, rgb, depth
+    size = uv.shape[0] // parts
+    rgbs, depths = zip(*threads.run_parts(
+        lambda i: jax.block_until_ready(render(render_fn, camera, T, uv[i * size:(i + 1) * size])),
+        [(i,) for i in range(parts)]))
+    return uv, jnp.concatenate(rgbs), jnp.concatenate(depths)
 
 
 def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
