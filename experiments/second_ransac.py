@@ -59,19 +59,18 @@ def run_scene(scene, nmap, run_dir, max_queries) -> list[dict]:
     kwargs = _variant_kwargs(loc.config)
     rows = []
     for f in list(scene.queries)[:max_queries]:
-        q = loc._detect(f)
-        loc._match_all([q])
+        uv_m, xyz_m = loc.matches(f)
         row = {"name": f.name}
         for name in VARIANTS:
             t0 = time.perf_counter()
-            res = pnp.solve_pnp(q.uv_m, q.xyz_m, f.camera, **kwargs[name])
+            res = pnp.solve_pnp(uv_m, xyz_m, f.camera, **kwargs[name])
             seconds = time.perf_counter() - t0
             t, r = _errors(f.T_world_cam, res.T_world_cam) if res.ok else (None, None)
             row[name] = {"t": np.inf if t is None else t, "r": np.inf if r is None else r,
                          "s": seconds, "ransacs": 1 + int(res.ambiguous)}
             if name == "wide only" and res.ok:
-                err, _ = pnp.reprojection_errors(np.linalg.inv(res.T_world_cam), q.uv_m,
-                                                 q.xyz_m, f.camera.K())
+                err, _ = pnp.reprojection_errors(np.linalg.inv(res.T_world_cam), uv_m, xyz_m,
+                                                 f.camera.K())
                 wide = loc.config.ransac_threshold_px
                 row["core_fraction"] = float((err < wide / 6).sum() / max(1, (err < wide).sum()))
         rows.append(row)

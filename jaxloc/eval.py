@@ -208,6 +208,18 @@ class Localiser:
             self._match_all([_Query(None, {}, {}, kps=kps) for _ in range(self.batch_size)])
             b *= 2
 
+    def matches(self, frame) -> tuple[np.ndarray, np.ndarray]:
+        """The 2D-3D matches :meth:`localise` solves PnP from: ``(uv (M, 2) query pixels,
+        xyz_world (M, 3) map points)``, float64, after the same detection, retrieval and
+        matching. Raises :class:`JaxlocError` where the query fails before PnP (an
+        unreadable image, too few keypoints), with the reason."""
+        q = self._detect(frame)
+        if q.result is None:
+            self._match_all([q])
+        if q.uv_m is None:
+            raise JaxlocError(f"{frame.name}: {q.record.get('status_detail', 'no matches')}")
+        return q.uv_m, q.xyz_m
+
     def localise_without(self, frame, rows: np.ndarray) -> tuple:
         """:meth:`localise` by PnP alone (no refinement, no retrieval) against the map without
         the matchable points ``rows`` (rows of ``map_desc``): a reference localised as if its
