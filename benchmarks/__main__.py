@@ -17,8 +17,9 @@ import sys
 import time
 import traceback
 
-BENCHES = ("synthetic", "neighbours", "render", "train", "structure", "refine", "pipeline",
-           "scale", "throughput", "e2e", "r2d2")
+BENCHES = ("synthetic", "neighbours", "train", "structure", "refine", "pipeline", "scale",
+           "throughput", "e2e", "render", "r2d2")
+"""In this order: ``render`` times the render-once step on the maps ``e2e`` caches."""
 FULL_ONLY = ("scale",)
 """Left out of ``--quick`` unless named in ``--only``: each of their sizes builds, saves and
 reloads a tiled map in its own subprocess, minutes even at quick sizes."""

@@ -8,25 +8,28 @@
 * ``render_composite_rays_per_s``: :func:`jaxloc.render.composite` alone on (R, 24) inputs,
   and ``render_composite_grad_rays_per_s`` its value-and-gradient w.r.t. sigma and colour.
 * ``render_compile_s``: compile time of the whole rendering function, apart.
-* ``render_once_s_vga``: the refinement's render-once step on a trained map,
-  :func:`jaxloc.render.render_pixels` (marched, :func:`jaxloc.render.render_rays_marched`) at
-  4096 pixels of a 640x480 camera after compilation (``render_once_compile_s`` apart), side by
-  side with the old path (:func:`jaxloc.render.render_pixels_reference`,
-  ``render_once_reference_s_vga``) in one run: ``render_once_speedup``, and with the marched
-  rendering in the two passes (half the samples, then the rest) it used before three
-  (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`), and compiled
-  with XLA's default options (``render_once_ynn_*``: on CPU, YNNPACK fusions on; every
-  other variant is compiled as the pipeline does, :func:`jaxloc.render.jit_render`):
-  each with its
-  ``..._speedup`` over the default, CPU time and largest colour and depth differences from
-  it; and the largest colour
-  and depth differences between the two (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
+* ``render_once_s_vga``: the refinement's render-once step on a trained map as the pipeline
+  runs it (:func:`jaxloc.refine.render_in_parts`: :func:`jaxloc.render.render_pixels`,
+  marched by :func:`jaxloc.render.render_rays_marched`, in ``render_once_parts`` parts on
+  threads) at 4096 pixels of a 640x480 camera after compilation (``render_once_compile_s``,
+  the first call, apart), side by side in one run with: the same render in one part
+  (``render_once_one_part_s_vga``; ``render_once_parts_speedup``, and
+  ``render_once_parts_max_diff`` the largest difference, 0 when the parts are exact); the old
+  path (:func:`jaxloc.render.render_pixels_reference`, ``render_once_reference_s_vga``,
+  ``render_once_speedup``); the marched rendering in the two passes (half the samples, then
+  the rest) it used before three (``render_once_two_pass_s_vga``, :data:`TWO_PASSES`); and
+  compiled with XLA's default options (``render_once_ynn_*``: on CPU, YNNPACK fusions on;
+  every other variant is compiled as the pipeline does, :func:`jaxloc.render.jit_render`):
+  the last two each with its ``..._speedup`` over the one-part render, CPU time and largest
+  colour and depth differences from it; and the largest colour and depth differences between
+  the pipeline's and the reference (``render_once_max_rgb_diff``, ``..._depth_diff_m``).
   ``render_once_cpu_s_vga`` is the process CPU time of one render (less sensitive than the wall
   time to other load on a shared machine). ``render_once_s_vga_map_1_4`` / ``_1_2`` / ``_1_1``
   (and ``render_once_reference_s_vga_map_*``): the same on the map's field points subsampled,
   to show how the cost grows with the map. Map: the default synthetic scene's cached map
   (full mode; quick mode only when it is cached); with ``JAXLOC_BENCH_TUM_MAP=RUN`` (a map of
-  ``../shared/data/tum-fr1-rpy`` trained with ``--dataset tum``) also ``tum_render_once_*``.
+  ``../shared/data/tum-fr1-rpy`` trained with ``--dataset tum``), or where the e2e
+  benchmark's TUM map is cached, also ``tum_render_once_*`` (the harness runs e2e first).
 """
 
 from __future__ import annotations
@@ -100,6 +103,9 @@ def _cpu_seconds(fn, *args, repeats: int) -> float:
 
 def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> dict:
     """Marched against reference render-once at 4096 pixels of ``camera`` scaled to VGA."""
+    from jaxloc.refine import render_in_parts
+    from jaxloc.refine.solve import render_parts
+
     cam = camera.scaled(*VGA)
     rng = np.random.default_rng(0)
     uv = jnp.asarray(np.column_stack([rng.uniform(16, VGA[0] - 16, RENDER_ONCE_PIXELS),
@@ -107,29 +113,49 @@ def render_once(nmap, camera, T_world_cam, repeats: int, prefix: str = "") -> di
                      jnp.float32)
     T = jnp.asarray(T_world_cam, jnp.float32)
     out = {}
-    fast = jit_render(render_pixels)  # as the pipeline's render-once step compiles it
+
+    def pipeline(nmap, cam, T, uv):  # the pipeline's render-once step: parts on threads
+        return render_in_parts(jax.tree_util.Partial(render_pixels, nmap), cam, T, uv)
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(pipeline(nmap, cam, T, uv))
+    out[f"{prefix}render_once_compile_s"] = time.perf_counter() - t0
+    out[f"{prefix}render_once_parts"] = render_parts(RENDER_ONCE_PIXELS)
+    fast = jit_render(render_pixels)  # one part, compiled as the pipeline compiles renders
     ref = jit_render(render_pixels_reference)
     two = jit_render(partial(render_pixels, pass_samples=TWO_PASSES))
     ynn = jax.jit(render_pixels)  # XLA's default options (on CPU: YNNPACK fusions on)
-    variants = (("", fast), ("reference_", ref), ("two_pass_", two), ("ynn_", ynn))
+    variants = (("one_part_", fast), ("reference_", ref), ("two_pass_", two), ("ynn_", ynn))
     for name, fn in variants:
         compile_s, run_s = compile_and_time(fn, nmap, cam, T, uv, repeats=repeats)
         out[f"{prefix}render_once_{name}s_vga"] = run_s
         out[f"{prefix}render_once_{name}compile_s"] = compile_s
-    out[f"{prefix}render_once_cpu_s_vga"] = _cpu_seconds(fast, nmap, cam, T, uv, repeats=repeats)
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(pipeline(nmap, cam, T, uv))
+        runs.append(time.perf_counter() - t0)
+    out[f"{prefix}render_once_s_vga"] = float(np.median(runs))
+    out[f"{prefix}render_once_parts_speedup"] = (out[f"{prefix}render_once_one_part_s_vga"]
+                                                 / out[f"{prefix}render_once_s_vga"])
+    out[f"{prefix}render_once_cpu_s_vga"] = _cpu_seconds(pipeline, nmap, cam, T, uv,
+                                                         repeats=repeats)
     out[f"{prefix}render_once_reference_cpu_s_vga"] = _cpu_seconds(ref, nmap, cam, T, uv,
                                                                    repeats=repeats)
     out[f"{prefix}render_once_speedup"] = (out[f"{prefix}render_once_reference_s_vga"]
                                            / out[f"{prefix}render_once_s_vga"])
-    for name, fn in variants[3:]:
-        out[f"{prefix}render_once_{name}speedup"] = (out[f"{prefix}render_once_s_vga"]
+    for name, fn in variants[2:]:  # against the same marched render in one part
+        out[f"{prefix}render_once_{name}speedup"] = (out[f"{prefix}render_once_one_part_s_vga"]
                                                      / out[f"{prefix}render_once_{name}s_vga"])
         out[f"{prefix}render_once_{name}cpu_s_vga"] = _cpu_seconds(fn, nmap, cam, T, uv,
                                                                    repeats=repeats)
         (rgb_v, dep_v), (rgb_f, dep_f) = fn(nmap, cam, T, uv), fast(nmap, cam, T, uv)
         out[f"{prefix}render_once_{name}max_rgb_diff"] = float(jnp.max(jnp.abs(rgb_v - rgb_f)))
         out[f"{prefix}render_once_{name}max_depth_diff_m"] = float(jnp.max(jnp.abs(dep_v - dep_f)))
-    (rgb_f, dep_f), (rgb_r, dep_r) = fast(nmap, cam, T, uv), ref(nmap, cam, T, uv)
+    (rgb_f, dep_f), (rgb_r, dep_r) = pipeline(nmap, cam, T, uv), ref(nmap, cam, T, uv)
+    rgb_1, dep_1 = fast(nmap, cam, T, uv)
+    out[f"{prefix}render_once_parts_max_diff"] = float(max(jnp.max(jnp.abs(rgb_f - rgb_1)),
+                                                           jnp.max(jnp.abs(dep_f - dep_1))))
     out[f"{prefix}render_once_max_rgb_diff"] = float(jnp.max(jnp.abs(rgb_f - rgb_r)))
     out[f"{prefix}render_once_max_depth_diff_m"] = float(jnp.max(jnp.abs(dep_f - dep_r)))
     out[f"{prefix}render_once_blank_fraction"] = float(jnp.mean(dep_r < 0.01))
@@ -163,6 +189,16 @@ def _synthetic_map(quick: bool):
     return nmap, scene.queries[0]
 
 
+def _cached_tum_map() -> str | None:
+    """The map ``bench_e2e`` trains on the TUM recording, when it is in the map cache (the
+    harness runs the e2e benchmark before this one)."""
+    from benchmarks.bench_e2e import TUM_STEPS
+    from jaxloc.data import map_cache_dir
+
+    run = map_cache_dir("tum", "tum-fr1-rpy", 0, "sift", f"cpu-steps{TUM_STEPS}")
+    return str(run) if (run / "train.json").is_file() else None
+
+
 def run_render_once(quick: bool) -> dict:
     repeats = 3 if quick else 5
     out = {}
@@ -172,7 +208,7 @@ def run_render_once(quick: bool) -> dict:
         out.update(full)
         if not quick:
             out.update(render_once_growth(nmap, query.camera, query.T_world_cam, repeats, full))
-    tum = os.environ.get("JAXLOC_BENCH_TUM_MAP")
+    tum = os.environ.get("JAXLOC_BENCH_TUM_MAP") or _cached_tum_map()
     if tum:
         from jaxloc.data import load_scene
         from jaxloc.neural_map import load_map

@@ -23,9 +23,10 @@ from jaxloc.refine.config import (ADAPTIVE_FACTORS, PRESETS, ROBUST_LOSSES, SAMP
 from jaxloc.refine.image import sample_pixels
 from jaxloc.refine.solve import (STATUS_COST_INCREASED, STATUS_NAMES, STATUS_REFINED,
                                  STATUS_SOLVER_FAILED, STATUS_TOO_FEW_VALID, RefineResult,
-                                 RenderFn, refine_batch, refine_pose, render_reference)
+                                 RenderFn, refine_batch, refine_pose, render_in_parts,
+                                 render_reference)
 
 __all__ = ["RenderFn", "RefineConfig", "RefineResult", "refine_pose", "refine_batch",
-           "render_reference", "sample_pixels", "PRESETS", "get_preset", "SOLVERS",
-           "ROBUST_LOSSES", "ADAPTIVE_FACTORS", "SAMPLINGS", "STATUS_NAMES", "STATUS_REFINED",
+           "render_reference", "render_in_parts", "sample_pixels", "PRESETS", "get_preset",
+           "SOLVERS", "ROBUST_LOSSES", "ADAPTIVE_FACTORS", "SAMPLINGS", "STATUS_NAMES", "STATUS_REFINED",
            "STATUS_TOO_FEW_VALID", "STATUS_COST_INCREASED", "STATUS_SOLVER_FAILED"]

@@ -409,24 +409,35 @@ def render_reference(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam
                      config: RefineConfig = RefineConfig(), key=None):
     """The render-once step alone: ``(uv (N, 2), rgb (N, 3), depth_z (N,))`` at the initial
     pose; pass it to :func:`refine_pose` as ``rendered`` to time rendering and solving apart.
-    The pixels are rendered in :func:`render_parts` parts at once (each ray is rendered alone,
-    so the result is the same in any number of parts)."""
+    The pixels are rendered by :func:`render_in_parts`."""
     query_rgb = jnp.asarray(query_rgb, _float_dtype())
     T = jnp.asarray(T_world_cam_init, _float_dtype())
     _check_inputs(query_rgb, camera, T, False, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    sample, render = _render_jits()
-    render_fn = _as_pytree_fn(render_fn)
+    sample, _ = _render_jits()
     uv = sample(query_rgb, config, key)
+    rgb, depth = render_in_parts(render_fn, camera, T, uv)
+    return uv, rgb, depth
+
+
+def render_in_parts(render_fn: RenderFn, camera: Camera, T_world_cam, uv_pixels
+                    ) -> tuple[Array, Array]:
+    """``render_fn(camera, T_world_cam, uv_pixels)`` jitted as renders are, its pixels in
+    :func:`render_parts` equal parts rendered at once (:mod:`jaxloc.threads`): the render of
+    :func:`render_reference`. Each ray is rendered alone, so the result is the same in any
+    number of parts."""
+    _, render = _render_jits()
+    render_fn = _as_pytree_fn(render_fn)
+    T = jnp.asarray(T_world_cam, _float_dtype())
+    uv = jnp.asarray(uv_pixels, _float_dtype())
     parts = render_parts(uv.shape[0])
     if parts == 1:
-        rgb, depth = render(render_fn, camera, T, uv)
-        return uv, rgb, depth
+        return render(render_fn, camera, T, uv)
     size = uv.shape[0] // parts
     rgbs, depths = zip(*threads.run_parts(
         lambda i: jax.block_until_ready(render(render_fn, camera, T, uv[i * size:(i + 1) * size])),
         [(i,) for i in range(parts)]))
-    return uv, jnp.concatenate(rgbs), jnp.concatenate(depths)
+    return jnp.concatenate(rgbs), jnp.concatenate(depths)
 
 
 def refine_pose(render_fn: RenderFn, query_rgb, camera: Camera, T_world_cam_init,
