@@ -28,5 +28,6 @@ from jaxloc.refine.solve import (STATUS_COST_INCREASED, STATUS_NAMES, STATUS_REF
 
 __all__ = ["RenderFn", "RefineConfig", "RefineResult", "refine_pose", "refine_batch",
            "render_reference", "render_in_parts", "sample_pixels", "PRESETS", "get_preset",
-           "SOLVERS", "ROBUST_LOSSES", "ADAPTIVE_FACTORS", "SAMPLINGS", "STATUS_NAMES", "STATUS_REFINED",
-           "STATUS_TOO_FEW_VALID", "STATUS_COST_INCREASED", "STATUS_SOLVER_FAILED"]
+           "SOLVERS", "ROBUST_LOSSES", "ADAPTIVE_FACTORS", "SAMPLINGS", "STATUS_NAMES",
+           "STATUS_REFINED", "STATUS_TOO_FEW_VALID", "STATUS_COST_INCREASED",
+           "STATUS_SOLVER_FAILED"]
