@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import traceback
+from pathlib import Path
 from typing import Callable, Sequence
 
 from jaxloc.errors import JaxlocError
@@ -76,11 +78,32 @@ def scene_from_args(args: argparse.Namespace):
     return scene
 
 
+def enable_compile_cache() -> Path | None:
+    """Keep the programs XLA compiles for more than a second in ``<cache root>/xla``
+    (:func:`jaxloc.data.cache_root`), so that a later run of a CLI on the same sizes reads
+    them instead of compiling them again (the refinement's program alone takes seconds on a
+    CPU). ``JAX_COMPILATION_CACHE_DIR`` chooses another folder and an empty value turns the
+    cache off; either way JAX's own setting is left as it is. Nothing is evicted (a bound
+    needs the ``filelock`` package): deleting the folder is safe. Returns the folder, or
+    None."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return None
+    import jax
+
+    from jaxloc.data import cache_root
+
+    folder = cache_root() / "xla"
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    return folder
+
+
 def main_guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
-    """Wrap a CLI ``main(argv)`` so a :class:`JaxlocError` prints one line and exits 2."""
+    """Wrap a CLI ``main(argv)`` so a :class:`JaxlocError` prints one line and exits 2; the
+    compiled-program cache is on for the run (:func:`enable_compile_cache`)."""
 
     def wrapped(argv: Sequence[str] | None = None) -> int:
         args = list(sys.argv[1:] if argv is None else argv)
+        enable_compile_cache()
         try:
             return main(args)
         except JaxlocError as e:
