@@ -688,7 +688,8 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
 
     ``map_dir``: the map's run folder; given, each returned pose's covariance gets the map's
     own error added, calibrated on its references (:mod:`jaxloc.pose_floor`, kept in
-    ``out_dir/pose_floor.json``)."""
+    ``out_dir/pose_floor.json`` and, for later runs of the same configuration, in
+    ``map_dir/pose_floor/``)."""
     import jax
     from tqdm import tqdm
 
@@ -705,7 +706,7 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
                     retrieval_index=retrieval_index)
     identity = _run_identity(scene, nmap, extractor, config, loc.refine_config)
     if map_dir is not None:
-        loc.pose_floor = _pose_floor(loc, Path(map_dir), scene, out_dir)
+        loc.pose_floor = _pose_floor(loc, Path(map_dir), scene, out_dir, identity)
     if loc.pose_floor is not None:
         identity["pose_floor"] = loc.pose_floor.to_json()
     _check_resumable(qdir, identity)
@@ -814,19 +815,39 @@ def evaluate(scene, nmap, extractor, out_dir: Path, config: EvalConfig, refine_c
     return results
 
 
-def _pose_floor(loc: Localiser, map_dir: Path, scene, out_dir: Path):
-    """The floor of ``out_dir/pose_floor.json``, else calibrated on the map's references
-    (:func:`jaxloc.pose_floor.calibrate`) and written there; None for a map with no
-    held-out references."""
+def _pose_floor(loc: Localiser, map_dir: Path, scene, out_dir: Path, identity: dict):
+    """The floor of ``out_dir/pose_floor.json``; else the one an earlier run calibrated with
+    the same scene, map and configurations (``identity``, :func:`_run_identity`), kept in the
+    map's folder (``MAP/pose_floor/<digest>.json``); else calibrated on the map's references
+    (:func:`jaxloc.pose_floor.calibrate`) and written to both. None for a map with no held-out
+    references."""
+    import hashlib
+
     from jaxloc import pose_floor
 
     path = out_dir / pose_floor.FLOOR_JSON
     if path.is_file():
         return pose_floor.read_floor(path)
+    key = hashlib.sha1(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+    kept = map_dir / "pose_floor" / f"{key}.json"
+    if kept.is_file():
+        try:
+            floor = pose_floor.read_floor(kept)
+        except JaxlocError as e:  # nothing was made with it yet: calibrate again
+            print(f"warning: {e}; calibrating again")
+        else:
+            _write_json(path, floor.to_json())
+            print(f"map's own error: the floor in {kept} (this map and configuration)")
+            return floor
     floor = pose_floor.calibrate(loc, map_dir, scene)
     if floor is None:
         return None
     _write_json(path, floor.to_json())
+    try:  # a read-only map folder only costs the next run the calibration
+        kept.parent.mkdir(exist_ok=True)
+        _write_json(kept, floor.to_json())
+    except OSError:
+        pass
     print(f"map's own error from {floor.num_pnp} references with known poses: camera-centre std "
           f"floor {np.sqrt(3 * floor.pnp[0]) * 1e3:.2f} mm (PnP), "
           f"{np.sqrt(3 * floor.refined[0]) * 1e3:.2f} mm (refined, {floor.num_refined} kept)")

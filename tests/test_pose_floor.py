@@ -228,3 +228,34 @@ def test_calibrate_leaves_each_reference_own_matchable_rows_out(tmp_path):
         want = row_of_point[10 * j:10 * (j + 1)]
         np.testing.assert_array_equal(np.sort(rows), np.sort(want[want >= 0]))
     assert floor.num_pnp == 2 + 4 and floor.pnp == (0.0, 0.0)
+
+
+def test_a_later_run_of_the_same_configuration_reads_the_floor_kept_with_the_map(
+        tmp_path, monkeypatch):
+    """eval's floor: calibrated once per scene, map and configuration (the run identity) and
+    kept in the map's folder; a later run with a fresh --out reads it, another configuration
+    calibrates its own, and a kept file that does not read is calibrated again."""
+    from jaxloc import eval as jeval
+    from jaxloc import pose_floor
+
+    calls = []
+    monkeypatch.setattr(pose_floor, "calibrate",
+                        lambda loc, run_dir, scene: calls.append(run_dir) or _FLOOR)
+    map_dir = tmp_path / "map"
+    map_dir.mkdir()
+    ident = {"map_digest": "abc", "eval_config": {"retrieval_k": None}}
+    outs = [tmp_path / f"out{i}" for i in range(4)]
+    for o in outs:
+        o.mkdir()
+    loc = object.__new__(jeval.Localiser)  # calibrate is stubbed: never used
+    assert jeval._pose_floor(loc, map_dir, None, outs[0], ident) == _FLOOR
+    assert jeval._pose_floor(loc, map_dir, None, outs[1], dict(ident)) == _FLOOR
+    assert len(calls) == 1
+    assert read_floor(outs[1] / pose_floor.FLOOR_JSON) == _FLOOR
+    (kept,) = (map_dir / "pose_floor").iterdir()
+    other = dict(ident, eval_config={"retrieval_k": 0})
+    assert jeval._pose_floor(loc, map_dir, None, outs[2], other) == _FLOOR
+    assert len(calls) == 2 and len(list((map_dir / "pose_floor").iterdir())) == 2
+    kept.write_text('{"pnp": [1e-06')  # cut off
+    assert jeval._pose_floor(loc, map_dir, None, outs[3], ident) == _FLOOR
+    assert len(calls) == 3 and read_floor(kept) == _FLOOR
