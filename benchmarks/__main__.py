@@ -76,8 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the merged results here")
     p.add_argument("--only", nargs="*", choices=BENCHES, default=None, help="run only these")
     p.add_argument("--e2e-queries", type=int, default=None,
-                   help="timed queries per scene of the e2e benchmark [default: 3 with --quick, "
-                        "else 10]")
+                   help="timed queries per scene of the e2e benchmark [default: 10 with --quick, "
+                        "else 20]")
     args = p.parse_args(argv)
     results: dict = {"machine": machine(), "quick": args.quick}
     failed = False

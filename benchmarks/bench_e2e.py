@@ -20,7 +20,8 @@ after compilation, per stage; SIFT next to OpenCV's own; map points matched at t
   ``sift_ours_descriptor_octave2_s_vga`` with the coarser descriptors of
   ``descriptor_octave=2``, calls alternating so a changing load falls on all alike.
 
-Quick mode: 3 timed queries per scene (full: 10); ``queries=N`` (``python -m benchmarks --only
+Quick mode: 10 timed queries per scene (full: 20; a few seconds each, and with 3 the
+means moved by a third between runs); ``queries=N`` (``python -m benchmarks --only
 e2e --e2e-queries N``) times N per scene (at most the scene's, after the first). Each
 configuration also reports the median translation / rotation errors of its PnP and refined
 poses (``..._pnp_median_t_m`` etc.) and the share of queries whose wide RANSAC was ambiguous,
@@ -172,7 +173,7 @@ def run(quick: bool, queries: int | None = None) -> dict:
     from jaxloc.features import get_extractor
     from jaxloc.retrieval import load_or_build_index as _index
 
-    n = (4 if quick else 11) if queries is None else int(queries) + 1  # + the first
+    n = (11 if quick else 21) if queries is None else int(queries) + 1  # + the first
     ex = get_extractor("sift")
     out = {}
     if TUM_DIR.is_dir():
