@@ -46,6 +46,7 @@ def submit(fn: Callable, *args) -> Future:
 def run_parts(fn: Callable, parts: Sequence[tuple]) -> list:
     """``[fn(*p) for p in parts]``, the parts at once: the first on the calling thread, the
     others on the pool's. ``fn`` must wait for its own result (e.g. ``jax.block_until_ready``)
-    so that the parts overlap in time."""
+    so that the parts overlap in time, and must not itself wait on work it submits to the
+    pool (a full pool of such waits would never finish)."""
     futures = [submit(fn, *p) for p in parts[1:]]
     return [fn(*parts[0])] + [f.result() for f in futures]
