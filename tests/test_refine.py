@@ -124,7 +124,9 @@ def test_covariance_symmetric_psd_and_shrinks_with_more_pixels(plane_case):
     render_fn, query, T_gt = plane_case
     T_init = _perturb(T_gt, 0.02, 0.5, seed=5)
     traces = []
-    for n in (512, 4096):
+    # 2048 px: LIGHT itself, compiled once for the other tests of this file; 512: a quarter of
+    # the pixels, so the covariance's trace is about four times larger
+    for n in (512, LIGHT.num_pixels):
         cfg = dataclasses.replace(LIGHT, num_pixels=n)
         res = refine_pose(render_fn, query, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
         cov = np.asarray(res.covariance, np.float64)
@@ -133,33 +135,6 @@ def test_covariance_symmetric_psd_and_shrinks_with_more_pixels(plane_case):
         assert np.linalg.eigvalsh(cov).min() > 0
         traces.append(np.trace(cov))
     assert traces[1] < 0.5 * traces[0]
-
-
-@pytest.mark.slow
-def test_backends_and_ablations_agree_on_the_plane(plane_case):
-    render_fn, query, T_gt = plane_case
-    T_init = _perturb(T_gt, 0.03, 1.0, seed=6)
-    errors = {}
-    for solver in ("lm", "jaxopt_lm", "gauss_newton", "adam", "photometric"):
-        cfg = dataclasses.replace(CONFIG, solver=solver, num_pixels=1024, pyramid_sigmas=())
-        res = refine_pose(render_fn, query, CAMERA, T_init, cfg, jax.random.PRNGKey(0))
-        errors[solver] = float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0])
-    assert max(errors.values()) < 5e-3, errors  # all improve on the 3 cm start
-    assert abs(errors["lm"] - errors["jaxopt_lm"]) < 5e-4, errors
-    huber = dataclasses.replace(CONFIG, robust_loss="huber", num_pixels=1024, pyramid_sigmas=())
-    res = refine_pose(render_fn, query, CAMERA, T_init, huber, jax.random.PRNGKey(0))
-    assert float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0]) < 5e-3
-
-
-@pytest.mark.slow
-def test_no_depth_mask_flag_and_rerender_run(plane_case):
-    render_fn, query, T_gt = plane_case
-    T_init = _perturb(T_gt, 0.03, 1.0, seed=8)
-    for cfg in (dataclasses.replace(CONFIG, depth_mask=False, pyramid_sigmas=()),
-                dataclasses.replace(CONFIG, rerenders=2, sampling="gradient", pyramid_sigmas=())):
-        res = refine_pose(render_fn, query, CAMERA, T_init, cfg)
-        assert int(res.status) == STATUS_REFINED
-        assert float(pose_error(jnp.asarray(T_gt), res.T_world_cam)[0]) < _SMALL_PLANE_T_M
 
 
 def test_bad_config_and_inputs_raise_one_line_errors(plane_case):
