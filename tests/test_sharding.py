@@ -1,5 +1,6 @@
-"""Sharded localisation and data-parallel training equal the single-device runs; a run of two
-processes on localhost gives one merged results.json; the batching helpers.
+"""Sharded localisation equals the single-device run; a run of two processes on localhost gives
+one merged results.json; the batching helpers. The sharded refinement and data-parallel
+training (the slowest runs, on these helpers): tests/test_sharding_refine_train.py.
 
 The sharded runs need 2 devices: ``tests/_sharding_run.py`` runs in a subprocess with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (it must be set before jax is imported).
@@ -105,28 +106,6 @@ def test_sharded_matching_and_pnp_equal_single_device(plain_eval):
         _assert_same_records(single, _records(plain_eval / name))
         assert json.loads((plain_eval / name / "results.json").read_text())["batch_size"] == 4
     assert json.loads((plain_eval / "d2" / "results.json").read_text())["devices"] == 2
-
-
-@pytest.mark.slow
-def test_sharded_refinement_equals_single_device(tmp_path):
-    """With the render-once + LM refinement vmapped and split over 2 devices: the batch on 2
-    devices equals it on 1; the unbatched run's poses are equal too, its statistics close."""
-    _check(_run("eval", tmp_path, "refine"), timeout=1800)
-    single = _records(tmp_path / "single")
-    _assert_outcome(tmp_path / "single", refined=True)
-    d1, d2 = _records(tmp_path / "d1"), _records(tmp_path / "d2")
-    _assert_same_records(d1, d2)  # the same batch on 1 and on 2 devices
-    _assert_same_records(single, d1, BATCHED_STAT_RTOL)
-
-
-@pytest.mark.slow
-def test_data_parallel_steps_equal_single_device(tmp_path):
-    _check(_run("train", tmp_path), timeout=1800)
-    z = np.load(tmp_path / "train.npz")
-    assert bool(z["two_sharded"])
-    np.testing.assert_allclose(z["two_loss"], z["one_loss"], rtol=LOSS_RTOL)
-    np.testing.assert_allclose(z["two_params"], z["one_params"], atol=PARAM_ATOL)
-    assert not np.array_equal(z["one_params"][:0], z["one_params"])  # non-empty
 
 
 def _free_port() -> int:
