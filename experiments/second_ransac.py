@@ -12,8 +12,8 @@ retrieval on, S_t = 0), then PnP is solved from the same matches by three varian
 * ``tight only``: a single RANSAC at 4 px (inliers and polish core at 4 and 2 px).
 
 The table gives the RANSACs whose pose is weighed per query (1, or 2 where the first is
-ambiguous: what a run that starts the tight RANSAC only then would run), PnP seconds per query (wall, variants interleaved),
-recall and median error against the ground truth; the notes give the core fraction (inliers
+ambiguous: what a run that starts the tight RANSAC only then would run), PnP seconds per
+query (wall, variants interleaved), recall and median error against the ground truth; the notes give the core fraction (inliers
 within 2 px over inliers within 12 px, at the wide-only pose) of the queries the second RANSAC
 rescued and of the others: a rule on it could only skip the second RANSAC where these
 distributions do not overlap.
@@ -137,8 +137,8 @@ def main(argv=None):
         table, note = summarise(label, rows)
         tables.append(table)
         notes.append(note)
-    header = ("| scene | PnP | RANSACs weighed / query | PnP s / query | recall 5 cm, 5° | recall 2 cm, 2° "
-              "| median cm / deg |\n|---|---|---|---|---|---|---|\n")
+    header = ("| scene | PnP | RANSACs weighed / query | PnP s / query | recall 5 cm, 5° "
+              "| recall 2 cm, 2° | median cm / deg |\n|---|---|---|---|---|---|---|\n")
     write_result("second_ransac", "PnP: the tight second RANSAC against one RANSAC (every query)",
                  header + "\n".join(tables), "\n".join(notes))
 
