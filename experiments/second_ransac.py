@@ -13,10 +13,10 @@ retrieval on, S_t = 0), then PnP is solved from the same matches by three varian
 
 The table gives the RANSACs whose pose is weighed per query (1, or 2 where the first is
 ambiguous: what a run that starts the tight RANSAC only then would run), PnP seconds per
-query (wall, variants interleaved), recall and median error against the ground truth; the notes give the core fraction (inliers
-within 2 px over inliers within 12 px, at the wide-only pose) of the queries the second RANSAC
-rescued and of the others: a rule on it could only skip the second RANSAC where these
-distributions do not overlap.
+query (wall, variants interleaved), recall and median error against the ground truth; the
+notes give the core fraction (inliers within 2 px over inliers within 12 px, at the wide-only
+pose) of the queries the second RANSAC rescued and of the others: a rule on it could only skip
+the second RANSAC where these distributions do not overlap.
 
     python experiments/second_ransac.py [--data-dir ../shared/data/tum-fr1-rpy] [--max-queries N]
 """
